@@ -111,6 +111,70 @@ def _threads(n_items: int) -> Iterator[None]:
         faiss.omp_set_num_threads(before)
 
 
+class _Int8Scan:
+    """An int8 copy of a flat index's vectors, for exact search in two stages.
+
+    A scan of the int8 codes (a quarter of the float32 bytes, small enough to stay in cache)
+    fetches candidates; their float32 vectors re-rank them exactly; and each row's quantisation
+    error ``|x - code / scale|``, kept from when it was encoded, bounds how far the first stage
+    can be wrong. When the bound cannot rule out every row left unfetched, the caller scans the
+    float32 vectors instead, so results always equal a plain exact search.
+    """
+
+    HEADROOM = 1.25  # scale headroom above the largest component seen so far
+    WIDE = 128  # rows fetched by code distance (more let the bound hold among near duplicates)
+
+    def __init__(self, dim: int) -> None:
+        self.dim = dim
+        self._reset(1.0)
+
+    def _reset(self, scale: float) -> None:
+        self.index = _faiss().IndexScalarQuantizer(self.dim, _faiss().ScalarQuantizer.QT_8bit_direct_signed)
+        self.scale = scale
+        self.max_error = 0.0
+        self.calibrated = False  # the scale was set from data
+
+    def add(self, x: np.ndarray, everything: np.ndarray) -> None:
+        """Encode the new rows ``x``; ``everything`` is all rows after the add, re-encoded at a
+        new scale when ``x`` holds a component the codes cannot reach (rarely: the scale only
+        ever drops, by at least ``HEADROOM``)."""
+        peak = float(np.abs(x).max()) if x.size else 0.0
+        if peak > 0 and (peak * self.scale > 127.0 or not self.calibrated):
+            self._reset(127.0 / (self.HEADROOM * max(peak, float(np.abs(everything).max()))))
+            self.calibrated = True
+            x = everything
+        codes = np.rint(x * np.float32(self.scale))
+        if len(x):
+            error = np.linalg.norm(x - codes / np.float32(self.scale), axis=1)
+            self.max_error = max(self.max_error, float(error.max()) * (1 + 1e-5) + 1e-7)  # + norm round-off
+        self.index.add(codes)
+
+    def search(self, q: np.ndarray, xb: np.ndarray, fetch: int, sel: Any) -> tuple[np.ndarray, np.ndarray] | None:
+        """The ``fetch`` nearest rows allowed by ``sel`` as an exact search would give them
+        (squared float32 distances, rows), or None when the error bound cannot prove it.
+
+        With code distance a_j and true distance t_j, |t_j - a_j| <= max_error. The exact
+        distances of the ``fetch`` rows nearest by code give tau >= the true fetch-th distance,
+        so only rows with a_j - max_error <= tau can belong to the answer: those are re-ranked
+        exactly, and the answer is proved when even the last fetched row is beyond that.
+        """
+        faiss = _faiss()
+        wide = max(self.WIDE, 4 * fetch)
+        d2_code, rows = self.index.search(q[None] * np.float32(self.scale), wide, params=faiss.SearchParameters(sel=sel))
+        rows = rows[0]
+        if rows[-1] < 0:  # fewer allowed rows than fetched: the caller's plain scan is as cheap
+            return None
+        # Lower bounds on the true distances (relative margins: float32 round-off of both kinds).
+        low = np.sqrt(np.maximum(d2_code[0], 0.0)) * (1 - 1e-5) / self.scale - self.max_error
+        first = xb[rows[:fetch]] - q
+        tau = math.sqrt(float(np.einsum("ij,ij->i", first, first).max())) * (1 + 1e-5) + 1e-7
+        if low[-1] <= tau:
+            return None
+        near = np.sort(rows[low <= tau])
+        d2, local = faiss.knn(q[None], xb[near], fetch)
+        return d2[0], near[local[0]]
+
+
 class _Column:
     """A growable numpy column (amortised O(1) append) of fixed row shape and dtype."""
 
@@ -208,6 +272,8 @@ class DescriptorDatabase:
         self._id_rows: dict[int, int] | None = None
         self._trained_at = 0  # N when the IVF was (re)trained; 0 = still exact flat
         self._index = self._new_flat() if index != "hnsw" else self._new_hnsw()
+        #: Exact queries on a flat index go through an int8 first stage (``_Int8Scan``).
+        self._int8 = _Int8Scan(self.dim) if index == "flat" else None
         self._file_stat: tuple[str, int, int, int] | None = None  # last file written or read
         #: Up to this many allowed rows an approximate index is searched exactly (cheap, and a
         #: filtered graph or list search could miss the few rows left early in a drive).
@@ -339,7 +405,7 @@ class DescriptorDatabase:
             self._monotonic = False
         old_n = len(self)
         with _threads(n):
-            self._index.add(x)
+            self._add_vectors(x)
         self._ids.extend(ids)
         self._stamps.extend(st)
         if pose_rows is not None:
@@ -362,6 +428,11 @@ class DescriptorDatabase:
         self.next_keyframe_id = max(self.next_keyframe_id, int(ids.max()) + 1)
         self._maybe_train()
         return ids
+
+    def _add_vectors(self, x: np.ndarray) -> None:
+        self._index.add(x)
+        if self._int8 is not None:
+            self._int8.add(x, self._xb(self._index, self._index.ntotal))
 
     def _new_ids(self, n: int, keyframe_ids: Any) -> np.ndarray:
         if keyframe_ids is None:
@@ -590,9 +661,14 @@ class DescriptorDatabase:
         return d2[0][ok], rows[0][ok]
 
     def _exact(self, flat: Any, q: np.ndarray, fetch: int, allowed: int | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Exact search over the allowed rows of an IndexFlatL2 (FAISS with an ID selector)."""
+        """Exact search over the allowed rows of an IndexFlatL2 (FAISS with an ID selector),
+        through the int8 first stage where the database has one."""
         faiss = _faiss()
         sel, keep = self._selector(allowed)
+        if self._int8 is not None and flat is self._index:
+            found = self._int8.search(q, self._xb(flat, len(self)), fetch, sel)
+            if found is not None:
+                return found
         d2, rows = flat.search(q[None], fetch, params=faiss.SearchParameters(sel=sel))
         del keep
         ok = rows[0] >= 0
@@ -603,6 +679,8 @@ class DescriptorDatabase:
         """Memory per entry by part (descriptor storage, index overhead, metadata) and in all."""
         n = max(len(self), 1)
         parts = {"descriptor": 4.0 * self.dim, "index": 0.0, "metadata": 8.0 + 8.0 + 1.0}
+        if self._int8 is not None:
+            parts["index"] = float(self.dim)  # the int8 codes
         if self.index_type == "hnsw":
             h = self._index.hnsw
             parts["index"] = (h.neighbors.size() * 4 + h.levels.size() * 4 + h.offsets.size() * 8) / n
@@ -799,7 +877,7 @@ class DescriptorDatabase:
             if x.shape != (n, db.dim):
                 raise ValueError(f"descriptors shape {x.shape} does not match ({n}, {db.dim})")
             if n:
-                db._index.add(np.ascontiguousarray(x))
+                db._add_vectors(np.ascontiguousarray(x))
         db._ids.extend(ids)
         db._stamps.extend(stamps)
         if "poses" in arrays:
