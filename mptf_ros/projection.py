@@ -33,6 +33,8 @@ EPS_P = 0.01
 EPS_IT = 1e-4
 
 _TWO_PI_E = 2.0 * math.pi * math.e
+# Points within this many columns of a column edge get their column from float64 arithmetic.
+COLUMN_EDGE_F32 = 2e-3
 
 
 @dataclass(frozen=True)
@@ -106,18 +108,35 @@ def azimuth_columns(xyz: np.ndarray, width: int) -> np.ndarray:
     cloud by +theta about z moves its columns by ``-theta * W / 2pi``. int64 result.
     """
     xyz = np.asarray(xyz)
-    return _columns(_f32(xyz[:, 0]), _f32(xyz[:, 1]), width)
+    return _columns(_f32(xyz[:, 0]), _f32(xyz[:, 1]), width).astype(np.int64)
 
 
 def _columns(x: np.ndarray, y: np.ndarray, width: int) -> np.ndarray:
-    # float64: a float32 angle times W is off by up to 2e-4 columns, enough to move points
-    # that sit near a column edge (quantised NCLT coordinates have many).
+    """SPEC 3 columns of float32 coordinates, as the float64 formula gives them.
+
+    The angle is computed in float32 (vectorised; numpy's float64 atan2 is ~10x slower), which
+    is off by at most ~3e-4 columns; the few points within 2e-3 columns of an edge are redone in
+    float64, so every column equals the float64 result (quantised NCLT coordinates put many
+    points near edges).
+    """
+    u = np.arctan2(y, x)
+    np.subtract(np.float32(np.pi), u, out=u)  # float32 pi is above pi: u >= 0, truncation floors
+    u *= np.float32(width / (2.0 * np.pi))
+    col = u.astype(np.int32)
+    u -= col
+    u -= np.float32(0.5)
+    near = np.flatnonzero(np.abs(u, out=u) > np.float32(0.5 - COLUMN_EDGE_F32))
+    if near.size:
+        col[near] = _columns_f64(x[near], y[near], width)
+    col[col >= width] -= width  # atan2 = -pi exactly gives W
+    return col
+
+
+def _columns_f64(x: np.ndarray, y: np.ndarray, width: int) -> np.ndarray:
     u = np.arctan2(y.astype(np.float64), x.astype(np.float64))
     np.subtract(np.pi, u, out=u)
     u *= width / (2.0 * np.pi)
-    col = np.floor(u, out=u).astype(np.int64)
-    col[col >= width] -= width  # atan2 = -pi exactly gives W
-    return col
+    return np.floor(u, out=u).astype(np.int32)
 
 
 def _f32(a: np.ndarray) -> np.ndarray:
@@ -132,12 +151,14 @@ def rotate_z(xyz: np.ndarray, theta: float) -> np.ndarray:
 
 
 class _Points:
-    """Contiguous float32 coordinates and the shared azimuth column of one cloud."""
+    """Contiguous float32 coordinates, ``x^2 + y^2`` and the shared azimuth column of one cloud."""
 
     def __init__(self, xyz: np.ndarray, intensity: np.ndarray, width: int) -> None:
         xyz, intensity = _check_points(xyz, intensity)
-        self.x, self.y, self.z = np.array(xyz.T, dtype=np.float32, order="C")
+        self.x, self.y, self.z = (_f32(xyz[:, i]) for i in range(3))
         self.intensity = _f32(intensity)
+        self.rho2 = self.x * self.x
+        self.rho2 += self.y * self.y
         self.col = _columns(self.x, self.y, width)
         self.n = int(xyz.shape[0])
 
@@ -157,35 +178,32 @@ def _range_image(pts: _Points, cfg: SensorConfig) -> np.ndarray:
     out = np.zeros((2, npix + 1), dtype=np.float32)  # the last slot collects dropped points
     if pts.n == 0:
         return out[:, :npix].reshape(2, h, w)
-    x, y, z = pts.x, pts.y, pts.z
-    r = x * x
-    r += y * y
-    r += z * z
+    r = pts.z * pts.z
+    r += pts.rho2
     np.sqrt(r, out=r)
-    pitch = np.divide(z, r, out=np.zeros_like(r), where=r > 0)
-    np.clip(pitch, -1.0, 1.0, out=pitch)
-    np.arcsin(pitch, out=pitch)
-    # v = floor((fov_up - degrees(pitch)) / (fov_up - fov_down) * H), in one affine map
-    scale = h / (cfg.fov_up - cfg.fov_down)
-    pitch *= np.float32(-180.0 / np.pi * scale)
-    pitch += np.float32(cfg.fov_up * scale)
-    pix = np.floor(pitch, out=pitch).astype(np.int64)
+    # v = floor((fov_up - degrees(asin(z / r))) / (fov_up - fov_down) * H), in one affine map.
+    # r = 0 gives NaN here; such points are below min_range and dropped below.
+    with np.errstate(invalid="ignore", divide="ignore"):
+        pitch = np.divide(pts.z, r)
+        np.clip(pitch, -1.0, 1.0, out=pitch)
+        np.arcsin(pitch, out=pitch)
+        scale = h / (cfg.fov_up - cfg.fov_down)
+        pitch *= np.float32(-180.0 / np.pi * scale)
+        pitch += np.float32(cfg.fov_up * scale)
+        # Truncation instead of floor only differs in (-1, 0), which the clip maps to row 0 anyway.
+        pix = pitch.astype(np.intp)
     np.clip(pix, 0, h - 1, out=pix)
     pix *= w
     pix += pts.col
-    # Points nearer than min_range go to the spare slot instead of being compacted away.
     pix[r < np.float32(cfg.min_range)] = npix
     # Depth priority without a sort: the per-pixel minimum range, then the points that hold it.
     nearest = np.full(npix + 1, np.inf, dtype=np.float32)
     np.minimum.at(nearest, pix, r)
     win = np.flatnonzero(r == nearest[pix])
-    pix = pix[win]
-    r *= np.float32(1.0 / cfg.max_range)
-    np.minimum(r, 1.0, out=r)
-    out[0][pix] = r[win]
-    it = pts.intensity * np.float32(1.0 / cfg.intensity_max)
-    np.clip(it, 0.0, 1.0, out=it)
-    out[1][pix] = it[win]
+    seen = nearest[:npix] < np.inf
+    out[0, :npix][seen] = np.minimum(nearest[:npix][seen] * np.float32(1.0 / cfg.max_range), 1.0)
+    it = pts.intensity[win] * np.float32(1.0 / cfg.intensity_max)
+    out[1][pix[win]] = np.clip(it, 0.0, 1.0, out=it)
     return out[:, :npix].reshape(2, h, w)
 
 
@@ -201,13 +219,12 @@ def bev_cells(xyz: np.ndarray, cfg: SensorConfig) -> tuple[np.ndarray, np.ndarra
 
 
 def _bev_cells(pts: _Points, cfg: SensorConfig) -> np.ndarray:
-    """Cell of every point; points outside [min_range, max_range) get the spare cell H * W."""
-    rho = pts.x * pts.x
-    rho += pts.y * pts.y
-    np.sqrt(rho, out=rho)
-    dropped = (rho < np.float32(cfg.min_range)) | (rho >= np.float32(cfg.max_range))
+    """Cell of every point (int32); points outside [min_range, max_range) get the spare cell H * W."""
+    rho = np.sqrt(pts.rho2)
+    dropped = rho < np.float32(cfg.min_range)
+    dropped |= rho >= np.float32(cfg.max_range)
     rho *= np.float32(cfg.height / cfg.max_range)
-    row = np.floor(rho, out=rho).astype(np.int64)
+    row = rho.astype(np.intp)  # rho >= 0: truncation floors
     np.minimum(row, cfg.height - 1, out=row)  # float rounding just under max_range
     row *= cfg.width
     row += pts.col
@@ -222,14 +239,16 @@ class _Cells:
     def __init__(self, pts: _Points, cfg: SensorConfig) -> None:
         ncell = cfg.height * cfg.width
         cell = _bev_cells(pts, cfg)
-        count = np.bincount(cell, minlength=ncell + 1)[:ncell]
+        count = np.bincount(cell, minlength=ncell + 1)
+        count[ncell] = 0
         self.occupied = np.flatnonzero(count)
         k = self.occupied.size
-        remap = np.full(ncell + 1, k, dtype=np.int64)
+        remap = np.full(ncell + 1, k, dtype=np.intp)  # intp: bincount and gathers take it as is
         remap[self.occupied] = np.arange(k)
         self.cid = remap[cell]
         self.size = k + 1
-        self.count = np.append(count[self.occupied], 0).astype(np.float64)
+        self.count = count[self.occupied].astype(np.float64)
+        self.count.resize(self.size, refcheck=False)  # the spare slot counts 0
 
     def sum(self, weights: np.ndarray) -> np.ndarray:
         return np.bincount(self.cid, weights, self.size)
@@ -265,47 +284,53 @@ def _ndt_bev(pts: _Points, cfg: SensorConfig, raw: bool) -> np.ndarray:
         return out.reshape(4, h, w)
     cells = _Cells(pts, cfg)
     cid = cells.cid
-    it = pts.intensity * np.float32(1.0 / cfg.intensity_max)
-    np.clip(it, 0.0, 1.0, out=it)
     inv_count = np.divide(1.0, cells.count, out=np.zeros(cells.size), where=cells.count > 0)
     inv_dof = np.divide(1.0, cells.count - 1.0, out=np.zeros(cells.size), where=cells.count > 1)
+    it = pts.intensity * np.float32(1.0 / cfg.intensity_max)
+    np.clip(it, 0.0, 1.0, out=it)
 
     def centred(v: np.ndarray) -> np.ndarray:
         # Centre on the cell mean before second moments (stability): float64 means, and the
-        # small offsets keep full relative precision in float32.
-        mean = cells.sum(v) * inv_count
-        return (v - mean[cid]).astype(np.float32)
+        # small offsets keep full relative precision in float32 (half the memory traffic).
+        mean = cells.sum(v)
+        mean *= inv_count
+        return v - mean.astype(np.float32)[cid]
 
     dx, dy, dz, di = centred(pts.x), centred(pts.y), centred(pts.z), centred(it)
-
-    def moment(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        return cells.sum(a * b) * inv_dof
-
-    sxx, syy, szz = moment(dx, dx) + EPS_P, moment(dy, dy) + EPS_P, moment(dz, dz) + EPS_P
-    sxy, sxz, syz = moment(dx, dy), moment(dx, dz), moment(dy, dz)
-    # Closed-form inverse of the symmetric 3x3 regularised covariance (cofactors / det).
+    # The six products make both the covariance and, below, the Mahalanobis exponent.
+    products = (dx * dx, dy * dy, dz * dz, dx * dy, dx * dz, dy * dz)
+    sxx, syy, szz, sxy, sxz, syz = (cells.sum(p) * inv_dof for p in products)
+    sxx += EPS_P
+    syy += EPS_P
+    szz += EPS_P
+    # Closed-form inverse of the symmetric 3x3 regularised covariance (cofactors / det); the
+    # -1/2 of the Gaussian exponent and the 2 of the off-diagonal terms are folded in.
     cxx = syy * szz - syz * syz
     cxy = sxz * syz - sxy * szz
     cxz = sxy * syz - sxz * syy
     det = sxx * cxx + sxy * cxy + sxz * cxz
-    inv_det = -0.5 / det  # folds the -1/2 of the Gaussian exponent into the inverse
-
-    def per_point(a: np.ndarray) -> np.ndarray:
-        return (a * inv_det).astype(np.float32)[cid]
-
-    expo = per_point(cxx) * dx * dx
-    expo += per_point(sxx * szz - sxz * sxz) * dy * dy
-    expo += per_point(sxx * syy - sxy * sxy) * dz * dz
-    expo += per_point(2.0 * cxy) * dx * dy
-    expo += per_point(2.0 * cxz) * dx * dz
-    expo += per_point(2.0 * (sxy * sxz - sxx * syz)) * dy * dz
+    inv_det = -0.5 / det
+    weights = (
+        cxx,
+        sxx * szz - sxz * sxz,
+        sxx * syy - sxy * sxy,
+        2.0 * cxy,
+        2.0 * cxz,
+        2.0 * (sxy * sxz - sxx * syz),
+    )
+    expo = np.zeros(pts.n, dtype=np.float32)
+    for weight, product in zip(weights, products):
+        weight *= inv_det
+        product *= weight.astype(np.float32)[cid]
+        expo += product
     pds_p = cells.sum(np.exp(expo, out=expo))
     en_p = 0.5 * np.log(_TWO_PI_E**3 * det)
 
-    var_it = moment(di, di) + EPS_IT
-    expo = di * di
-    expo *= (-0.5 / var_it).astype(np.float32)[cid]
-    pds_it = cells.sum(np.exp(expo, out=expo))
+    var_it = cells.sum(np.multiply(di, di, out=expo)) * inv_dof
+    var_it += EPS_IT
+    di *= di
+    di *= (-0.5 / var_it).astype(np.float32)[cid]
+    pds_it = cells.sum(np.exp(di, out=di))
     en_it = 0.5 * np.log(_TWO_PI_E * var_it)
 
     if not raw:

@@ -168,6 +168,24 @@ def test_azimuth_convention():
     np.testing.assert_array_equal(azimuth_columns(pts, w), [0, w // 2, w // 4, 3 * w // 4])
 
 
+def test_azimuth_columns_equal_the_float64_formula_at_column_edges(rng):
+    """The columns come from a float32 angle with a float64 redo near edges: they must equal
+    SPEC 3's formula in float64 everywhere, also for points placed on and around every edge
+    and for quantised coordinates (NCLT stores 5 mm steps)."""
+    w = 1056
+    k = rng.integers(0, w, 200_000)
+    theta = np.pi - 2 * np.pi * (k + rng.uniform(-1e-5, 1e-5, k.size)) / w
+    r = rng.uniform(1, 80, k.size)
+    on_edges = np.stack([r * np.cos(theta), r * np.sin(theta), np.zeros_like(r)], axis=1)
+    quantised = np.round(rng.uniform(-80, 80, (200_000, 3)) / 0.005) * 0.005
+    special = np.array([[-1, 0, 0], [-1, -0.0, 0], [1e-30, 0, 0], [-1e-30, 0, 0], [0, 1, 0], [0, -1, 0]])
+    for xyz in (on_edges, quantised, special, rng.uniform(-80, 80, (200_000, 3))):
+        xyz = xyz.astype(np.float32)
+        x, y = xyz[:, 0].astype(np.float64), xyz[:, 1].astype(np.float64)
+        want = np.floor((np.pi - np.arctan2(y, x)) / (2 * np.pi) * w).astype(np.int64) % w
+        np.testing.assert_array_equal(azimuth_columns(xyz, w), want)
+
+
 def test_range_image_depth_priority_and_fov_clipping():
     cfg = SensorConfig(height=8, width=64, fov_up=10.0, fov_down=-10.0, max_range=50.0, min_range=1.0, intensity_max=100.0)
     xyz = np.array(
