@@ -229,6 +229,94 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
                        f"export with: mptf export {out / 'last.pt'} model.pt")
 
     @app.command()
+    def whiten(
+        checkpoint: Path = typer.Argument(..., help="Training checkpoint (mptf train's last.pt or best.pt)."),
+        out: Path = typer.Option(..., "--out", help="Checkpoint to write: the same network ending with the learned whitening."),
+        dataset: str = typer.Option("synthetic", "--dataset", help=f"Data to learn it from (the training data): {', '.join(DATASET_NAMES)}."),
+        root: list[Path] = typer.Option(..., "--root", help="Dataset root; repeat for several (as for mptf train)."),
+        cache: Path | None = typer.Option(None, "--cache", help="Input cache folder (mptf train's, so nothing is projected again)."),
+        radius: float = typer.Option(3.0, "--radius", help="Frames this close (m) count as the same place."),
+        min_gap_s: float = typer.Option(3.0, "--min-gap-s", help="Pairs from one drive must be this many seconds apart."),
+        shrinkage: float = typer.Option(0.01, "--shrinkage", help="Regularisation of the same-place covariance (fraction of its mean eigenvalue)."),
+        step: int = typer.Option(1, "--step", help="Describe every n-th frame only."),
+        batch: int = typer.Option(16, "--batch", help="Frames per forward pass."),
+        device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+        threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch default)."),
+        dataset_arg: list[str] | None = typer.Option(None, "--dataset-arg", help="key=value passed to the dataset loader; repeatable."),
+        progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar."),
+    ) -> None:
+        """Learn the descriptor whitening from the training data; write a checkpoint ending with it.
+
+        The whitening (Radenovic et al. 2018) comes from same-place pairs of the training
+        frames; it is a fixed linear map, so yaw invariance is kept. Export the new checkpoint
+        with mptf export.
+
+        Examples:
+
+          mptf whiten runs/synth/last.pt --root /tmp/towns --cache runs/cache --out runs/synth/whitened.pt
+
+          mptf export runs/synth/whitened.pt models/mptf_synthetic.pt --half
+        """
+        import numpy as np
+        import torch
+        from tqdm import tqdm
+
+        from mptf_ros.model import ModelFileError, model_from_checkpoint, save_checkpoint
+        from mptf_ros.training import InputCache, MiningConfig, build_pool
+        from mptf_ros.training.whitening import learn_whitening, whiten_network, whitening_pairs
+
+        if step < 1 or radius <= 0:
+            raise typer.BadParameter("--step must be >= 1 and --radius positive")
+        if threads > 0:
+            torch.set_num_threads(threads)
+        try:
+            net, sensor = model_from_checkpoint(checkpoint)
+        except ModelFileError as err:
+            typer.echo(f"error: {err}", err=True)
+            raise typer.Exit(2) from err
+        if net.config.whitening:
+            typer.echo(f"error: {checkpoint} already ends with a whitening; give the checkpoint it was made from", err=True)
+            raise typer.Exit(2)
+        seqs = _training_sequences(dataset, list(root), _parse_kv(dataset_arg))
+        if not seqs:
+            typer.echo("error: no sequences found", err=True)
+            raise typer.Exit(2)
+        cache_root = cache or (out.parent / "cache")
+        caches = [InputCache.open_or_build(s, cache_root, bev=net.config.bev, world=w, progress=progress) for s, w in seqs]
+        try:
+            pool = build_pool(caches, MiningConfig(pos_radius=radius, neg_radius=max(18.0, 2 * radius), min_gap_s=min_gap_s))
+        except ValueError as err:
+            typer.echo(f"error: {err}", err=True)
+            raise typer.Exit(2) from err
+        keep = np.zeros(len(pool), bool)
+        keep[::step] = True
+        pairs = whitening_pairs(pool, radius)
+        pairs = pairs[keep[pairs[:, 0]] & keep[pairs[:, 1]]]
+        row = np.cumsum(keep) - 1  # pool frame -> row of the described frames
+        dev = torch.device(device)
+        net = net.to(dev).eval()
+        feats = []
+        offsets = np.cumsum([0] + [len(c) for c in caches])
+        with torch.no_grad(), tqdm(total=int(keep.sum()), desc="describe", unit="frame", disable=not progress) as bar:
+            for c, first in zip(caches, offsets[:-1]):
+                ids = np.flatnonzero(keep[first:first + len(c)])
+                for s in range(0, len(ids), batch):
+                    r, b = c.inputs(ids[s:s + batch])
+                    feats.append(net(torch.from_numpy(r).to(dev), torch.from_numpy(b).to(dev)).float().cpu().numpy())
+                    bar.update(len(ids[s:s + batch]))
+        x = np.concatenate(feats)
+        try:
+            mean, proj = learn_whitening(x, row[pairs], shrinkage)
+        except ValueError as err:
+            typer.echo(f"error: {err}", err=True)
+            raise typer.Exit(2) from err
+        ckpt_extra = {"whitening": json.dumps({"source": str(checkpoint), "frames": int(len(x)), "pairs": int(len(pairs)),
+                                               "radius_m": radius, "shrinkage": shrinkage, "dataset": dataset})}
+        save_checkpoint(out, whiten_network(net.cpu(), mean, proj), sensor, extra=ckpt_extra)
+        typer.echo(f"learned the whitening from {len(x)} frames and {len(pairs)} same-place pairs; wrote {out}")
+        typer.echo(f"export with: mptf export {out} model.pt")
+
+    @app.command()
     def evaluate(
         dataset: str = typer.Option(..., "--dataset", help=f"Protocol: {', '.join(DATASET_NAMES)}."),
         root: Path = typer.Option(..., "--root", help="Dataset root (synthetic: what `mptf simulate --format kitti` wrote)."),

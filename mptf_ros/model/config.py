@@ -22,7 +22,8 @@ class ModelConfig:
     network's total azimuth stride is ``prod(az_strides)``; it must divide ``width``.
     ``fusion_scales`` counts the fused levels from the deepest one: 4 = every level, 2 = the
     last two, 1 = none (the paper's ablation). ``bev`` only records which BEV the network was
-    trained on (``ndt`` or the ``standard`` ablation); both have 4 channels.
+    trained on (``ndt`` or the ``standard`` ablation); both have 4 channels. ``whitening``: the
+    descriptor ends with a learned whitening (``mptf whiten``, ``training.whitening``).
     """
 
     rows: int = 32
@@ -42,6 +43,7 @@ class ModelConfig:
     bev: str = "ndt"
     fusion_scales: int = 4
     attention: str = "cross"
+    whitening: bool = False
 
     def __post_init__(self) -> None:
         # Lists from JSON/YAML become tuples, so the config stays hashable and comparable.

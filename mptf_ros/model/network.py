@@ -34,6 +34,10 @@ class MPTFNet(nn.Module):
 
     ``azimuth_stride``: the total downsampling along azimuth; a cyclic shift of both inputs by
     a multiple of it leaves the descriptor unchanged (up to float rounding).
+
+    With ``cfg.whitening`` the unit descriptor ``d`` becomes ``normalize(P (d - m))``: a fixed
+    linear map learned after training (buffers ``whiten_mean`` m and ``whiten_proj`` P, identity
+    until :func:`mptf_ros.training.whitening.whiten_network` sets them).
     """
 
     __jit_unused_properties__ = ["config"]
@@ -54,6 +58,11 @@ class MPTFNet(nn.Module):
             for c, fused in zip(cfg.channels, cfg.fused_levels())
         )
         self.aggregator = NetVLAD(2 * cfg.channels[-1], cfg.clusters, cfg.descriptor_dim, cfg.gating)
+        self.whitening = cfg.whitening
+        # Saved only when used, so checkpoints of networks without whitening stay as they were.
+        d = cfg.descriptor_dim if cfg.whitening else 0
+        self.register_buffer("whiten_mean", torch.zeros(d), persistent=cfg.whitening)
+        self.register_buffer("whiten_proj", torch.eye(d), persistent=cfg.whitening)
 
     @property
     def config(self) -> ModelConfig:
@@ -75,4 +84,7 @@ class MPTFNet(nn.Module):
         b = self.bev_backbone.stem(bev)
         for riv_stage, bev_stage, fusion in zip(self.riv_backbone.stages, self.bev_backbone.stages, self.fusions):
             r, b = fusion(riv_stage(r), bev_stage(b))
-        return F.normalize(self.aggregator(torch.cat([r, b], dim=1)), dim=1)
+        d = F.normalize(self.aggregator(torch.cat([r, b], dim=1)), dim=1)
+        if self.whitening:
+            d = F.normalize((d - self.whiten_mean) @ self.whiten_proj.t(), dim=1)
+        return d
