@@ -9,6 +9,7 @@ cells.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
@@ -143,6 +144,32 @@ def _f32(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float32)
 
 
+class _Scratch(threading.local):
+    """Per-thread work arrays reused from cloud to cloud.
+
+    A fresh multi-megabyte numpy array is paid for in page faults when first written, and on
+    virtual machines those cost more than the arithmetic (the projections ran ~25% faster with
+    glibc told to keep freed memory). Arrays up to ``MAX_POINTS`` long are kept per name.
+    """
+
+    MAX_POINTS = 1 << 21
+
+    def __init__(self) -> None:
+        self.arrays: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, n: int, dtype: Any) -> np.ndarray:
+        if n > self.MAX_POINTS:
+            return np.empty(n, dtype)
+        a = self.arrays.get(name)
+        if a is None or a.size < n or a.dtype != dtype:
+            a = np.empty(max(n, 1024, 0 if a is None else a.size + a.size // 2), dtype)
+            self.arrays[name] = a
+        return a[:n]
+
+
+_scratch = _Scratch()
+
+
 def rotate_z(xyz: np.ndarray, theta: float) -> np.ndarray:
     """``xyz`` rotated by ``theta`` radians about z (counter-clockwise seen from above)."""
     c, s = math.cos(theta), math.sin(theta)
@@ -151,16 +178,20 @@ def rotate_z(xyz: np.ndarray, theta: float) -> np.ndarray:
 
 
 class _Points:
-    """Contiguous float32 coordinates, ``x^2 + y^2`` and the shared azimuth column of one cloud."""
+    """Contiguous float32 coordinates, ``x^2 + y^2`` and the shared azimuth column of one cloud
+    (in this thread's scratch arrays: valid until the next cloud)."""
 
     def __init__(self, xyz: np.ndarray, intensity: np.ndarray, width: int) -> None:
         xyz, intensity = _check_points(xyz, intensity)
-        self.x, self.y, self.z = (_f32(xyz[:, i]) for i in range(3))
-        self.intensity = _f32(intensity)
-        self.rho2 = self.x * self.x
+        n = self.n = int(xyz.shape[0])
+        self.x, self.y, self.z = (_scratch.get(name, n, np.float32) for name in "xyz")
+        for i, a in enumerate((self.x, self.y, self.z)):
+            np.copyto(a, xyz[:, i], casting="unsafe")
+        self.intensity = _scratch.get("intensity", n, np.float32)
+        np.copyto(self.intensity, intensity, casting="unsafe")
+        self.rho2 = np.multiply(self.x, self.x, out=_scratch.get("rho2", n, np.float32))
         self.rho2 += self.y * self.y
         self.col = _columns(self.x, self.y, width)
-        self.n = int(xyz.shape[0])
 
 
 def range_image(xyz: np.ndarray, intensity: np.ndarray, cfg: SensorConfig) -> np.ndarray:
@@ -174,32 +205,37 @@ def range_image(xyz: np.ndarray, intensity: np.ndarray, cfg: SensorConfig) -> np
 
 def _range_image(pts: _Points, cfg: SensorConfig) -> np.ndarray:
     h, w = cfg.height, cfg.width
-    npix = h * w
+    npix, n = h * w, pts.n
     out = np.zeros((2, npix + 1), dtype=np.float32)  # the last slot collects dropped points
-    if pts.n == 0:
+    if n == 0:
         return out[:, :npix].reshape(2, h, w)
-    r = pts.z * pts.z
+    r = np.multiply(pts.z, pts.z, out=_scratch.get("riv_r", n, np.float32))
     r += pts.rho2
     np.sqrt(r, out=r)
     # v = floor((fov_up - degrees(asin(z / r))) / (fov_up - fov_down) * H), in one affine map.
     # r = 0 gives NaN here; such points are below min_range and dropped below.
+    pitch = _scratch.get("riv_pitch", n, np.float32)
+    pix = _scratch.get("riv_pix", n, np.intp)
     with np.errstate(invalid="ignore", divide="ignore"):
-        pitch = np.divide(pts.z, r)
+        np.divide(pts.z, r, out=pitch)
         np.clip(pitch, -1.0, 1.0, out=pitch)
         np.arcsin(pitch, out=pitch)
         scale = h / (cfg.fov_up - cfg.fov_down)
         pitch *= np.float32(-180.0 / np.pi * scale)
         pitch += np.float32(cfg.fov_up * scale)
         # Truncation instead of floor only differs in (-1, 0), which the clip maps to row 0 anyway.
-        pix = pitch.astype(np.intp)
+        np.copyto(pix, pitch, casting="unsafe")
     np.clip(pix, 0, h - 1, out=pix)
     pix *= w
     pix += pts.col
-    pix[r < np.float32(cfg.min_range)] = npix
+    dropped = np.less(r, np.float32(cfg.min_range), out=_scratch.get("riv_mask", n, np.bool_))
+    pix[dropped] = npix
     # Depth priority without a sort: the per-pixel minimum range, then the points that hold it.
-    nearest = np.full(npix + 1, np.inf, dtype=np.float32)
+    nearest = _scratch.get("riv_nearest", npix + 1, np.float32)
+    nearest.fill(np.inf)
     np.minimum.at(nearest, pix, r)
-    win = np.flatnonzero(r == nearest[pix])
+    held = np.take(nearest, pix, out=pitch, mode="clip")
+    win = np.flatnonzero(np.equal(r, held, out=dropped))
     seen = nearest[:npix] < np.inf
     out[0, :npix][seen] = np.minimum(nearest[:npix][seen] * np.float32(1.0 / cfg.max_range), 1.0)
     it = pts.intensity[win] * np.float32(1.0 / cfg.intensity_max)
@@ -219,12 +255,14 @@ def bev_cells(xyz: np.ndarray, cfg: SensorConfig) -> tuple[np.ndarray, np.ndarra
 
 
 def _bev_cells(pts: _Points, cfg: SensorConfig) -> np.ndarray:
-    """Cell of every point (int32); points outside [min_range, max_range) get the spare cell H * W."""
-    rho = np.sqrt(pts.rho2)
-    dropped = rho < np.float32(cfg.min_range)
+    """Cell of every point (scratch); points outside [min_range, max_range) get the spare cell H * W."""
+    n = pts.n
+    rho = np.sqrt(pts.rho2, out=_scratch.get("bev_rho", n, np.float32))
+    dropped = np.less(rho, np.float32(cfg.min_range), out=_scratch.get("bev_mask", n, np.bool_))
     dropped |= rho >= np.float32(cfg.max_range)
     rho *= np.float32(cfg.height / cfg.max_range)
-    row = rho.astype(np.intp)  # rho >= 0: truncation floors
+    row = _scratch.get("bev_cell", n, np.intp)
+    np.copyto(row, rho, casting="unsafe")  # rho >= 0: truncation floors
     np.minimum(row, cfg.height - 1, out=row)  # float rounding just under max_range
     row *= cfg.width
     row += pts.col
@@ -234,21 +272,37 @@ def _bev_cells(pts: _Points, cfg: SensorConfig) -> np.ndarray:
 
 class _Cells:
     """Occupied cells of a polar grid, compacted: per-cell work runs over the K occupied cells
-    only (index K is a spare slot for dropped points), per-point work gathers through ``cid``."""
+    only (index K is a spare slot for dropped points), per-point work gathers through ``cid``.
+
+    When many points are dropped (a nuScenes scan has 23% of them on the ego vehicle), the
+    kept points are compacted too: ``points`` gives a per-point array for them, ``n`` of them.
+    """
 
     def __init__(self, pts: _Points, cfg: SensorConfig) -> None:
         ncell = cfg.height * cfg.width
         cell = _bev_cells(pts, cfg)
         count = np.bincount(cell, minlength=ncell + 1)
+        self.kept: np.ndarray | None = None
+        if count[ncell] > pts.n // 8:
+            self.kept = np.flatnonzero(cell < ncell)
+            cell = np.take(cell, self.kept, out=_scratch.get("bev_cell_kept", self.kept.size, np.intp), mode="clip")
+        self.n = cell.size
         count[ncell] = 0
         self.occupied = np.flatnonzero(count)
         k = self.occupied.size
-        remap = np.full(ncell + 1, k, dtype=np.intp)  # intp: bincount and gathers take it as is
+        remap = _scratch.get("bev_remap", ncell + 1, np.intp)  # intp: bincount and gathers take it as is
+        remap.fill(k)
         remap[self.occupied] = np.arange(k)
-        self.cid = remap[cell]
+        self.cid = np.take(remap, cell, out=_scratch.get("bev_cid", self.n, np.intp), mode="clip")
         self.size = k + 1
         self.count = count[self.occupied].astype(np.float64)
         self.count.resize(self.size, refcheck=False)  # the spare slot counts 0
+
+    def points(self, name: str, values: np.ndarray) -> np.ndarray:
+        """``values`` (one per cloud point) for the points ``cid`` describes."""
+        if self.kept is None:
+            return values
+        return np.take(values, self.kept, out=_scratch.get(name, self.n, values.dtype), mode="clip")
 
     def sum(self, weights: np.ndarray) -> np.ndarray:
         return np.bincount(self.cid, weights, self.size)
@@ -279,26 +333,34 @@ def ndt_bev(xyz: np.ndarray, intensity: np.ndarray, cfg: SensorConfig, raw: bool
 
 def _ndt_bev(pts: _Points, cfg: SensorConfig, raw: bool) -> np.ndarray:
     h, w = cfg.height, cfg.width
+    n = pts.n
     out = np.zeros((4, h * w), dtype=np.float32)
-    if pts.n == 0:
+    if n == 0:
         return out.reshape(4, h, w)
     cells = _Cells(pts, cfg)
-    cid = cells.cid
+    cid, n = cells.cid, cells.n
     inv_count = np.divide(1.0, cells.count, out=np.zeros(cells.size), where=cells.count > 0)
     inv_dof = np.divide(1.0, cells.count - 1.0, out=np.zeros(cells.size), where=cells.count > 1)
-    it = pts.intensity * np.float32(1.0 / cfg.intensity_max)
+    x, y, z = (cells.points(f"ndt_{name}", v) for name, v in (("x", pts.x), ("y", pts.y), ("z", pts.z)))
+    it = cells.points("ndt_intensity", pts.intensity)
+    it = np.multiply(it, np.float32(1.0 / cfg.intensity_max), out=_scratch.get("ndt_it", n, np.float32))
     np.clip(it, 0.0, 1.0, out=it)
+    # bincount sums float64 weights; handing it float64 arrays spares a conversion per call.
+    wide = _scratch.get("ndt_f64", n, np.float64)
 
-    def centred(v: np.ndarray) -> np.ndarray:
+    def centred(name: str, v: np.ndarray) -> np.ndarray:
         # Centre on the cell mean before second moments (stability): float64 means, and the
-        # small offsets keep full relative precision in float32 (half the memory traffic).
-        mean = cells.sum(v)
+        # small offsets keep full relative precision in float32.
+        np.copyto(wide, v)
+        mean = cells.sum(wide)
         mean *= inv_count
-        return v - mean.astype(np.float32)[cid]
+        d = np.take(mean.astype(np.float32), cid, out=_scratch.get(name, n, np.float32), mode="clip")
+        return np.subtract(v, d, out=d)
 
-    dx, dy, dz, di = centred(pts.x), centred(pts.y), centred(pts.z), centred(it)
+    dx, dy, dz, di = centred("ndt_dx", x), centred("ndt_dy", y), centred("ndt_dz", z), centred("ndt_di", it)
     # The six products make both the covariance and, below, the Mahalanobis exponent.
-    products = (dx * dx, dy * dy, dz * dz, dx * dy, dx * dz, dy * dz)
+    pairs = ((dx, dx), (dy, dy), (dz, dz), (dx, dy), (dx, dz), (dy, dz))
+    products = [np.multiply(a, b, out=_scratch.get(f"ndt_p{i}", n, np.float64)) for i, (a, b) in enumerate(pairs)]
     sxx, syy, szz, sxy, sxz, syz = (cells.sum(p) * inv_dof for p in products)
     sxx += EPS_P
     syy += EPS_P
@@ -318,19 +380,19 @@ def _ndt_bev(pts: _Points, cfg: SensorConfig, raw: bool) -> np.ndarray:
         2.0 * cxz,
         2.0 * (sxy * sxz - sxx * syz),
     )
-    expo = np.zeros(pts.n, dtype=np.float32)
+    expo = _scratch.get("ndt_expo", n, np.float64)
+    expo[:] = 0.0
     for weight, product in zip(weights, products):
         weight *= inv_det
-        product *= weight.astype(np.float32)[cid]
+        product *= np.take(weight, cid, out=wide, mode="clip")
         expo += product
     pds_p = cells.sum(np.exp(expo, out=expo))
     en_p = 0.5 * np.log(_TWO_PI_E**3 * det)
 
     var_it = cells.sum(np.multiply(di, di, out=expo)) * inv_dof
     var_it += EPS_IT
-    di *= di
-    di *= (-0.5 / var_it).astype(np.float32)[cid]
-    pds_it = cells.sum(np.exp(di, out=di))
+    expo *= np.take(-0.5 / var_it, cid, out=wide, mode="clip")
+    pds_it = cells.sum(np.exp(expo, out=expo))
     en_it = 0.5 * np.log(_TWO_PI_E * var_it)
 
     if not raw:
@@ -364,8 +426,9 @@ def _standard_bev(pts: _Points, cfg: SensorConfig) -> np.ndarray:
     if pts.n == 0:
         return out.reshape(4, h, w)
     cells = _Cells(pts, cfg)
-    z = np.clip((pts.z - np.float32(STD_BEV_Z_MIN)) * np.float32(1.0 / (STD_BEV_Z_MAX - STD_BEV_Z_MIN)), 0.0, 1.0)
-    it = np.clip(pts.intensity * np.float32(1.0 / cfg.intensity_max), 0.0, 1.0)
+    z = cells.points("std_z", pts.z)
+    z = np.clip((z - np.float32(STD_BEV_Z_MIN)) * np.float32(1.0 / (STD_BEV_Z_MAX - STD_BEV_Z_MIN)), 0.0, 1.0)
+    it = np.clip(cells.points("std_intensity", pts.intensity) * np.float32(1.0 / cfg.intensity_max), 0.0, 1.0)
     k = cells.size - 1
     count = cells.count[:k]
     zmax = np.zeros(cells.size, dtype=np.float32)
