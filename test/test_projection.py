@@ -253,3 +253,26 @@ def test_presets_and_bad_input():
     # An empty cloud gives empty views.
     assert not range_image(np.zeros((0, 3)), np.zeros(0), SensorConfig()).any()
     assert not ndt_bev(np.zeros((0, 3)), np.zeros(0), SensorConfig()).any()
+
+
+def test_views_do_not_share_memory_across_calls_or_threads(rng):
+    """The projections reuse per-thread work arrays: results must stay intact after the next
+    call and be the same when clouds are projected from several threads at once."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    cfg = SensorConfig.nuscenes()
+    clouds = []
+    for n in (30_000, 5_000, 60_000, 30_000):
+        xyz = rng.uniform(-60, 60, (n, 3)).astype(np.float32)
+        xyz[:, 2] *= 0.05
+        clouds.append((xyz, rng.uniform(0, 255, n).astype(np.float32)))
+    first = input_views(*clouds[0], cfg)
+    kept = [v.copy() for v in first]
+    sequential = [input_views(*c, cfg) for c in clouds]
+    for a, b in zip(first, kept):
+        np.testing.assert_array_equal(a, b)
+    with ThreadPoolExecutor(4) as pool:
+        parallel = list(pool.map(lambda c: input_views(*c, cfg), clouds * 3))
+    for got, want in zip(parallel, sequential * 3):
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
