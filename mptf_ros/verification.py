@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from mptf_ros.projection import SensorConfig, azimuth_columns
+from mptf_ros.projection import SensorConfig, _columns
 
 __all__ = [
     "VerificationError",
@@ -95,17 +95,23 @@ def azimuth_signature(
     ``cfg.width``); points outside ``[min_range, max_range)`` are ignored; an empty column is 0.
     The range is quantised linearly, 255 = ``cfg.max_range``.
     """
-    pts = _check_xyz(xyz).astype(np.float64, copy=False)
+    pts = _check_xyz(xyz)
     w = cfg.width if width is None else int(width)
     if w <= 0:
         raise ValueError(f"signature width must be positive, got {w}")
     if statistic not in ("mean", "max"):
         raise ValueError(f"statistic must be 'mean' or 'max', got {statistic!r}")
-    rho = np.hypot(pts[:, 0], pts[:, 1])
-    r = np.sqrt(rho * rho + pts[:, 2] * pts[:, 2])
-    keep = np.isfinite(r) & (r >= cfg.min_range) & (rho < cfg.max_range)
-    pts, rho = pts[keep], rho[keep]
-    u = azimuth_columns(pts, w)
+    # float32 is ample for one byte per column, and numpy's float32 maths is vectorised.
+    x, y, z = (np.ascontiguousarray(pts[:, i], dtype=np.float32) for i in range(3))
+    rho2 = x * x
+    rho2 += y * y
+    r2 = z * z
+    r2 += rho2
+    with np.errstate(invalid="ignore"):
+        keep = (r2 >= np.float32(cfg.min_range) ** 2) & (rho2 < np.float32(cfg.max_range) ** 2)
+    keep = np.flatnonzero(keep)  # NaN coordinates fail both comparisons
+    rho = np.sqrt(rho2[keep]).astype(np.float64)
+    u = _columns(x[keep], y[keep], w).astype(np.intp)
     if statistic == "mean":
         count = np.bincount(u, minlength=w)
         sig = np.bincount(u, weights=rho, minlength=w) / np.maximum(count, 1)
