@@ -112,7 +112,7 @@ def test_whitened_network_is_the_linear_map_keeps_yaw_invariance_and_exports(rng
     assert "whiten_proj" not in load_checkpoint(tmp_path / "plain.pt")["state_dict"]
     assert not model_from_checkpoint(tmp_path / "plain.pt")[0].config.whitening
     loaded = load_model(export_torchscript(back, tmp_path / "w_model.pt", sensor=NARROW), sensor=NARROW)
-    np.testing.assert_allclose(loaded(riv.numpy(), bev.numpy()), got, atol=1e-4)
+    np.testing.assert_allclose(loaded(riv.numpy(), bev.numpy()), got, atol=1e-5)
 
 
 def test_mptf_whiten_end_to_end(tmp_path: Path) -> None:
