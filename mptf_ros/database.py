@@ -111,21 +111,32 @@ def _threads(n_items: int) -> Iterator[None]:
         faiss.omp_set_num_threads(before)
 
 
-class _Int8Scan:
-    """An int8 copy of a flat index's vectors, for exact search in two stages.
+#: The projected int8 stage: this many principal axes (at most a quarter of the dimensions),
+#: fitted once a flat database holds this many entries.
+PRINCIPAL_AXES = 64
+PRINCIPAL_FIT_AT = 2048
 
-    A scan of the int8 codes (a quarter of the float32 bytes, small enough to stay in cache)
-    fetches candidates; their float32 vectors re-rank them exactly; and each row's quantisation
-    error ``|x - code / scale|``, kept from when it was encoded, bounds how far the first stage
-    can be wrong. When the bound cannot rule out every row left unfetched, the caller scans the
-    float32 vectors instead, so results always equal a plain exact search.
+
+class _Int8Scan:
+    """int8 codes of a flat index's vectors, or of their projection onto a few principal axes,
+    for exact search in stages.
+
+    A scan of the codes (a quarter of the float32 bytes, or less when projected, small enough
+    to stay in cache) fetches candidates; their float32 vectors re-rank them exactly. Each
+    row's coding error ``|y - code / scale|`` (``y`` the vector or its projection), kept from
+    when it was encoded, turns a code distance into a lower bound of the true distance
+    (a projection onto orthonormal axes never lengthens a difference). When the bound cannot
+    rule out every row left unfetched, ``search`` returns None and the caller goes on to the
+    next stage, finally the float32 scan: results always equal a plain exact search.
     """
 
     HEADROOM = 1.25  # scale headroom above the largest component seen so far
     WIDE = 128  # rows fetched by code distance (more let the bound hold among near duplicates)
 
-    def __init__(self, dim: int) -> None:
-        self.dim = dim
+    def __init__(self, dim: int, basis: np.ndarray | None = None, centre: np.ndarray | None = None) -> None:
+        self.basis = None if basis is None else np.ascontiguousarray(basis, dtype=np.float32)  # (dim, m)
+        self.centre = None if centre is None else np.asarray(centre, dtype=np.float32)
+        self.dim = dim if basis is None else int(basis.shape[1])
         self._reset(1.0)
 
     def _reset(self, scale: float) -> None:
@@ -134,33 +145,40 @@ class _Int8Scan:
         self.max_error = 0.0
         self.calibrated = False  # the scale was set from data
 
+    def _map(self, x: np.ndarray) -> np.ndarray:
+        return x if self.basis is None else (x - self.centre) @ self.basis
+
     def add(self, x: np.ndarray, everything: np.ndarray) -> None:
         """Encode the new rows ``x``; ``everything`` is all rows after the add, re-encoded at a
         new scale when ``x`` holds a component the codes cannot reach (rarely: the scale only
         ever drops, by at least ``HEADROOM``)."""
-        peak = float(np.abs(x).max()) if x.size else 0.0
+        y = self._map(x)
+        peak = float(np.abs(y).max()) if y.size else 0.0
         if peak > 0 and (peak * self.scale > 127.0 or not self.calibrated):
-            self._reset(127.0 / (self.HEADROOM * max(peak, float(np.abs(everything).max()))))
+            y = self._map(everything)
+            self._reset(127.0 / (self.HEADROOM * max(peak, float(np.abs(y).max()))))
             self.calibrated = True
-            x = everything
-        codes = np.rint(x * np.float32(self.scale))
-        if len(x):
-            error = np.linalg.norm(x - codes / np.float32(self.scale), axis=1)
-            self.max_error = max(self.max_error, float(error.max()) * (1 + 1e-5) + 1e-7)  # + norm round-off
+        codes = np.rint(y * np.float32(self.scale))
+        if len(y):
+            error = np.linalg.norm(y - codes / np.float32(self.scale), axis=1)
+            # + round-off of the norm and, for a projection, of the float32 product
+            margin = 1e-7 if self.basis is None else 1e-5
+            self.max_error = max(self.max_error, float(error.max()) * (1 + 1e-5) + margin)
         self.index.add(codes)
 
     def search(self, q: np.ndarray, xb: np.ndarray, fetch: int, sel: Any) -> tuple[np.ndarray, np.ndarray] | None:
         """The ``fetch`` nearest rows allowed by ``sel`` as an exact search would give them
         (squared float32 distances, rows), or None when the error bound cannot prove it.
 
-        With code distance a_j and true distance t_j, |t_j - a_j| <= max_error. The exact
+        With code distance a_j, the true distance is t_j >= a_j - max_error. The exact
         distances of the ``fetch`` rows nearest by code give tau >= the true fetch-th distance,
         so only rows with a_j - max_error <= tau can belong to the answer: those are re-ranked
         exactly, and the answer is proved when even the last fetched row is beyond that.
         """
         faiss = _faiss()
         wide = max(self.WIDE, 4 * fetch)
-        d2_code, rows = self.index.search(q[None] * np.float32(self.scale), wide, params=faiss.SearchParameters(sel=sel))
+        qy = self._map(q[None])
+        d2_code, rows = self.index.search(qy * np.float32(self.scale), wide, params=faiss.SearchParameters(sel=sel))
         rows = rows[0]
         if rows[-1] < 0:  # fewer allowed rows than fetched: the caller's plain scan is as cheap
             return None
@@ -173,6 +191,18 @@ class _Int8Scan:
         near = np.sort(rows[low <= tau])
         d2, local = faiss.knn(q[None], xb[near], fetch)
         return d2[0], near[local[0]]
+
+    @classmethod
+    def principal(cls, x: np.ndarray, axes: int, sample: int = 4096, seed: int = 0) -> _Int8Scan:
+        """A projected stage on the ``axes`` principal axes of (a sample of) ``x``, holding ``x``."""
+        rng = np.random.default_rng(seed)
+        pick = x if len(x) <= sample else x[np.sort(rng.choice(len(x), sample, replace=False))]
+        centre = pick.mean(axis=0, dtype=np.float64)
+        _, _, vt = np.linalg.svd(pick - centre, full_matrices=False)
+        basis, _ = np.linalg.qr(vt[:axes].T)  # orthonormal to working precision
+        stage = cls(x.shape[1], basis, centre)
+        stage.add(x, x)
+        return stage
 
 
 class _Column:
@@ -272,8 +302,12 @@ class DescriptorDatabase:
         self._id_rows: dict[int, int] | None = None
         self._trained_at = 0  # N when the IVF was (re)trained; 0 = still exact flat
         self._index = self._new_flat() if index != "hnsw" else self._new_hnsw()
-        #: Exact queries on a flat index go through an int8 first stage (``_Int8Scan``).
+        #: Exact queries on a flat index go through int8 first stages (``_Int8Scan``): codes of
+        #: the projections onto a few principal axes (fitted once there are enough entries),
+        #: then codes of the whole vectors.
         self._int8 = _Int8Scan(self.dim) if index == "flat" else None
+        self._int8_axes: _Int8Scan | None = None
+        self._axes_fitted_at = 0
         self._file_stat: tuple[str, int, int, int] | None = None  # last file written or read
         #: Up to this many allowed rows an approximate index is searched exactly (cheap, and a
         #: filtered graph or list search could miss the few rows left early in a drive).
@@ -431,8 +465,17 @@ class DescriptorDatabase:
 
     def _add_vectors(self, x: np.ndarray) -> None:
         self._index.add(x)
-        if self._int8 is not None:
-            self._int8.add(x, self._xb(self._index, self._index.ntotal))
+        if self._int8 is None:
+            return
+        n = self._index.ntotal
+        everything = self._xb(self._index, n)
+        self._int8.add(x, everything)
+        axes = min(PRINCIPAL_AXES, self.dim // 4)
+        if axes >= 8 and n >= PRINCIPAL_FIT_AT and n >= 4 * self._axes_fitted_at:
+            self._int8_axes = _Int8Scan.principal(everything, axes)  # refitted at every 4x growth
+            self._axes_fitted_at = n
+        elif self._int8_axes is not None:
+            self._int8_axes.add(x, everything)
 
     def _new_ids(self, n: int, keyframe_ids: Any) -> np.ndarray:
         if keyframe_ids is None:
@@ -666,9 +709,11 @@ class DescriptorDatabase:
         faiss = _faiss()
         sel, keep = self._selector(allowed)
         if self._int8 is not None and flat is self._index:
-            found = self._int8.search(q, self._xb(flat, len(self)), fetch, sel)
-            if found is not None:
-                return found
+            xb = self._xb(flat, len(self))
+            for stage in (self._int8_axes, self._int8):
+                found = None if stage is None else stage.search(q, xb, fetch, sel)
+                if found is not None:
+                    return found
         d2, rows = flat.search(q[None], fetch, params=faiss.SearchParameters(sel=sel))
         del keep
         ok = rows[0] >= 0
@@ -681,6 +726,8 @@ class DescriptorDatabase:
         parts = {"descriptor": 4.0 * self.dim, "index": 0.0, "metadata": 8.0 + 8.0 + 1.0}
         if self._int8 is not None:
             parts["index"] = float(self.dim)  # the int8 codes
+            if self._int8_axes is not None:
+                parts["index"] += self._int8_axes.dim
         if self.index_type == "hnsw":
             h = self._index.hnsw
             parts["index"] = (h.neighbors.size() * 4 + h.levels.size() * 4 + h.offsets.size() * 8) / n

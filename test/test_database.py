@@ -95,13 +95,18 @@ def test_exclusion_with_decreasing_stamps_uses_exact_mask(rng: np.random.Generat
     assert db.query(q, 0.0, k=1, exclude=False)[0].index == n - 1
 
 
-@pytest.mark.parametrize("kind", ["unit", "near_duplicates", "growing_scale"])
+@pytest.mark.parametrize("kind", ["unit", "low_rank", "near_duplicates", "growing_scale"])
 def test_exact_search_through_int8_codes_matches_oracle(rng: np.random.Generator, kind: str) -> None:
-    """The flat index answers through an int8 first stage; its results must equal a plain exact
-    scan, also where the error bound fails (near duplicates) and after a re-encode at a new
-    scale (a later batch with larger components)."""
+    """The flat index answers through int8 first stages (codes of the projections on 64
+    principal axes, then of the whole vectors); its results must equal a plain exact scan,
+    also where the error bounds fail (near duplicates), after a re-encode at a new scale (a
+    later batch with larger components) and where the projected stage answers (vectors close
+    to a 32-d subspace)."""
     d, n = 256, 3000
     x = unit(rng, n, d)
+    if kind == "low_rank":
+        x = unit(rng, n, 32) @ np.linalg.qr(rng.standard_normal((d, 32)))[0].T.astype(np.float32)
+        x = (x + 0.002 * rng.standard_normal((n, d))).astype(np.float32)
     if kind == "near_duplicates":  # 10 places visited 300 times each (more than the codes fetch), 1e-3 apart
         x = np.repeat(x[:10], 300, axis=0) + 1e-3 * rng.standard_normal((n, d)).astype(np.float32)
     if kind == "growing_scale":
@@ -113,7 +118,8 @@ def test_exact_search_through_int8_codes_matches_oracle(rng: np.random.Generator
     db.add_batch(x[n // 2 :], stamps[n // 2 :])
     assert (db._int8.scale < first_scale) == (kind == "growing_scale")
     flat = db._flat_storage()
-    proved = 0
+    assert db._int8_axes is not None and db._int8_axes.dim == 64  # fitted: n >= PRINCIPAL_FIT_AT
+    proved, proved_axes = 0, 0
     for i in range(40):
         src = x[rng.integers(n)]
         q = (src + 0.02 * np.linalg.norm(src) / np.sqrt(d) * rng.standard_normal(d)).astype(np.float32)
@@ -121,11 +127,14 @@ def test_exact_search_through_int8_codes_matches_oracle(rng: np.random.Generator
         assert [m.index for m in got] == oracle(x, stamps, q, 1e9, 5, 0.0, 50)
         sel, _keep = db._selector(db.allowed_rows(1e9))
         proved += db._int8.search(q, db._xb(flat, n), 5, sel) is not None
+        proved_axes += db._int8_axes.search(q, db._xb(flat, n), 5, sel) is not None
     if kind == "near_duplicates":
         assert proved < 40  # the bound cannot separate 300 copies 1e-3 apart: plain scans
-    else:  # the fast path answers (nearly) every query
-        assert proved >= (40 if kind == "unit" else 30)
-    assert db.bytes_per_entry()["index"] == d
+    else:  # the full-vector codes answer (nearly) every query
+        assert proved >= (30 if kind == "growing_scale" else 40)
+    if kind == "low_rank":  # the projected codes answer where the vectors live near a few axes
+        assert proved_axes >= 30
+    assert db.bytes_per_entry()["index"] == d + 64
 
 
 def test_query_limits_and_max_distance(rng: np.random.Generator) -> None:
@@ -359,7 +368,7 @@ def test_database_benchmark_runs_small() -> None:
     rows = run_benchmark([3000], ["flat", "hnsw"], clustered_base(300, 32), 0.3, queries=30, signature_len=360, log=lambda s: None)
     assert [r["index"] for r in rows] == ["flat", "hnsw"]
     assert rows[0]["recall"] == 1.0 and rows[1]["recall"] >= 0.9
-    # 32-d float32 descriptor + its int8 codes + 360 B signature + 3x4 float64 pose + id, stamp,
-    # flag; the codes are rebuilt on load, not saved.
-    assert rows[0]["mem_bytes"] == 32 * 4 + 32 + 360 + 96 + 17
-    assert rows[0]["disk_bytes"] == pytest.approx(rows[0]["mem_bytes"] - 32, rel=0.05)
+    # 32-d float32 descriptor + its int8 codes (32 B, and 8 B on 8 principal axes) + 360 B
+    # signature + 3x4 float64 pose + id, stamp, flag; the codes are rebuilt on load, not saved.
+    assert rows[0]["mem_bytes"] == 32 * 4 + 32 + 8 + 360 + 96 + 17
+    assert rows[0]["disk_bytes"] == pytest.approx(rows[0]["mem_bytes"] - 40, rel=0.05)
