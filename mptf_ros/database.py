@@ -132,11 +132,16 @@ class _Int8Scan:
 
     HEADROOM = 1.25  # scale headroom above the largest component seen so far
     WIDE = 128  # rows fetched by code distance (more let the bound hold among near duplicates)
+    WIDE_PROJECTED = 32  # the projected stage is tried first and skipped while it rarely answers
 
-    def __init__(self, dim: int, basis: np.ndarray | None = None, centre: np.ndarray | None = None) -> None:
+    def __init__(self, dim: int, basis: np.ndarray | None = None, centre: np.ndarray | None = None, wide: int = WIDE) -> None:
         self.basis = None if basis is None else np.ascontiguousarray(basis, dtype=np.float32)  # (dim, m)
         self.centre = None if centre is None else np.asarray(centre, dtype=np.float32)
         self.dim = dim if basis is None else int(basis.shape[1])
+        self.wide = int(wide)
+        #: Share of recent searches this stage answered (its caller skips it while that is low).
+        self.success = 1.0
+        self.searches = 0
         self._reset(1.0)
 
     def _reset(self, scale: float) -> None:
@@ -176,7 +181,7 @@ class _Int8Scan:
         exactly, and the answer is proved when even the last fetched row is beyond that.
         """
         faiss = _faiss()
-        wide = max(self.WIDE, 4 * fetch)
+        wide = max(self.wide, 4 * fetch)
         qy = self._map(q[None])
         d2_code, rows = self.index.search(qy * np.float32(self.scale), wide, params=faiss.SearchParameters(sel=sel))
         rows = rows[0]
@@ -186,11 +191,19 @@ class _Int8Scan:
         low = np.sqrt(np.maximum(d2_code[0], 0.0)) * (1 - 1e-5) / self.scale - self.max_error
         first = xb[rows[:fetch]] - q
         tau = math.sqrt(float(np.einsum("ij,ij->i", first, first).max())) * (1 + 1e-5) + 1e-7
-        if low[-1] <= tau:
+        proved = bool(low[-1] > tau)
+        self.success = 0.9 * self.success + 0.1 * proved
+        if not proved:
             return None
         near = np.sort(rows[low <= tau])
         d2, local = faiss.knn(q[None], xb[near], fetch)
         return d2[0], near[local[0]]
+
+    def worth_trying(self) -> bool:
+        """Whether to search this stage now: while it answers at least a quarter of the recent
+        searches, and every 16th time regardless (the map may have changed)."""
+        self.searches += 1
+        return self.success >= 0.25 or self.searches % 16 == 0
 
     @classmethod
     def principal(cls, x: np.ndarray, axes: int, sample: int = 4096, seed: int = 0) -> _Int8Scan:
@@ -200,7 +213,7 @@ class _Int8Scan:
         centre = pick.mean(axis=0, dtype=np.float64)
         _, _, vt = np.linalg.svd(pick - centre, full_matrices=False)
         basis, _ = np.linalg.qr(vt[:axes].T)  # orthonormal to working precision
-        stage = cls(x.shape[1], basis, centre)
+        stage = cls(x.shape[1], basis, centre, wide=cls.WIDE_PROJECTED)
         stage.add(x, x)
         return stage
 
@@ -711,7 +724,7 @@ class DescriptorDatabase:
         if self._int8 is not None and flat is self._index:
             xb = self._xb(flat, len(self))
             for stage in (self._int8_axes, self._int8):
-                found = None if stage is None else stage.search(q, xb, fetch, sel)
+                found = stage.search(q, xb, fetch, sel) if stage is not None and stage.worth_trying() else None
                 if found is not None:
                     return found
         d2, rows = flat.search(q[None], fetch, params=faiss.SearchParameters(sel=sel))
