@@ -160,7 +160,8 @@ class _Int8Scan:
         y = self._map(x)
         peak = float(np.abs(y).max()) if y.size else 0.0
         if peak > 0 and (peak * self.scale > 127.0 or not self.calibrated):
-            y = self._map(everything)
+            if len(everything) != len(x):  # x is the tail of everything: equal lengths, same rows
+                y = self._map(everything)
             self._reset(127.0 / (self.HEADROOM * max(peak, float(np.abs(y).max()))))
             self.calibrated = True
         codes = np.rint(y * np.float32(self.scale))
@@ -718,7 +719,7 @@ class DescriptorDatabase:
 
     def _exact(self, flat: Any, q: np.ndarray, fetch: int, allowed: int | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Exact search over the allowed rows of an IndexFlatL2 (FAISS with an ID selector),
-        through the int8 first stage where the database has one."""
+        through the int8 first stages where the database has them."""
         faiss = _faiss()
         sel, keep = self._selector(allowed)
         if self._int8 is not None and flat is self._index:
