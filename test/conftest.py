@@ -58,3 +58,15 @@ def ros_env(tmp_path: Path) -> dict[str, str]:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(1234)
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread() -> object:
+    """One intra-op torch thread for a module: on shared 2-core machines two threads mostly
+    wait for each other. Use with ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``."""
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)

@@ -27,12 +27,7 @@ from mptf_ros.model.export import META_NAME
 from mptf_ros.projection import SensorConfig
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread() -> object:
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _inputs(batch: int, rows: int = 32, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:

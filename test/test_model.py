@@ -281,10 +281,4 @@ def test_real_scan_descriptor_is_finite_and_unit() -> None:
     assert np.isfinite(out.numpy()).all()
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread() -> object:
-    """One intra-op thread: on shared 2-core machines two threads mostly wait for each other."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
