@@ -358,9 +358,11 @@ def _ndt_bev(pts: _Points, cfg: SensorConfig, raw: bool) -> np.ndarray:
         return np.subtract(v, d, out=d)
 
     dx, dy, dz, di = centred("ndt_dx", x), centred("ndt_dy", y), centred("ndt_dz", z), centred("ndt_di", it)
-    # The six products make both the covariance and, below, the Mahalanobis exponent.
+    # The six products make both the covariance and, below, the Mahalanobis exponent. float32
+    # (offsets from the cell mean keep full relative precision) halves their memory traffic;
+    # bincount sums them in float64.
     pairs = ((dx, dx), (dy, dy), (dz, dz), (dx, dy), (dx, dz), (dy, dz))
-    products = [np.multiply(a, b, out=_scratch.get(f"ndt_p{i}", n, np.float64)) for i, (a, b) in enumerate(pairs)]
+    products = [np.multiply(a, b, out=_scratch.get(f"ndt_p{i}", n, np.float32)) for i, (a, b) in enumerate(pairs)]
     sxx, syy, szz, sxy, sxz, syz = (cells.sum(p) * inv_dof for p in products)
     sxx += EPS_P
     syy += EPS_P
@@ -380,18 +382,19 @@ def _ndt_bev(pts: _Points, cfg: SensorConfig, raw: bool) -> np.ndarray:
         2.0 * cxz,
         2.0 * (sxy * sxz - sxx * syz),
     )
-    expo = _scratch.get("ndt_expo", n, np.float64)
-    expo[:] = 0.0
+    gathered = _scratch.get("ndt_gather", n, np.float32)
     for weight, product in zip(weights, products):
         weight *= inv_det
-        product *= np.take(weight, cid, out=wide, mode="clip")
+        product *= np.take(weight.astype(np.float32), cid, out=gathered, mode="clip")
+    expo = products[0]
+    for product in products[1:]:
         expo += product
     pds_p = cells.sum(np.exp(expo, out=expo))
     en_p = 0.5 * np.log(_TWO_PI_E**3 * det)
 
     var_it = cells.sum(np.multiply(di, di, out=expo)) * inv_dof
     var_it += EPS_IT
-    expo *= np.take(-0.5 / var_it, cid, out=wide, mode="clip")
+    expo *= np.take((-0.5 / var_it).astype(np.float32), cid, out=gathered, mode="clip")
     pds_it = cells.sum(np.exp(expo, out=expo))
     en_it = 0.5 * np.log(_TWO_PI_E * var_it)
 
