@@ -236,8 +236,13 @@ def _range_image(pts: _Points, cfg: SensorConfig) -> np.ndarray:
     np.minimum.at(nearest, pix, r)
     held = np.take(nearest, pix, out=pitch, mode="clip")
     win = np.flatnonzero(np.equal(r, held, out=dropped))
-    seen = nearest[:npix] < np.inf
-    out[0, :npix][seen] = np.minimum(nearest[:npix][seen] * np.float32(1.0 / cfg.max_range), 1.0)
+    # Dense passes over the pixels (boolean indexing is several times slower): empty pixels
+    # hold inf, clipped to 1 and then zeroed by the mask.
+    depth = out[0, :npix]
+    np.multiply(nearest[:npix], np.float32(1.0 / cfg.max_range), out=depth)
+    seen = np.less(depth, np.inf, out=_scratch.get("riv_seen", npix, np.bool_))
+    np.minimum(depth, 1.0, out=depth)
+    np.multiply(depth, seen, out=depth)
     it = pts.intensity[win] * np.float32(1.0 / cfg.intensity_max)
     out[1][pix[win]] = np.clip(it, 0.0, 1.0, out=it)
     return out[:, :npix].reshape(2, h, w)
