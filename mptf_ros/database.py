@@ -111,13 +111,134 @@ def _threads(n_items: int) -> Iterator[None]:
         faiss.omp_set_num_threads(before)
 
 
+class _Stage:
+    """A first stage of exact search: it answers a query with a proof or declines (None), and
+    is skipped while it answers under a quarter of the recent queries."""
+
+    def __init__(self) -> None:
+        #: Share of recent searches this stage answered (an exponential moving average).
+        self.success = 1.0
+        self.searches = 0
+
+    def _record(self, answered: bool) -> None:
+        self.success = 0.9 * self.success + 0.1 * answered
+
+    def worth_trying(self) -> bool:
+        """Whether to search this stage now: while it answers at least a quarter of the recent
+        searches, and every 16th time regardless (the data may have changed)."""
+        self.searches += 1
+        return self.success >= 0.25 or self.searches % 16 == 0
+
+
+#: The ball stage: about this many rows per cluster, at most BALL_MAX_LISTS clusters, fitted
+#: with the principal axes (PRINCIPAL_FIT_AT entries, again at every 4x growth) up to
+#: BALL_REFIT_UP_TO entries (a refit assigns every row); later rows join the nearest cluster.
+BALL_ROWS_PER_LIST = 40  # FAISS's k-means wants at least 39 points per centroid
+BALL_MAX_LISTS = 256
+BALL_REFIT_UP_TO = 1 << 18
+
+
+class _BallPartition(_Stage):
+    """k-means clusters of a flat index's rows, each with a radius that bounds its rows.
+
+    By the triangle inequality no row of cluster i is nearer to q than ``|q - c_i| - r_i``.
+    The nearest cluster's rows give tau >= the true ``fetch``-th distance; the clusters whose
+    bound is within tau hold every answer and are re-ranked exactly. Where places are visited
+    again and again (clusters much tighter than their gaps) a query reads a few percent of
+    the rows; where the bound keeps more than a quarter of them the stage declines.
+    """
+
+    def __init__(self, x: np.ndarray, seed: int = 0) -> None:
+        super().__init__()
+        faiss = _faiss()
+        n, d = x.shape
+        lists = int(np.clip(n // BALL_ROWS_PER_LIST, 1, BALL_MAX_LISTS))
+        kmeans = faiss.Kmeans(d, lists, niter=10, seed=seed, max_points_per_centroid=64, verbose=False)
+        kmeans.train(np.ascontiguousarray(x, dtype=np.float32))
+        self.centroids = np.ascontiguousarray(kmeans.centroids, dtype=np.float32)
+        self._assign = faiss.IndexFlatL2(d)
+        self._assign.add(self.centroids)
+        self.radius = np.zeros(lists, np.float32)
+        self.members = [_Column((), np.int32) for _ in range(lists)]
+        self.rows_of = [c.data for c in self.members]  # views, renewed when a cluster grows
+        self.sizes = np.zeros(lists, np.int64)
+        self.rows = 0
+        self.add(x)
+
+    def add(self, x: np.ndarray) -> None:
+        """Put the next ``len(x)`` rows into their nearest clusters, widening the radii."""
+        if not len(x):
+            return
+        _, nearest = self._assign.search(x, 1)
+        which = nearest[:, 0]
+        diff = x - self.centroids[which]
+        # + relative and absolute margins for the float32 round-off of the distance
+        reach = np.sqrt(np.einsum("ij,ij->i", diff, diff, dtype=np.float64)) * (1 + 1e-5) + 1e-6
+        np.maximum.at(self.radius, which, reach.astype(np.float32))
+        order = np.argsort(which, kind="stable")
+        bounds = np.searchsorted(which[order], np.arange(len(self.members) + 1))
+        for c in np.flatnonzero(np.diff(bounds)):
+            self.members[c].extend(self.rows + order[bounds[c] : bounds[c + 1]])
+            self.rows_of[c] = self.members[c].data
+            self.sizes[c] = self.members[c].n
+        self.rows += len(x)
+
+    def search(self, q: np.ndarray, xb: np.ndarray, fetch: int, allowed: int | np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The ``fetch`` nearest allowed rows as an exact search gives them (squared float32
+        distances, rows), or None when the clusters cannot narrow the search enough."""
+        faiss = _faiss()
+        q = np.ascontiguousarray(q, dtype=np.float32)  # swig_ptr reads raw memory
+        gap2 = np.empty(len(self.members), np.float32)
+        faiss.fvec_L2sqr_ny(faiss.swig_ptr(gap2), faiss.swig_ptr(q), faiss.swig_ptr(self.centroids), q.shape[0], len(gap2))
+        # lower bounds on the distance of any row of each cluster (+ float32 round-off margins)
+        low = np.sqrt(np.maximum(gap2, 0.0))
+        low *= np.float32(1 - 1e-5)
+        low -= self.radius
+        low -= np.float32(1e-6)
+
+        def allowed_of(rows: np.ndarray) -> np.ndarray:
+            return rows[rows < allowed] if isinstance(allowed, int) else rows[allowed[rows]]
+
+        near = allowed_of(self.rows_of[int(np.argmin(gap2))])
+        if len(near) < fetch:  # the nearest cluster holds too few allowed rows: the nearest few
+            order = np.argsort(gap2)
+            enough = np.searchsorted(np.cumsum(self.sizes[order]), 4 * fetch) + 1
+            near = allowed_of(np.concatenate([self.rows_of[c] for c in order[:enough]]))
+            if len(near) < fetch:
+                return None
+        tau = math.sqrt(float(np.partition(_distances(q, xb, near), fetch - 1)[fetch - 1])) * (1 + 1e-5) + 1e-7
+        keep = np.flatnonzero(low <= tau)
+        answered = int(self.sizes[keep].sum()) <= self.rows // 4
+        self._record(answered)
+        if not answered:
+            return None
+        rows = allowed_of(np.concatenate([self.rows_of[c] for c in keep]))
+        d2 = _distances(q, xb, rows)
+        if fetch == 1:
+            best = np.flatnonzero(d2 == d2.min())
+        else:
+            best = np.argpartition(d2, fetch - 1)[:fetch] if fetch < len(rows) else np.arange(len(rows))
+        best = best[np.lexsort((rows[best], d2[best]))[:fetch]]  # nearest first, ties by row as a scan
+        return d2[best], rows[best].astype(np.int64)
+
+
+def _distances(q: np.ndarray, xb: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Squared float32 L2 distances from ``q`` to the rows ``rows`` of ``xb`` (FAISS, no copy)."""
+    faiss = _faiss()
+    q = np.ascontiguousarray(q, dtype=np.float32)
+    ids = np.ascontiguousarray(rows, dtype=np.int64)
+    out = np.empty(len(ids), np.float32)
+    faiss.fvec_L2sqr_by_idx(faiss.swig_ptr(out), faiss.swig_ptr(q), faiss.swig_ptr(xb), faiss.swig_ptr(ids), q.shape[0], 1, len(ids))
+    return out
+
+
 #: The projected int8 stage: this many principal axes (at most a quarter of the dimensions),
 #: fitted once a flat database holds this many entries.
 PRINCIPAL_AXES = 64
 PRINCIPAL_FIT_AT = 2048
 
 
-class _Int8Scan:
+class _Int8Scan(_Stage):
     """int8 codes of a flat index's vectors, or of their projection onto a few principal axes,
     for exact search in stages.
 
@@ -139,9 +260,7 @@ class _Int8Scan:
         self.centre = None if centre is None else np.asarray(centre, dtype=np.float32)
         self.dim = dim if basis is None else int(basis.shape[1])
         self.wide = int(wide)
-        #: Share of recent searches this stage answered (its caller skips it while that is low).
-        self.success = 1.0
-        self.searches = 0
+        super().__init__()
         self._reset(1.0)
 
     def _reset(self, scale: float) -> None:
@@ -193,18 +312,12 @@ class _Int8Scan:
         first = xb[rows[:fetch]] - q
         tau = math.sqrt(float(np.einsum("ij,ij->i", first, first).max())) * (1 + 1e-5) + 1e-7
         proved = bool(low[-1] > tau)
-        self.success = 0.9 * self.success + 0.1 * proved
+        self._record(proved)
         if not proved:
             return None
         near = np.sort(rows[low <= tau])
         d2, local = faiss.knn(q[None], xb[near], fetch)
         return d2[0], near[local[0]]
-
-    def worth_trying(self) -> bool:
-        """Whether to search this stage now: while it answers at least a quarter of the recent
-        searches, and every 16th time regardless (the map may have changed)."""
-        self.searches += 1
-        return self.success >= 0.25 or self.searches % 16 == 0
 
     @classmethod
     def principal(cls, x: np.ndarray, axes: int, sample: int = 4096, seed: int = 0) -> _Int8Scan:
@@ -321,6 +434,8 @@ class DescriptorDatabase:
         #: then codes of the whole vectors.
         self._int8 = _Int8Scan(self.dim) if index == "flat" else None
         self._int8_axes: _Int8Scan | None = None
+        #: ... and before them the ball stage (``_BallPartition``), fitted with the axes.
+        self._ball: _BallPartition | None = None
         self._axes_fitted_at = 0
         self._file_stat: tuple[str, int, int, int] | None = None  # last file written or read
         #: Up to this many allowed rows an approximate index is searched exactly (cheap, and a
@@ -485,11 +600,17 @@ class DescriptorDatabase:
         everything = self._xb(self._index, n)
         self._int8.add(x, everything)
         axes = min(PRINCIPAL_AXES, self.dim // 4)
-        if axes >= 8 and n >= PRINCIPAL_FIT_AT and n >= 4 * self._axes_fitted_at:
+        refit = n >= PRINCIPAL_FIT_AT and n >= 4 * self._axes_fitted_at
+        if refit and (n <= BALL_REFIT_UP_TO or self._ball is None):
+            self._ball = _BallPartition(everything)
+        elif self._ball is not None:
+            self._ball.add(x)
+        if axes >= 8 and refit:
             self._int8_axes = _Int8Scan.principal(everything, axes)  # refitted at every 4x growth
-            self._axes_fitted_at = n
         elif self._int8_axes is not None:
             self._int8_axes.add(x, everything)
+        if refit:
+            self._axes_fitted_at = n
 
     def _new_ids(self, n: int, keyframe_ids: Any) -> np.ndarray:
         if keyframe_ids is None:
@@ -724,6 +845,10 @@ class DescriptorDatabase:
         sel, keep = self._selector(allowed)
         if self._int8 is not None and flat is self._index:
             xb = self._xb(flat, len(self))
+            if self._ball is not None and self._ball.worth_trying():
+                found = self._ball.search(q, xb, fetch, allowed)
+                if found is not None:
+                    return found
             for stage in (self._int8_axes, self._int8):
                 found = stage.search(q, xb, fetch, sel) if stage is not None and stage.worth_trying() else None
                 if found is not None:
@@ -742,6 +867,8 @@ class DescriptorDatabase:
             parts["index"] = float(self.dim)  # the int8 codes
             if self._int8_axes is not None:
                 parts["index"] += self._int8_axes.dim
+            if self._ball is not None:
+                parts["index"] += 4.0  # its member row number
         if self.index_type == "hnsw":
             h = self._index.hnsw
             parts["index"] = (h.neighbors.size() * 4 + h.levels.size() * 4 + h.offsets.size() * 8) / n

@@ -134,7 +134,56 @@ def test_exact_search_through_int8_codes_matches_oracle(rng: np.random.Generator
         assert proved >= (30 if kind == "growing_scale" else 40)
     if kind == "low_rank":  # the projected codes answer where the vectors live near a few axes
         assert proved_axes >= 30
-    assert db.bytes_per_entry()["index"] == d + 64
+    assert db.bytes_per_entry()["index"] == d + 64 + 4  # codes, projected codes, cluster member row
+
+
+@pytest.mark.parametrize("kind", ["revisited_places", "unclustered"])
+def test_exact_search_through_clusters_matches_oracle(rng: np.random.Generator, kind: str) -> None:
+    """The first exact stage prunes k-means clusters by their radii (triangle inequality): on
+    places visited again and again it answers nearly every query from a few clusters, on
+    unclustered vectors it declines; results equal a plain exact scan either way, with both
+    exclusion windows, with decreasing stamps (a row mask) and after rows added one by one."""
+    from mptf_ros.database import _distances
+
+    d, places, visits = 64, 60, 50
+    n = places * visits
+    if kind == "revisited_places":
+        centres = unit(rng, places, d)
+        x = (centres[rng.permutation(np.arange(n) % places)] + 0.3 / np.sqrt(d) * rng.standard_normal((n, d))).astype(np.float32)
+    else:
+        x = unit(rng, n, d)
+    stamps = np.arange(n, dtype=np.float64)
+    db = DescriptorDatabase(d, exclude_recent_s=5.0, exclude_recent_frames=20)
+    db.add_batch(x[:2500], stamps[:2500])  # the clusters are fitted at PRINCIPAL_FIT_AT = 2048
+    for r in range(2500, n):  # later rows join their nearest cluster one at a time
+        db.add(x[r], stamps[r])
+    ball = db._ball
+    assert ball is not None and ball.rows == n and sum(ball.sizes) == n
+    xb = db._xb(db._flat_storage(), n)
+    some = np.array([0, 7, n - 1])
+    assert np.allclose(_distances(x[3], xb, some), np.sum((x[some] - x[3]) ** 2, axis=1), rtol=1e-5)
+    for c, rows in enumerate(ball.rows_of):  # every radius bounds its rows
+        assert np.all(np.linalg.norm(xb[rows] - ball.centroids[c], axis=1) <= ball.radius[c])
+    answered = 0
+    for i in range(40):
+        src = x[rng.integers(n)]
+        q = (src + 0.3 / np.sqrt(d) * rng.standard_normal(d)).astype(np.float32)
+        t = float(rng.uniform(n // 2, n + 50))
+        for k in (1, 5):
+            got = db.query(q, t, k=k)
+            assert [m.index for m in got] == oracle(x, stamps, q, t, k, 5.0, 20)
+        answered += ball.search(q, xb, 5, db.allowed_rows(t)) is not None
+    if kind == "revisited_places":
+        assert answered >= 36
+    else:
+        assert answered <= 4
+    # decreasing stamps: the time window becomes a row mask
+    db.add(x[0], 0.0)
+    x2, stamps2 = np.vstack([x, x[:1]]), np.append(stamps, 0.0)
+    for i in range(10):
+        q = (x[rng.integers(n)] + 0.01 * rng.standard_normal(d)).astype(np.float32)
+        assert isinstance(db.allowed_rows(float(n)), np.ndarray)
+        assert [m.index for m in db.query(q, float(n), k=3)] == oracle(x2, stamps2, q, float(n), 3, 5.0, 20)
 
 
 def test_query_limits_and_max_distance(rng: np.random.Generator) -> None:
@@ -368,7 +417,8 @@ def test_database_benchmark_runs_small() -> None:
     rows = run_benchmark([3000], ["flat", "hnsw"], clustered_base(300, 32), 0.3, queries=30, signature_len=360, log=lambda s: None)
     assert [r["index"] for r in rows] == ["flat", "hnsw"]
     assert rows[0]["recall"] == 1.0 and rows[1]["recall"] >= 0.9
-    # 32-d float32 descriptor + its int8 codes (32 B, and 8 B on 8 principal axes) + 360 B
-    # signature + 3x4 float64 pose + id, stamp, flag; the codes are rebuilt on load, not saved.
-    assert rows[0]["mem_bytes"] == 32 * 4 + 32 + 8 + 360 + 96 + 17
-    assert rows[0]["disk_bytes"] == pytest.approx(rows[0]["mem_bytes"] - 40, rel=0.05)
+    # 32-d float32 descriptor + its int8 codes (32 B, and 8 B on 8 principal axes) + its cluster
+    # member row (4 B) + 360 B signature + 3x4 float64 pose + id, stamp, flag; the codes and
+    # clusters are rebuilt on load, not saved.
+    assert rows[0]["mem_bytes"] == 32 * 4 + 32 + 8 + 4 + 360 + 96 + 17
+    assert rows[0]["disk_bytes"] == pytest.approx(rows[0]["mem_bytes"] - 44, rel=0.05)
