@@ -229,7 +229,7 @@ def _range_image(pts: _Points, cfg: SensorConfig) -> np.ndarray:
     pix *= w
     pix += pts.col
     dropped = np.less(r, np.float32(cfg.min_range), out=_scratch.get("riv_mask", n, np.bool_))
-    pix[dropped] = npix
+    np.putmask(pix, dropped, npix)
     # Depth priority without a sort: the per-pixel minimum range, then the points that hold it.
     nearest = _scratch.get("riv_nearest", npix + 1, np.float32)
     nearest.fill(np.inf)
@@ -271,7 +271,7 @@ def _bev_cells(pts: _Points, cfg: SensorConfig) -> np.ndarray:
     np.minimum(row, cfg.height - 1, out=row)  # float rounding just under max_range
     row *= cfg.width
     row += pts.col
-    row[dropped] = cfg.height * cfg.width
+    np.putmask(row, dropped, cfg.height * cfg.width)
     return row
 
 
@@ -293,7 +293,7 @@ class _Cells:
             cell = np.take(cell, self.kept, out=_scratch.get("bev_cell_kept", self.kept.size, np.intp), mode="clip")
         self.n = cell.size
         count[ncell] = 0
-        self.occupied = np.flatnonzero(count)
+        self.occupied = np.flatnonzero(count > 0)  # a bool mask: several times faster than int64
         k = self.occupied.size
         remap = _scratch.get("bev_remap", ncell + 1, np.intp)  # intp: bincount and gathers take it as is
         remap.fill(k)
