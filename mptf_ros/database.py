@@ -136,13 +136,14 @@ class _Stage:
 BALL_ROWS_PER_LIST = 40  # FAISS's k-means wants at least 39 points per centroid
 BALL_MAX_LISTS = 256
 BALL_REFIT_UP_TO = 1 << 18
+BALL_FIRST = 2  # nearest clusters whose rows give the first bound
 
 
 class _BallPartition(_Stage):
     """k-means clusters of a flat index's rows, each with a radius that bounds its rows.
 
     By the triangle inequality no row of cluster i is nearer to q than ``|q - c_i| - r_i``.
-    The nearest cluster's rows give tau >= the true ``fetch``-th distance; the clusters whose
+    The two nearest clusters' rows give tau >= the true ``fetch``-th distance; the clusters whose
     bound is within tau hold every answer and are re-ranked exactly. Where places are visited
     again and again (clusters much tighter than their gaps) a query reads a few percent of
     the rows; where the bound keeps more than a quarter of them the stage declines.
@@ -199,13 +200,15 @@ class _BallPartition(_Stage):
         def allowed_of(rows: np.ndarray) -> np.ndarray:
             return rows[rows < allowed] if isinstance(allowed, int) else rows[allowed[rows]]
 
-        near = allowed_of(self.rows_of[int(np.argmin(gap2))])
-        if len(near) < fetch:  # the nearest cluster holds too few allowed rows: the nearest few
+        # The nearest few clusters (a query near a cluster's edge has its neighbours in the
+        # next one) with at least 4 * fetch rows bound the fetch-th distance.
+        first = np.argpartition(gap2, BALL_FIRST - 1)[:BALL_FIRST] if len(gap2) > BALL_FIRST else np.arange(len(gap2))
+        if self.sizes[first].sum() < 4 * fetch:
             order = np.argsort(gap2)
-            enough = np.searchsorted(np.cumsum(self.sizes[order]), 4 * fetch) + 1
-            near = allowed_of(np.concatenate([self.rows_of[c] for c in order[:enough]]))
-            if len(near) < fetch:
-                return None
+            first = order[: np.searchsorted(np.cumsum(self.sizes[order]), 4 * fetch) + 1]
+        near = allowed_of(np.concatenate([self.rows_of[c] for c in first]))
+        if len(near) < fetch:
+            return None
         tau = math.sqrt(float(np.partition(_distances(q, xb, near), fetch - 1)[fetch - 1])) * (1 + 1e-5) + 1e-7
         keep = np.flatnonzero(low <= tau)
         answered = int(self.sizes[keep].sum()) <= self.rows // 4
