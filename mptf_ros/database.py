@@ -221,7 +221,8 @@ class _BallPartition(_Stage):
             best = np.flatnonzero(d2 == d2.min())
         else:
             best = np.argpartition(d2, fetch - 1)[:fetch] if fetch < len(rows) else np.arange(len(rows))
-        best = best[np.lexsort((rows[best], d2[best]))[:fetch]]  # nearest first, ties by row as a scan
+        if len(best) > 1:
+            best = best[np.lexsort((rows[best], d2[best]))[:fetch]]  # nearest first, ties by row as a scan
         return d2[best], rows[best].astype(np.int64)
 
 
@@ -845,13 +846,14 @@ class DescriptorDatabase:
         """Exact search over the allowed rows of an IndexFlatL2 (FAISS with an ID selector),
         through the int8 first stages where the database has them."""
         faiss = _faiss()
-        sel, keep = self._selector(allowed)
         if self._int8 is not None and flat is self._index:
             xb = self._xb(flat, len(self))
             if self._ball is not None and self._ball.worth_trying():
                 found = self._ball.search(q, xb, fetch, allowed)
                 if found is not None:
                     return found
+        sel, keep = self._selector(allowed)  # FAISS's row filter, for the code stages and the scan
+        if self._int8 is not None and flat is self._index:
             for stage in (self._int8_axes, self._int8):
                 found = stage.search(q, xb, fetch, sel) if stage is not None and stage.worth_trying() else None
                 if found is not None:
