@@ -120,16 +120,21 @@ def _columns(x: np.ndarray, y: np.ndarray, width: int) -> np.ndarray:
     float64, so every column equals the float64 result (quantised NCLT coordinates put many
     points near edges).
     """
-    u = np.arctan2(y, x)
-    np.subtract(np.float32(np.pi), u, out=u)  # float32 pi is above pi: u >= 0, truncation floors
+    n = x.size
+    u = np.arctan2(y, x, out=_scratch.get("col_angle", n, np.float32))
+    np.subtract(np.float32(np.pi), u, out=u)  # float32 pi is above pi: u >= 0
     u *= np.float32(width / (2.0 * np.pi))
-    col = u.astype(np.int32)
-    u -= col
+    whole = np.floor(u, out=_scratch.get("col_whole", n, np.float32))
+    col = _scratch.get("col", n, np.intp)  # intp: the views add it to intp pixel indices
+    np.copyto(col, whole, casting="unsafe")
+    u -= whole
     u -= np.float32(0.5)
-    near = np.flatnonzero(np.abs(u, out=u) > np.float32(0.5 - COLUMN_EDGE_F32))
+    edge = np.greater(np.abs(u, out=u), np.float32(0.5 - COLUMN_EDGE_F32), out=_scratch.get("col_edge", n, np.bool_))
+    near = np.flatnonzero(edge)
     if near.size:
-        col[near] = _columns_f64(x[near], y[near], width)
-    col[col >= width] -= width  # atan2 = -pi exactly gives W
+        redo = _columns_f64(x[near], y[near], width)
+        redo[redo >= width] -= width  # atan2 = -pi exactly gives W (only ever next to an edge)
+        col[near] = redo
     return col
 
 
@@ -190,7 +195,7 @@ class _Points:
         self.intensity = _scratch.get("intensity", n, np.float32)
         np.copyto(self.intensity, intensity, casting="unsafe")
         self.rho2 = np.multiply(self.x, self.x, out=_scratch.get("rho2", n, np.float32))
-        self.rho2 += self.y * self.y
+        self.rho2 += np.multiply(self.y, self.y, out=_scratch.get("y2", n, np.float32))
         self.col = _columns(self.x, self.y, width)
 
 
