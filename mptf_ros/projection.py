@@ -315,6 +315,12 @@ class _Cells:
         return np.take(values, self.kept, out=_scratch.get(name, self.n, values.dtype), mode="clip")
 
     def sum(self, weights: np.ndarray) -> np.ndarray:
+        """Per-cell sums of ``weights`` (one per point), float64."""
+        if weights.dtype != np.float64:
+            # bincount would convert into a fresh array (page faults): convert into scratch
+            wide = _scratch.get("cells_sum", self.n, np.float64)
+            np.copyto(wide, weights)
+            weights = wide
         return np.bincount(self.cid, weights, self.size)
 
 
