@@ -299,20 +299,24 @@ class _Int8Scan(_Stage):
         """The ``fetch`` nearest rows allowed by ``sel`` as an exact search would give them
         (squared float32 distances, rows), or None when the error bound cannot prove it.
 
-        With code distance a_j, the true distance is t_j >= a_j - max_error. The exact
-        distances of the ``fetch`` rows nearest by code give tau >= the true fetch-th distance,
-        so only rows with a_j - max_error <= tau can belong to the answer: those are re-ranked
-        exactly, and the answer is proved when even the last fetched row is beyond that.
+        FAISS compares int8 codes with an int8 query, so the query is rounded here (and its
+        rounding error e_q kept); with code distance a_j the true distance is then
+        t_j >= a_j - e_q - max_error. The exact distances of the ``fetch`` rows nearest by code
+        give tau >= the true fetch-th distance, so only rows whose bound is within tau can
+        belong to the answer: those are re-ranked exactly, and the answer is proved when even
+        the last fetched row is beyond tau.
         """
         faiss = _faiss()
         wide = max(self.wide, 4 * fetch)
-        qy = self._map(q[None])
-        d2_code, rows = self.index.search(qy * np.float32(self.scale), wide, params=faiss.SearchParameters(sel=sel))
+        qy = self._map(q[None]) * np.float32(self.scale)
+        q_code = np.clip(np.rint(qy), -127.0, 127.0)  # integers: FAISS's own rounding is exact
+        q_error = float(np.linalg.norm(qy - q_code)) * (1 + 1e-5)
+        d2_code, rows = self.index.search(q_code, wide, params=faiss.SearchParameters(sel=sel))
         rows = rows[0]
         if rows[-1] < 0:  # fewer allowed rows than fetched: the caller's plain scan is as cheap
             return None
-        # Lower bounds on the true distances (relative margins: float32 round-off of both kinds).
-        low = np.sqrt(np.maximum(d2_code[0], 0.0)) * (1 - 1e-5) / self.scale - self.max_error
+        # Lower bounds on the true distances (relative margins: float32 round-off).
+        low = (np.sqrt(np.maximum(d2_code[0], 0.0)) * (1 - 1e-5) - q_error) / self.scale - self.max_error
         first = xb[rows[:fetch]] - q
         tau = math.sqrt(float(np.einsum("ij,ij->i", first, first).max())) * (1 + 1e-5) + 1e-7
         proved = bool(low[-1] > tau)

@@ -95,7 +95,7 @@ def test_exclusion_with_decreasing_stamps_uses_exact_mask(rng: np.random.Generat
     assert db.query(q, 0.0, k=1, exclude=False)[0].index == n - 1
 
 
-@pytest.mark.parametrize("kind", ["unit", "low_rank", "near_duplicates", "growing_scale"])
+@pytest.mark.parametrize("kind", ["unit", "low_rank", "near_duplicates", "growing_scale", "collapsed"])
 def test_exact_search_through_int8_codes_matches_oracle(rng: np.random.Generator, kind: str) -> None:
     """The flat index answers through int8 first stages (codes of the projections on 64
     principal axes, then of the whole vectors); its results must equal a plain exact scan,
@@ -111,6 +111,9 @@ def test_exact_search_through_int8_codes_matches_oracle(rng: np.random.Generator
         x = np.repeat(x[:10], 300, axis=0) + 1e-3 * rng.standard_normal((n, d)).astype(np.float32)
     if kind == "growing_scale":
         x[n // 2 :] *= 1.6  # components beyond the codes' headroom: all rows re-encoded
+    if kind == "collapsed":  # an untrained network: every descriptor within ~1e-4 of one vector,
+        # far below the codes' step (FAISS rounds the query to int8 too)
+        x = unit(rng, 1, d) + 1e-5 * rng.standard_normal((n, d)).astype(np.float32)
     stamps = np.arange(n, dtype=np.float64)
     db = DescriptorDatabase(d, exclude_recent_s=0.0, exclude_recent_frames=50)
     db.add_batch(x[: n // 2], stamps[: n // 2])
@@ -122,14 +125,15 @@ def test_exact_search_through_int8_codes_matches_oracle(rng: np.random.Generator
     proved, proved_axes = 0, 0
     for i in range(40):
         src = x[rng.integers(n)]
-        q = (src + 0.02 * np.linalg.norm(src) / np.sqrt(d) * rng.standard_normal(d)).astype(np.float32)
+        noise = 1e-5 if kind == "collapsed" else 0.02 * np.linalg.norm(src) / np.sqrt(d)
+        q = (src + noise * rng.standard_normal(d)).astype(np.float32)
         got = db.query(q, 1e9, k=5)
         assert [m.index for m in got] == oracle(x, stamps, q, 1e9, 5, 0.0, 50)
         sel, _keep = db._selector(db.allowed_rows(1e9))
         proved += db._int8.search(q, db._xb(flat, n), 5, sel) is not None
         proved_axes += db._int8_axes.search(q, db._xb(flat, n), 5, sel) is not None
-    if kind == "near_duplicates":
-        assert proved < 40  # the bound cannot separate 300 copies 1e-3 apart: plain scans
+    if kind in ("near_duplicates", "collapsed"):
+        assert proved < 40  # the bound cannot separate copies this close: plain scans
     else:  # the full-vector codes answer (nearly) every query
         assert proved >= (30 if kind == "growing_scale" else 40)
     if kind == "low_rank":  # the projected codes answer where the vectors live near a few axes
