@@ -157,8 +157,6 @@ class _BallPartition(_Stage):
         kmeans = faiss.Kmeans(d, lists, niter=10, seed=seed, max_points_per_centroid=64, verbose=False)
         kmeans.train(np.ascontiguousarray(x, dtype=np.float32))
         self.centroids = np.ascontiguousarray(kmeans.centroids, dtype=np.float32)
-        self._assign = faiss.IndexFlatL2(d)
-        self._assign.add(self.centroids)
         self.radius = np.zeros(lists, np.float32)
         self.members = [_Column((), np.int32) for _ in range(lists)]
         self.rows_of = [c.data for c in self.members]  # views, renewed when a cluster grows
@@ -170,7 +168,7 @@ class _BallPartition(_Stage):
         """Put the next ``len(x)`` rows into their nearest clusters, widening the radii."""
         if not len(x):
             return
-        _, nearest = self._assign.search(x, 1)
+        _, nearest = _faiss().knn(x, self.centroids, 1)
         which = nearest[:, 0]
         diff = x - self.centroids[which]
         # + relative and absolute margins for the float32 round-off of the distance
@@ -850,14 +848,14 @@ class DescriptorDatabase:
         """Exact search over the allowed rows of an IndexFlatL2 (FAISS with an ID selector),
         through the int8 first stages where the database has them."""
         faiss = _faiss()
-        if self._int8 is not None and flat is self._index:
-            xb = self._xb(flat, len(self))
-            if self._ball is not None and self._ball.worth_trying():
-                found = self._ball.search(q, xb, fetch, allowed)
-                if found is not None:
-                    return found
+        staged = self._int8 is not None and flat is self._index
+        xb = self._xb(flat, len(self)) if staged else None
+        if staged and self._ball is not None and self._ball.worth_trying():
+            found = self._ball.search(q, xb, fetch, allowed)
+            if found is not None:
+                return found
         sel, keep = self._selector(allowed)  # FAISS's row filter, for the code stages and the scan
-        if self._int8 is not None and flat is self._index:
+        if staged:
             for stage in (self._int8_axes, self._int8):
                 found = stage.search(q, xb, fetch, sel) if stage is not None and stage.worth_trying() else None
                 if found is not None:

@@ -361,14 +361,11 @@ def _ndt_bev(pts: _Points, cfg: SensorConfig, raw: bool) -> np.ndarray:
     it = cells.points("ndt_intensity", pts.intensity)
     it = np.multiply(it, np.float32(1.0 / cfg.intensity_max), out=_scratch.get("ndt_it", n, np.float32))
     np.clip(it, 0.0, 1.0, out=it)
-    # bincount sums float64 weights; handing it float64 arrays spares a conversion per call.
-    wide = _scratch.get("ndt_f64", n, np.float64)
 
     def centred(name: str, v: np.ndarray) -> np.ndarray:
         # Centre on the cell mean before second moments (stability): float64 means, and the
         # small offsets keep full relative precision in float32.
-        np.copyto(wide, v)
-        mean = cells.sum(wide)
+        mean = cells.sum(v)
         mean *= inv_count
         d = np.take(mean.astype(np.float32), cid, out=_scratch.get(name, n, np.float32), mode="clip")
         return np.subtract(v, d, out=d)
