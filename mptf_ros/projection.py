@@ -118,7 +118,8 @@ def _columns(x: np.ndarray, y: np.ndarray, width: int) -> np.ndarray:
     The angle is computed in float32 (vectorised; numpy's float64 atan2 is ~10x slower), which
     is off by at most ~3e-4 columns; the few points within 2e-3 columns of an edge are redone in
     float64, so every column equals the float64 result (quantised NCLT coordinates put many
-    points near edges).
+    points near edges). intp, in this thread's scratch: valid until the next call (callers that
+    keep it copy it).
     """
     n = x.size
     u = np.arctan2(y, x, out=_scratch.get("col_angle", n, np.float32))
