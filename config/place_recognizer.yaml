@@ -14,8 +14,12 @@
     intensity_field: intensity
     # sensor preset of the projections: nuscenes | kitti | nclt
     sensor: nuscenes
-    # clouds with fewer valid points are skipped and counted, never inserted
+    # clouds with fewer points within the sensor's range are skipped and counted, never inserted
     min_points: 1000
+    # metres; a cloud whose points (90th percentile of the horizontal range) do not reach this far is degenerate (a blocked or covered LiDAR): skipped and counted, never inserted
+    min_extent: 5.0
+    # a cloud covering fewer 1 m x 1 m cells seen from above is degenerate: skipped and counted, never inserted
+    min_occupied_cells: 200
     # back end: mptf (the TorchScript network) | scan_context (training free)
     descriptor: mptf
     # TorchScript model of the mptf back end; empty: the shipped models/mptf_synthetic.pt
@@ -54,7 +58,7 @@
     log_throttle_s: 5.0
     # GICP check
     verification:
-      # register the best candidates (max_candidates) with GICP from their yaw: fills x..qw and fitness and drops those under min_fitness; false: yaw only, pose and fitness NaN. Map keyframes loaded from a file have no stored cloud: their candidates go out unverified (NaN pose)
+      # register the best candidates (max_candidates) with GICP from their yaw: fills x..qw and fitness and drops those that fail the checks; false: yaw only, pose and fitness NaN. Map keyframes loaded from a file have no stored cloud: their candidates go out unverified (NaN pose)
       icp: true
       # share of query points with a match point within inlier_distance needed to accept
       min_fitness: 0.5
@@ -62,7 +66,25 @@
       inlier_distance: 0.5
       # metres; voxel grid of the keyframe clouds kept for registration
       voxel_size: 0.5
-      # keyframe clouds kept in memory; older ones are spilled to a temporary folder
+      # weakest translation direction of the GICP Hessian per inlier needed to accept: refuses registrations that slide (a straight street of walls, a tunnel); 0: fitness only
+      min_constraint: 0.0
+      # GICP iterations at most on clouds of twice voxel_size, before the fine registration (0: fine only)
+      coarse_iterations: 20
+      # fitness a candidate needs after the coarse registration (inliers within twice inlier_distance) to be refined; below, it is rejected early
+      coarse_min_fitness: 0.5
+      # GICP iterations at most on the voxel_size clouds
+      fine_iterations: 10
+      # keyframe clouds kept in memory; older ones are spilled to cache_dir
       max_clouds_in_memory: 2000
+      # spilled keyframe clouds kept on disk (about 70 kB each); beyond, the oldest are deleted and their keyframes can no longer be verified
+      max_clouds_on_disk: 20000
+      # folder for spilled keyframe clouds; empty: $MPTF_CACHE_DIR or ~/.cache/mptf_ros/keyframes
+      cache_dir: ""
+      # MB of keyframe clouds kept prepared for GICP (covariances, KD-tree: about 1.3 MB a nuScenes keyframe); others are prepared again when matched
+      prepared_cache_mb: 256.0
       # only the best this many candidates of a keyframe are registered (and can be published)
       max_candidates: 2
+      # keyframes waiting for verification at most (live node, replay --rate); beyond, the oldest waiting keyframe is handled by on_overflow
+      queue_size: 10
+      # drop: the oldest waiting keyframe's candidates are dropped | publish_unverified: published without a pose (NaN); counted either way
+      on_overflow: drop

@@ -137,10 +137,25 @@ class MptfBackend:
         threshold = getattr(self.model, "distance_threshold", None)
         if isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold > 0:
             self.default_distance_threshold = float(threshold)
+        self._check_forward(path)
+
+    def _check_forward(self, path: Path) -> None:
+        """One forward pass on a fixed synthetic input at start: a file whose network gives
+        NaN (broken weights) is refused here instead of failing on every cloud."""
+        rng = np.random.default_rng(0)
+        h, w = self.sensor.height, self.sensor.width
+        riv = rng.random((2, h, w), dtype=np.float32)
+        bev = rng.random((4, h, w), dtype=np.float32)
+        try:
+            desc = np.asarray(self.model(riv, bev), dtype=np.float32).reshape(-1)
+        except RuntimeError as err:
+            raise BackendError(f"model {path} fails on a synthetic input: {err}") from err
+        if desc.shape != (self.dim,) or not np.isfinite(desc).all():
+            raise BackendError(f"model {path} gives a non-finite or misshapen descriptor {desc.shape} on a synthetic "
+                               "input (broken weights?): refusing it")
 
     def project(self, cloud: Cloud) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        from mptf_ros.projection import input_views
-        from mptf_ros.verification import azimuth_signature
+        from mptf_ros.projection import azimuth_signature, input_views
 
         riv, bev = input_views(cloud.xyz, cloud.intensity, self.sensor, bev=self.model.config.bev)
         sig = azimuth_signature(cloud.xyz, self.sensor, width=self.signature_width)

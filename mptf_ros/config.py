@@ -10,6 +10,7 @@ nested section) and type; ``mptf replay`` reads the same YAML (plain, or the nod
 from __future__ import annotations
 
 import math
+import re
 import sys
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
@@ -33,13 +34,28 @@ __all__ = [
 DESCRIPTORS = ("mptf", "scan_context")
 MODES = ("mapping", "localization")
 INDEXES = ("flat", "ivf", "hnsw")
+SENSORS = ("nuscenes", "kitti", "nclt")
+OVERFLOW_POLICIES = ("drop", "publish_unverified")
 SHIPPED_MODEL_NAME = "mptf_synthetic.pt"
+# Verification defaults chosen on the synthetic drives (README, "Verification").
+COARSE_ITERATIONS = 20
+COARSE_MIN_FITNESS = 0.5
+FINE_ITERATIONS = 10
+MIN_CONSTRAINT = 0.0
+#: ROS graph names: tokens of letters, digits and underscores (not starting with a digit),
+#: joined by single slashes; ``~`` for private names.
+_TOPIC_RE = re.compile(r"^(~/|/)?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
 
 
-def _f(default: Any, help: str, node_only: bool = False) -> Any:  # noqa: A002 - field help
+def _f(default: Any, help: str, node_only: bool = False, *, low: float | None = None,  # noqa: A002 - field help
+       high: float | None = None, choices: tuple[str, ...] | None = None, check: str | None = None) -> Any:
+    """A setting: its default, its help line and what values it accepts (``low``/``high``
+    bounds for numbers, ``choices`` for strings, ``check``: ``topic``, ``topic_or_empty``,
+    ``device``, ``pose6``). :meth:`RecognizerConfig.validate` enforces them."""
+    meta = {"help": help, "node_only": node_only, "low": low, "high": high, "choices": choices, "check": check}
     if isinstance(default, list):
-        return field(default_factory=lambda: list(default), metadata={"help": help, "node_only": node_only})
-    return field(default=default, metadata={"help": help, "node_only": node_only})
+        return field(default_factory=lambda: list(default), metadata=meta)
+    return field(default=default, metadata=meta)
 
 
 @dataclass
@@ -49,14 +65,37 @@ class VerificationConfig:
     icp: bool = _f(
         True,
         "register the best candidates (max_candidates) with GICP from their yaw: fills x..qw and "
-        "fitness and drops those under min_fitness; false: yaw only, pose and fitness NaN. Map keyframes "
+        "fitness and drops those that fail the checks; false: yaw only, pose and fitness NaN. Map keyframes "
         "loaded from a file have no stored cloud: their candidates go out unverified (NaN pose)",
     )
-    min_fitness: float = _f(0.5, "share of query points with a match point within inlier_distance needed to accept")
-    inlier_distance: float = _f(0.5, "metres; a registered query point within this of a match point is an inlier")
-    voxel_size: float = _f(0.5, "metres; voxel grid of the keyframe clouds kept for registration")
-    max_clouds_in_memory: int = _f(2000, "keyframe clouds kept in memory; older ones are spilled to a temporary folder")
-    max_candidates: int = _f(2, "only the best this many candidates of a keyframe are registered (and can be published)")
+    min_fitness: float = _f(0.5, "share of query points with a match point within inlier_distance needed to accept",
+                            low=0.0, high=1.0)
+    inlier_distance: float = _f(0.5, "metres; a registered query point within this of a match point is an inlier",
+                                low=0.01, high=10.0)
+    voxel_size: float = _f(0.5, "metres; voxel grid of the keyframe clouds kept for registration", low=0.05, high=10.0)
+    min_constraint: float = _f(
+        MIN_CONSTRAINT,
+        "weakest translation direction of the GICP Hessian per inlier needed to accept: refuses registrations "
+        "that slide (a straight street of walls, a tunnel); 0: fitness only", low=0.0, high=1e6,
+    )
+    coarse_iterations: int = _f(COARSE_ITERATIONS, "GICP iterations at most on clouds of twice voxel_size, before the "
+                                "fine registration (0: fine only)", low=0, high=1000)
+    coarse_min_fitness: float = _f(COARSE_MIN_FITNESS, "fitness a candidate needs after the coarse registration (inliers "
+                                   "within twice inlier_distance) to be refined; below, it is rejected early", low=0.0, high=1.0)
+    fine_iterations: int = _f(FINE_ITERATIONS, "GICP iterations at most on the voxel_size clouds", low=1, high=1000)
+    max_clouds_in_memory: int = _f(2000, "keyframe clouds kept in memory; older ones are spilled to cache_dir",
+                                   low=0, high=10_000_000)
+    max_clouds_on_disk: int = _f(20000, "spilled keyframe clouds kept on disk (about 70 kB each); beyond, the oldest "
+                                 "are deleted and their keyframes can no longer be verified", low=0, high=100_000_000)
+    cache_dir: str = _f("", "folder for spilled keyframe clouds; empty: $MPTF_CACHE_DIR or ~/.cache/mptf_ros/keyframes")
+    prepared_cache_mb: float = _f(256.0, "MB of keyframe clouds kept prepared for GICP (covariances, KD-tree: about "
+                                  "1.3 MB a nuScenes keyframe); others are prepared again when matched", low=0.0, high=1e6)
+    max_candidates: int = _f(2, "only the best this many candidates of a keyframe are registered (and can be published)",
+                             low=1, high=100)
+    queue_size: int = _f(10, "keyframes waiting for verification at most (live node, replay --rate); beyond, the "
+                         "oldest waiting keyframe is handled by on_overflow", low=1, high=100_000)
+    on_overflow: str = _f("drop", "drop: the oldest waiting keyframe's candidates are dropped | publish_unverified: "
+                          "published without a pose (NaN); counted either way", choices=OVERFLOW_POLICIES)
 
 
 @dataclass
@@ -64,49 +103,63 @@ class RecognizerConfig:
     """Settings of the node and of ``mptf replay`` (names = the node's ROS parameters)."""
 
     # -- input ---------------------------------------------------------------------------
-    cloud_topic: str = _f("/points", "sensor_msgs/PointCloud2 input (sensor-data QoS)", node_only=True)
+    cloud_topic: str = _f("/points", "sensor_msgs/PointCloud2 input (sensor-data QoS)", node_only=True, check="topic")
     odom_topic: str = _f(
         "",
         "nav_msgs/Odometry matched to clouds by stamp (poses for distance keyframes, markers); empty: none",
-        node_only=True,
+        node_only=True, check="topic_or_empty",
     )
-    odom_tolerance_s: float = _f(0.1, "seconds; the largest stamp gap between a cloud and its odometry pose")
+    odom_tolerance_s: float = _f(0.1, "seconds; the largest stamp gap between a cloud and its odometry pose",
+                                 low=0.0, high=10.0)
     lidar_to_base: list[float] = _f(
         [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
         "x, y, z (m), roll, pitch, yaw (rad) of the LiDAR in the odometry's child (base) frame; "
-        "LiDAR pose = odometry pose * this; candidate poses are given in the base frame",
+        "LiDAR pose = odometry pose * this; candidate poses are given in the base frame", check="pose6",
     )
     intensity_field: str = _f("intensity", "PointCloud2 field read as intensity (Ouster: reflectivity); empty: geometry only")
-    sensor: str = _f("nuscenes", "sensor preset of the projections: nuscenes | kitti | nclt")
-    min_points: int = _f(1000, "clouds with fewer valid points are skipped and counted, never inserted")
+    sensor: str = _f("nuscenes", "sensor preset of the projections: nuscenes | kitti | nclt", choices=SENSORS)
+    min_points: int = _f(1000, "clouds with fewer points within the sensor's range are skipped and counted, never inserted",
+                         low=0, high=10_000_000)
+    min_extent: float = _f(5.0, "metres; a cloud whose points (90th percentile of the horizontal range) do not reach this "
+                           "far is degenerate (a blocked or covered LiDAR): skipped and counted, never inserted",
+                           low=0.0, high=100.0)
+    min_occupied_cells: int = _f(200, "a cloud covering fewer 1 m x 1 m cells seen from above is degenerate: skipped "
+                                 "and counted, never inserted", low=0, high=1_000_000)
     # -- descriptor ----------------------------------------------------------------------
-    descriptor: str = _f("mptf", "back end: mptf (the TorchScript network) | scan_context (training free)")
+    descriptor: str = _f("mptf", "back end: mptf (the TorchScript network) | scan_context (training free)",
+                         choices=DESCRIPTORS)
     model_path: str = _f("", "TorchScript model of the mptf back end; empty: the shipped models/mptf_synthetic.pt")
-    device: str = _f("auto", "torch device of the mptf back end: auto (cuda when present, else cpu) | cpu | cuda")
-    cpu_threads: int = _f(0, "torch CPU threads of the mptf back end; 0: torch's default (all cores); 1 on a busy machine")
+    device: str = _f("auto", "torch device of the mptf back end: auto (cuda when present, else cpu) | cpu | cuda",
+                     check="device")
+    cpu_threads: int = _f(0, "torch CPU threads of the mptf back end; 0: torch's default (all cores); 1 on a busy machine",
+                          low=0, high=256)
     # -- search --------------------------------------------------------------------------
-    mode: str = _f("mapping", "mapping: query, then insert | localization: query the loaded database only")
-    top_k: int = _f(5, "candidates per keyframe at most, best first")
+    mode: str = _f("mapping", "mapping: query, then insert | localization: query the loaded database only", choices=MODES)
+    top_k: int = _f(5, "candidates per keyframe at most, best first", low=1, high=100)
     distance_threshold: float = _f(
-        -1.0, "accept a match under this descriptor distance; negative: the back end's default"
+        -1.0, "accept a match under this descriptor distance; negative: the back end's default", low=-1e9, high=1e9
     )
-    exclude_recent_s: float = _f(30.0, "seconds; entries newer than this before the query are not matched")
-    exclude_recent_frames: int = _f(50, "the newest keyframes inserted are not matched either")
-    index: str = _f("flat", "FAISS index: flat (exact) | ivf | hnsw (large maps)")
+    exclude_recent_s: float = _f(30.0, "seconds; entries newer than this before the query are not matched",
+                                 low=0.0, high=1e9)
+    exclude_recent_frames: int = _f(50, "the newest keyframes inserted are not matched either", low=0, high=1_000_000_000)
+    index: str = _f("flat", "FAISS index: flat (exact) | ivf | hnsw (large maps)", choices=INDEXES)
     # -- keyframes and database ----------------------------------------------------------
-    keyframe_every_n: int = _f(1, "every n-th usable cloud is a keyframe (without poses)")
+    keyframe_every_n: int = _f(1, "every n-th usable cloud is a keyframe (without poses)", low=1, high=1_000_000)
     keyframe_distance: float = _f(
-        0.0, "metres; with poses, a cloud is a keyframe after travelling this far (0: use keyframe_every_n)"
+        0.0, "metres; with poses, a cloud is a keyframe after travelling this far (0: use keyframe_every_n)",
+        low=0.0, high=10_000.0,
     )
     database_path: str = _f("", "descriptor database file, loaded at start if it exists and saved; empty: in memory")
-    save_every_n_keyframes: int = _f(100, "also save the database every n keyframes (0: only on shutdown and service)")
+    save_every_n_keyframes: int = _f(100, "also save the database every n keyframes (0: only on shutdown and service)",
+                                     low=0, high=1_000_000_000)
     # -- outputs -------------------------------------------------------------------------
     lio_sam_compat: bool = _f(
         False, "also publish lio_loop/loop_closure_detection: [query_stamp, match_stamp] (LIO-SAM)", node_only=True
     )
     publish_markers: bool = _f(True, "publish /mptf/loop_markers (MarkerArray) when poses are known", node_only=True)
     publish_diagnostics: bool = _f(True, "publish /diagnostics once a second", node_only=True)
-    log_throttle_s: float = _f(5.0, "seconds between repeated warnings about bad or sparse clouds", node_only=True)
+    log_throttle_s: float = _f(5.0, "seconds between repeated warnings about bad or sparse clouds", node_only=True,
+                               low=0.0, high=3600.0)
     verification: VerificationConfig = field(default_factory=VerificationConfig, metadata={"help": "GICP check"})
 
     def __post_init__(self) -> None:
@@ -115,33 +168,14 @@ class RecognizerConfig:
         self.validate()
 
     def validate(self) -> None:
-        """Raise ``ValueError`` naming the first bad setting."""
-        if self.descriptor not in DESCRIPTORS:
-            raise ValueError(f"descriptor must be one of {DESCRIPTORS}, got {self.descriptor!r}")
-        if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if self.index not in INDEXES:
-            raise ValueError(f"index must be one of {INDEXES}, got {self.index!r}")
-        if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
-            raise ValueError(f"device must be auto, cpu or cuda[:N], got {self.device!r}")
-        if self.top_k < 1:
-            raise ValueError(f"top_k must be >= 1, got {self.top_k}")
-        if self.keyframe_every_n < 1:
-            raise ValueError(f"keyframe_every_n must be >= 1, got {self.keyframe_every_n}")
-        for name in ("keyframe_distance", "exclude_recent_s", "odom_tolerance_s", "log_throttle_s"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {value}")
-        for name in ("min_points", "exclude_recent_frames", "save_every_n_keyframes", "cpu_threads"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if math.isnan(self.distance_threshold):
-            raise ValueError("distance_threshold must be a number (negative: the back end's default)")
-        if len(self.lidar_to_base) != 6 or not all(math.isfinite(float(v)) for v in self.lidar_to_base):
-            raise ValueError(f"lidar_to_base must be 6 finite numbers x, y, z, roll, pitch, yaw, got {self.lidar_to_base}")
-        self.lidar_to_base = [float(v) for v in self.lidar_to_base]
-        if self.verification.max_candidates < 1:
-            raise ValueError(f"verification.max_candidates must be >= 1, got {self.verification.max_candidates}")
+        """Raise ``ValueError`` naming the first bad setting (one line, the same for the node,
+        ``mptf replay`` and the Python API)."""
+        for prefix, section in (("", self), ("verification.", self.verification)):
+            for f in fields(section):
+                if f.name == "verification":
+                    continue
+                setattr(section, f.name, _check_value(prefix + f.name, getattr(section, f.name), f.default
+                                                      if f.default is not MISSING else f.default_factory(), f.metadata))
 
     @property
     def threshold(self) -> float | None:
@@ -160,6 +194,28 @@ class RecognizerConfig:
             else:
                 data[key] = value
         return config_from_dict(data)
+
+
+def _check_value(name: str, value: Any, default: Any, meta: Any) -> Any:
+    """``value`` checked against its field's type and constraints; returns it normalised."""
+    value = _coerce(value, default, name)
+    low, high, choices, check = meta.get("low"), meta.get("high"), meta.get("choices"), meta.get("check")
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"{name} must be a finite number, got {value}")
+        if (low is not None and value < low) or (high is not None and value > high):
+            raise ValueError(f"{name} must lie in [{low:g}, {high:g}], got {value:g}")
+    if choices is not None and value not in choices:
+        raise ValueError(f"{name} must be one of {', '.join(choices)}; got {value!r}")
+    if check in ("topic", "topic_or_empty") and not (check == "topic_or_empty" and value == ""):
+        if not _TOPIC_RE.match(value):
+            raise ValueError(f"{name} {value!r} is not a valid ROS topic name (letters, digits, _ and single /, "
+                             "no token starting with a digit)")
+    if check == "device" and value not in ("auto", "cpu", "cuda") and not re.fullmatch(r"cuda:\d+", value):
+        raise ValueError(f"{name} must be auto, cpu or cuda[:N], got {value!r}")
+    if check == "pose6" and (len(value) != 6 or not all(math.isfinite(v) for v in value)):
+        raise ValueError(f"{name} must be 6 finite numbers x, y, z, roll, pitch, yaw, got {value}")
+    return value
 
 
 def _build(cls: type, data: dict[str, Any], where: str) -> Any:
@@ -198,8 +254,8 @@ def _coerce(value: Any, default: Any, name: str) -> Any:
             raise ValueError(f"{name} must be a string, got {value!r}")
         return value
     if isinstance(default, list):
-        if not isinstance(value, (list, tuple)):
-            raise ValueError(f"{name} must be a list, got {value!r}")
+        if not isinstance(value, (list, tuple)) or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value):
+            raise ValueError(f"{name} must be a list of numbers, got {value!r}")
         return [float(v) for v in value]
     return value
 

@@ -30,6 +30,7 @@ import json
 import math
 import os
 import re
+import stat
 import struct
 import time
 from collections.abc import Iterator
@@ -51,6 +52,7 @@ __all__ = [
     "INDEX_TYPES",
     "read_header",
     "sha256_file",
+    "open_database",
 ]
 
 #: Version of the file layout written by ``save``; ``load`` refuses newer versions.
@@ -866,6 +868,31 @@ class DescriptorDatabase:
         return d2[0][ok], rows[0][ok]
 
     # ----------------------------------------------------------------------------- sizes
+    def with_index(self, index: str) -> DescriptorDatabase:
+        """A copy of this database's entries in an index of another type."""
+        out = DescriptorDatabase(
+            self.dim, index=index, exclude_recent_s=self.exclude_recent_s, exclude_recent_frames=self.exclude_recent_frames,
+            model_sha256=self.model_sha256, descriptor=self.descriptor_name, sensor=self.sensor,
+            nlist=self.nlist, nprobe=self.nprobe, hnsw_m=self.hnsw_m, ef_search=self.ef_search,
+        )
+        n = len(self)
+        if n:
+            poses = None
+            if self._poses is not None:
+                rows = self._poses.data.reshape(n, 3, 4)
+                poses = np.concatenate([rows, np.tile([[[0.0, 0.0, 0.0, 1.0]]], (n, 1, 1))], axis=1)
+                if not np.isfinite(poses).all():  # some entries without a pose: keep them apart
+                    poses = None
+            out.add_batch(self.descriptors(), self._stamps.data.copy(), self._ids.data.copy(), poses,
+                          self._signatures.data.copy() if self._signatures is not None else None)
+            if self._poses is not None and poses is None:
+                out._poses = _Column((12,), np.float64, fill=np.nan)
+                out._poses.extend(self._poses.data.copy())
+            out._has_signature = _Column((), np.bool_)
+            out._has_signature.extend(self._has_signature.data.copy())
+        out.next_keyframe_id = self.next_keyframe_id
+        return out
+
     def bytes_per_entry(self) -> dict[str, float]:
         """Memory per entry by part (descriptor storage, index overhead, metadata) and in all."""
         n = max(len(self), 1)
@@ -932,9 +959,9 @@ class DescriptorDatabase:
         An existing file is replaced only when it is a valid database of the same model,
         descriptor and dim (or the file this object last saved or loaded), unless ``overwrite``.
         """
-        path = Path(path)
-        if path.is_dir():
-            raise DatabaseError(f"database path {path} is a directory")
+        path = _resolve_target(Path(path))
+        if path.exists():
+            _require_regular(path, path.stat())
         if path.exists() and not overwrite and not self._is_own_file(path):
             try:
                 DescriptorDatabase._check_file(
@@ -1101,7 +1128,9 @@ def read_header(path: str | os.PathLike[str]) -> dict[str, Any]:
 def _read_header(path: Path) -> tuple[dict[str, Any], int, int]:
     """Header dict, payload offset and payload size; DatabaseError on any inconsistency."""
     try:
-        size = path.stat().st_size
+        st = path.stat()
+        _require_regular(path, st)
+        size = st.st_size
         with open(path, "rb") as f:
             prefix = f.read(_PREFIX.size)
             if not _MAGIC.startswith(prefix[: len(_MAGIC)]):
@@ -1156,6 +1185,51 @@ def _check_match(
         raise DatabaseError(f"{path} holds {header.get('descriptor')!r} descriptors, expected {descriptor!r}")
     if dim is not None and header.get("dim") != dim:
         raise DatabaseError(f"{path} holds {header.get('dim')}-d descriptors, expected {dim}-d")
+
+
+def _resolve_target(path: Path) -> Path:
+    """``path`` with symbolic links followed: a save through a link replaces its target (the
+    link stays a link), and a dangling link names the file to create."""
+    return Path(os.path.realpath(path)) if path.is_symlink() else path
+
+
+def _require_regular(path: Path, st: os.stat_result) -> None:
+    """Refuse a database path that is not a regular file (a FIFO would hang a read)."""
+    if stat.S_ISREG(st.st_mode):
+        return
+    kind = ("a directory" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode)
+            else "a socket" if stat.S_ISSOCK(st.st_mode) else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode)
+            else "not a regular file")
+    raise DatabaseError(f"database path {path} is {kind}, not a regular file")
+
+
+def open_database(cfg: Any, backend: Any, log: Any = None) -> DescriptorDatabase:
+    """The database a ``RecognizerConfig`` asks for: loaded from ``database_path`` when that
+    file exists (checked against the back end's model, descriptor and dim), else a new one.
+
+    The config applies to a loaded map: its exclusion windows replace the file's, and a map
+    saved with another ``index`` is rebuilt into the configured one (its next save writes
+    that). ``log(line)`` hears about each such change.
+    """
+    say = log or (lambda line: None)
+    path = Path(cfg.database_path) if cfg.database_path else None
+    if path is None or not (path.exists() or path.is_symlink()):
+        return DescriptorDatabase(
+            backend.dim, index=cfg.index, exclude_recent_s=cfg.exclude_recent_s,
+            exclude_recent_frames=cfg.exclude_recent_frames, model_sha256=backend.model_sha256,
+            descriptor=backend.name, sensor=backend.sensor.name,
+        )
+    db = DescriptorDatabase.load(path, expected_model_sha256=backend.model_sha256,
+                                 expected_descriptor=backend.name, expected_dim=backend.dim)
+    for name in ("exclude_recent_s", "exclude_recent_frames"):
+        saved, wanted = getattr(db, name), getattr(cfg, name)
+        if saved != wanted:
+            say(f"{path}: {name} {wanted} from the config replaces the map's {saved}")
+            setattr(db, name, type(saved)(wanted))
+    if db.index_type != cfg.index:
+        say(f"{path}: rebuilding the map's {db.index_type} index as {cfg.index} (the config's index)")
+        db = db.with_index(cfg.index)
+    return db
 
 
 def _remove_stale_temps(path: Path) -> None:

@@ -63,8 +63,15 @@ def cloud_from_msg(msg: Any, intensity_field: str | None = "intensity") -> Cloud
     height, width = int(msg.height), int(msg.width)
     point_step, row_step = int(msg.point_step), int(msg.row_step)
     order = ">" if bool(msg.is_bigendian) else "<"
+    for name, value in (("height", height), ("width", width), ("row_step", row_step)):
+        if value < 0:  # rclpy refuses these (unsigned fields); other message objects may not
+            raise ValueError(f"PointCloud2 {name} must not be negative, got {value}")
     if point_step <= 0:
         raise ValueError(f"PointCloud2 point_step must be positive, got {point_step}")
+    names_seen = [f.name for f in msg.fields]
+    duplicates = sorted({n for n in names_seen if names_seen.count(n) > 1})
+    if duplicates:
+        raise ValueError(f"PointCloud2 defines field {duplicates[0]!r} more than once (fields: {names_seen})")
     by_name = {f.name: f for f in msg.fields}
     for axis in ("x", "y", "z"):
         if axis not in by_name:

@@ -26,6 +26,7 @@ __all__ = [
     "EPS_IT",
     "rotate_z",
     "input_views",
+    "azimuth_signature",
 ]
 
 #: Covariance regularisation of the geometric NDT statistics (m^2), SPEC 3.
@@ -322,7 +323,9 @@ class _Cells:
             wide = _scratch.get("cells_sum", self.n, np.float64)
             np.copyto(wide, weights)
             weights = wide
-        return np.bincount(self.cid, weights, self.size)
+        sums = np.bincount(self.cid, weights, self.size)
+        # numpy gives int64 zeros for empty weights (a cloud with no point in the grid)
+        return sums if sums.dtype == np.float64 else sums.astype(np.float64)
 
 
 # Fixed monotonic maps of the raw NDT statistics to [0, 1] (raw=False). Entropy bounds: the
@@ -479,3 +482,41 @@ def _check_points(xyz: np.ndarray, intensity: np.ndarray) -> tuple[np.ndarray, n
     if intensity.shape != (xyz.shape[0],):
         raise ValueError(f"intensity must be ({xyz.shape[0]},), got {intensity.shape}")
     return xyz, intensity
+
+
+def azimuth_signature(
+    xyz: np.ndarray, cfg: SensorConfig, width: int | None = None, statistic: str = "mean"
+) -> np.ndarray:
+    """One byte per azimuth column: the column's mean (or max) horizontal range, ``(W,) uint8``.
+
+    The compact view the yaw between two scans is found from (``verification``): columns as
+    both network views (``W = width``, default ``cfg.width``); points outside
+    ``[min_range, max_range)`` are ignored; an empty column is 0. The range is quantised
+    linearly, 255 = ``cfg.max_range``.
+    """
+    pts = np.asarray(xyz)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise ValueError(f"xyz must be an (N, 3) array of points, got shape {pts.shape}")
+    w = cfg.width if width is None else int(width)
+    if w <= 0:
+        raise ValueError(f"signature width must be positive, got {w}")
+    if statistic not in ("mean", "max"):
+        raise ValueError(f"statistic must be 'mean' or 'max', got {statistic!r}")
+    # float32 is ample for one byte per column, and numpy's float32 maths is vectorised.
+    x, y, z = (np.ascontiguousarray(pts[:, i], dtype=np.float32) for i in range(3))
+    rho2 = x * x
+    rho2 += y * y
+    r2 = z * z
+    r2 += rho2
+    with np.errstate(invalid="ignore"):
+        keep = (r2 >= np.float32(cfg.min_range) ** 2) & (rho2 < np.float32(cfg.max_range) ** 2)
+    keep = np.flatnonzero(keep)  # NaN coordinates fail both comparisons
+    rho = np.sqrt(rho2[keep]).astype(np.float64)
+    u = _columns(x[keep], y[keep], w).astype(np.intp)
+    if statistic == "mean":
+        count = np.bincount(u, minlength=w)
+        sig = np.bincount(u, weights=rho, minlength=w) / np.maximum(count, 1)
+    else:
+        sig = np.zeros(w)
+        np.maximum.at(sig, u, rho)
+    return np.clip(np.rint(sig * (255.0 / cfg.max_range)), 0, 255).astype(np.uint8)

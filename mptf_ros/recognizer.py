@@ -1,10 +1,21 @@
 """The transport-free core: cloud -> descriptor -> database query -> loop candidates -> insert.
 
-The ROS node and ``mptf replay`` both feed :class:`PlaceRecognizer` one decoded cloud at a
-time (with the LiDAR pose when odometry is known); it decides whether the cloud is a keyframe,
-describes it with the configured back end, queries the descriptor database, reranks and
-thresholds the matches, optionally verifies them with GICP, and (in ``mapping`` mode) inserts
-the keyframe. No ROS import here (a test checks it).
+The ROS node, ``mptf replay`` and ``mptf slam`` all feed :class:`PlaceRecognizer` one decoded
+cloud at a time (with the LiDAR pose when odometry is known). The work is split in two steps
+so a live node can run them in two threads:
+
+1. :meth:`PlaceRecognizer.describe` (the critical path, per cloud): the cloud gate (sparse and
+   degenerate clouds are skipped and counted), the keyframe policy, the back end's descriptor,
+   the database query, rerank and threshold, and (in ``mapping`` mode) the insert. It returns
+   a :class:`Keyframe` holding the accepted matches, or ``None``.
+2. :meth:`PlaceRecognizer.verify` (off the critical path, in keyframe order): stores the
+   keyframe's cloud for later checks and registers its matches with GICP, returning the loop
+   candidates that passed.
+
+:meth:`PlaceRecognizer.process` runs both in a row. Verification of keyframe k needs only
+k's cloud and the clouds of its matches, which are older than the exclusion window, so the
+candidates are the same whether the two steps run in a row or in two threads. No ROS import
+here (a test checks it).
 """
 
 from __future__ import annotations
@@ -17,12 +28,13 @@ from typing import Any
 
 import numpy as np
 
-from mptf_ros.backends import Backend, make_backend
+from mptf_ros.backends import Backend
+from mptf_ros.gate import DEGENERATE, SPARSE, CloudGate, GateResult
 from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.pointcloud import Cloud
 from mptf_ros.poses import invert, pose_from_xyzrpy, quat_from_matrix
 
-__all__ = ["PlaceRecognizer", "RecognizerStats", "RecognizerError"]
+__all__ = ["PlaceRecognizer", "RecognizerStats", "RecognizerError", "Keyframe", "KeyframePolicy"]
 
 NAN = math.nan
 
@@ -37,6 +49,7 @@ class RecognizerStats:
 
     clouds: int = 0
     skipped_sparse: int = 0
+    skipped_degenerate: int = 0
     not_keyframe: int = 0
     keyframes: int = 0
     inserted: int = 0
@@ -44,6 +57,7 @@ class RecognizerStats:
     candidates: int = 0
     rejected_by_threshold: int = 0
     rejected_by_verification: int = 0
+    rejected_degenerate_registration: int = 0
     unverified: int = 0
     last_ms: dict[str, float] = field(default_factory=dict)
 
@@ -51,149 +65,159 @@ class RecognizerStats:
         return asdict(self)
 
 
+class KeyframePolicy:
+    """Every ``every_n``-th usable cloud, or, when poses are given and ``distance > 0``, the
+    first cloud after travelling ``distance`` metres."""
+
+    def __init__(self, every_n: int = 1, distance: float = 0.0) -> None:
+        if every_n < 1 or not (math.isfinite(distance) and distance >= 0):
+            raise RecognizerError(f"need keyframe_every_n >= 1 and keyframe_distance >= 0, got {every_n}, {distance}")
+        self.every_n = int(every_n)
+        self.distance = float(distance)
+        self._usable = 0
+        self._last_position: np.ndarray | None = None
+
+    def __call__(self, pose: np.ndarray | None) -> bool:
+        """Whether the next usable cloud is a keyframe (updates the policy's state)."""
+        self._usable += 1
+        if pose is not None and self.distance > 0:
+            position = np.asarray(pose, dtype=np.float64)[:3, 3]
+            if self._last_position is not None and np.linalg.norm(position - self._last_position) < self.distance:
+                return False
+            self._last_position = position
+            return True
+        return (self._usable - 1) % self.every_n == 0
+
+
+@dataclass
+class Keyframe:
+    """A described keyframe on its way to publication: what the critical path found.
+
+    ``matches``: ``(database Match, distance, yaw)`` under the threshold, best first, at most
+    as many as will be verified or published. ``inserted``: it went into the database
+    (mapping mode), so its cloud must be stored for later checks.
+    """
+
+    id: int
+    cloud: Cloud
+    pose: np.ndarray | None
+    matches: list[tuple[Any, float, float]]
+    inserted: bool
+    ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def stamp_s(self) -> float:
+        return self.cloud.stamp_s
+
+
 class PlaceRecognizer:
     """Loop-candidate detection over a stream of clouds.
 
-    ``backend``: a :mod:`mptf_ros.backends` back end. ``database``: a
-    ``DescriptorDatabase`` of that back end (a new in-memory one when ``None``). ``mode``:
-    ``mapping`` (query, then insert) or ``localization`` (query only). ``distance_threshold``
-    ``None`` = the back end's default. Keyframes: every ``keyframe_every_n``-th usable cloud,
-    or, when poses are given and ``keyframe_distance > 0``, after travelling that far.
-    ``verifier``: a ``verification.Verifier`` to register candidates (``None``: yaw only, pose
-    and fitness NaN); with it only the best ``max_verified`` candidates are registered, and
-    those under the verifier's ``min_fitness`` are dropped. ``lidar_to_base``: 4x4 LiDAR pose in the base frame; candidate poses are
-    expressed in the base frame.
+    ``backend``: a :mod:`mptf_ros.backends` back end; ``database``: a ``DescriptorDatabase``
+    of that back end; ``verifier``: a ``verification.Verifier`` (``None``: yaw only, pose and
+    fitness NaN); ``mode``: ``mapping`` (query, then insert) or ``localization`` (query
+    only). At most ``top_k`` candidates under ``distance_threshold`` (``None`` = the back
+    end's default) are kept, and with a verifier only the best ``max_verified`` are
+    registered. ``lidar_to_base``: the LiDAR's 4x4 pose in the base frame; candidate poses
+    are expressed in the base frame.
     """
 
     def __init__(
         self,
         backend: Backend,
-        database: Any = None,
+        database: Any,
+        verifier: Any = None,
         *,
         mode: str = "mapping",
         top_k: int = 5,
         distance_threshold: float | None = None,
-        min_points: int = 1000,
-        keyframe_every_n: int = 1,
-        keyframe_distance: float = 0.0,
-        exclude_recent_s: float = 30.0,
-        exclude_recent_frames: int = 50,
-        index: str = "flat",
-        verifier: Any = None,
         max_verified: int = 2,
+        keyframes: KeyframePolicy | None = None,
+        gate: CloudGate | None = None,
         lidar_to_base: np.ndarray | None = None,
     ) -> None:
         if mode not in ("mapping", "localization"):
             raise RecognizerError(f"mode must be mapping or localization, got {mode!r}")
-        if top_k < 1 or keyframe_every_n < 1 or min_points < 0 or keyframe_distance < 0:
-            raise RecognizerError("need top_k >= 1, keyframe_every_n >= 1, min_points >= 0, keyframe_distance >= 0")
-        self.backend = backend
-        if database is None:
-            from mptf_ros.database import DescriptorDatabase
-
-            database = DescriptorDatabase(
-                backend.dim,
-                index=index,
-                exclude_recent_s=exclude_recent_s,
-                exclude_recent_frames=exclude_recent_frames,
-                model_sha256=backend.model_sha256,
-                descriptor=backend.name,
-                sensor=backend.sensor.name,
-            )
+        if top_k < 1 or max_verified < 1:
+            raise RecognizerError(f"need top_k >= 1 and max_verified >= 1, got {top_k}, {max_verified}")
         if mode == "localization" and len(database) == 0:
             raise RecognizerError("localization mode needs a map: load a database with entries (database_path)")
+        self.backend = backend
         self.database = database
+        self.verifier = verifier
         self.mode = mode
         self.top_k = int(top_k)
         self.distance_threshold = (
             float(backend.default_distance_threshold) if distance_threshold is None else float(distance_threshold)
         )
-        self.min_points = int(min_points)
-        self.keyframe_every_n = int(keyframe_every_n)
-        self.keyframe_distance = float(keyframe_distance)
-        self.verifier = verifier
         self.max_verified = int(max_verified)
+        self.keyframes = keyframes or KeyframePolicy()
+        self.gate = gate or CloudGate(min_range=backend.sensor.min_range, max_range=backend.sensor.max_range)
         self.lidar_to_base = np.eye(4) if lidar_to_base is None else np.asarray(lidar_to_base, dtype=np.float64)
         self._base_from_lidar_inv = invert(self.lidar_to_base)
         self.stats = RecognizerStats()
+        #: the id of the last keyframe ``describe`` made (None when the last cloud was none)
         self.last_keyframe_id: int | None = None
-        self._usable = 0
-        self._last_kf_position: np.ndarray | None = None
+        #: the gate's verdict on the last cloud
+        self.last_gate: GateResult | None = None
         self._local_id = int(database.next_keyframe_id)
 
     @classmethod
-    def from_config(cls, cfg: Any) -> PlaceRecognizer:
+    def from_config(cls, cfg: Any, log: Any = None) -> PlaceRecognizer:
         """Build from a ``config.RecognizerConfig``: the back end, the database (loaded from
-        ``database_path`` when that file exists) and the verifier."""
-        backend = make_backend(cfg)
-        database = None
-        if cfg.database_path and Path(cfg.database_path).exists():
-            from mptf_ros.database import DescriptorDatabase
+        ``database_path`` when that file exists; ``log(line)`` hears how the config changed a
+        loaded map), the verifier and the gate."""
+        from mptf_ros.backends import make_backend
+        from mptf_ros.database import open_database
 
-            database = DescriptorDatabase.load(
-                cfg.database_path,
-                expected_model_sha256=backend.model_sha256,
-                expected_descriptor=backend.name,
-                expected_dim=backend.dim,
-            )
+        backend = make_backend(cfg)
+        database = open_database(cfg, backend, log)
         verifier = None
         if cfg.verification.icp:
             from mptf_ros.verification import Verifier
 
-            v = cfg.verification
-            verifier = Verifier(
-                inlier_distance=v.inlier_distance,
-                min_fitness=v.min_fitness,
-                voxel_size=v.voxel_size,
-                max_clouds_in_memory=v.max_clouds_in_memory,
-                min_range=backend.sensor.min_range,
-                max_range=backend.sensor.max_range,
-            )
+            verifier = Verifier.from_config(cfg.verification, backend.sensor)
+        gate = CloudGate(cfg.min_points, cfg.min_extent, cfg.min_occupied_cells,
+                         backend.sensor.min_range, backend.sensor.max_range)
         return cls(
             backend,
             database,
+            verifier,
             mode=cfg.mode,
             top_k=cfg.top_k,
             distance_threshold=cfg.threshold,
-            min_points=cfg.min_points,
-            keyframe_every_n=cfg.keyframe_every_n,
-            keyframe_distance=cfg.keyframe_distance,
-            exclude_recent_s=cfg.exclude_recent_s,
-            exclude_recent_frames=cfg.exclude_recent_frames,
-            index=cfg.index,
-            verifier=verifier,
             max_verified=cfg.verification.max_candidates,
+            keyframes=KeyframePolicy(cfg.keyframe_every_n, cfg.keyframe_distance),
+            gate=gate,
             lidar_to_base=pose_from_xyzrpy(cfg.lidar_to_base),
         )
 
     # ------------------------------------------------------------------------------------
 
-    def is_keyframe(self, pose: np.ndarray | None) -> bool:
-        """Keyframe policy for the next usable cloud (updates the policy's state)."""
-        self._usable += 1
-        if pose is not None and self.keyframe_distance > 0:
-            position = np.asarray(pose, dtype=np.float64)[:3, 3]
-            if self._last_kf_position is not None and np.linalg.norm(position - self._last_kf_position) < self.keyframe_distance:
-                return False
-            self._last_kf_position = position
-            return True
-        return (self._usable - 1) % self.keyframe_every_n == 0
-
     def process(self, cloud: Cloud, pose: np.ndarray | None = None) -> list[LoopCandidate]:
-        """Handle one cloud; return its loop candidates (best first, maybe none).
+        """Handle one cloud end to end; return its loop candidates (best first, maybe none)."""
+        keyframe = self.describe(cloud, pose)
+        return [] if keyframe is None else self.verify(keyframe)
+
+    def describe(self, cloud: Cloud, pose: np.ndarray | None = None) -> Keyframe | None:
+        """The critical path of one cloud: gate, keyframe policy, descriptor, query, insert.
 
         ``pose``: the LiDAR's 4x4 pose in the odometry frame at the cloud's stamp, or ``None``.
-        Clouds under ``min_points`` points are counted and skipped; clouds that are not
-        keyframes are skipped.
+        Returns the :class:`Keyframe` (its matches still to verify), or ``None`` for a cloud
+        that is skipped (sparse, degenerate) or not a keyframe.
         """
         self.stats.clouds += 1
         self.last_keyframe_id = None
-        if len(cloud) < self.min_points:
+        self.last_gate = self.gate.check(cloud)
+        if self.last_gate.reason == SPARSE:
             self.stats.skipped_sparse += 1
-            return []
-        if not self.is_keyframe(pose):
+            return None
+        if self.last_gate.reason == DEGENERATE:
+            self.stats.skipped_degenerate += 1
+            return None
+        if not self.keyframes(pose):
             self.stats.not_keyframe += 1
-            return []
+            return None
         self.stats.keyframes += 1
         ms: dict[str, float] = {}
         t0 = time.perf_counter()
@@ -203,7 +227,6 @@ class PlaceRecognizer:
         t2 = time.perf_counter()
         ms["projection"], ms["descriptor"] = (t1 - t0) * 1e3, (t2 - t1) * 1e3
         stamp = cloud.stamp_s
-        query_id = int(self.database.next_keyframe_id) if self.mode == "mapping" else self._local_id
         matches = []
         if len(self.database):
             # localization: the map is another session whose clock may overlap ours
@@ -211,50 +234,69 @@ class PlaceRecognizer:
                 descriptor, stamp, k=self.backend.search_k(self.top_k), exclude=self.mode == "mapping"
             )
         ranked = self.backend.rerank(descriptor, signature, matches)
-        t3 = time.perf_counter()
-        ms["query"] = (t3 - t2) * 1e3
         limit = self.top_k if self.verifier is None else min(self.top_k, self.max_verified)
         accepted = [r for r in ranked if r[1] < self.distance_threshold][:limit]
         self.stats.rejected_by_threshold += min(len(ranked), limit) - len(accepted)
-        candidates = self._candidates(cloud, query_id, accepted)
-        t4 = time.perf_counter()
-        ms["verify"] = (t4 - t3) * 1e3
+        t3 = time.perf_counter()
+        ms["query"] = (t3 - t2) * 1e3
         if self.mode == "mapping":
-            new_id = self.database.add(descriptor, stamp, pose=pose, signature=signature)
-            if self.verifier is not None:
-                self.verifier.add_cloud(new_id, cloud.xyz)
+            keyframe_id = int(self.database.add(descriptor, stamp, pose=pose, signature=signature))
             self.stats.inserted += 1
-            self.last_keyframe_id = int(new_id)
         else:
+            keyframe_id = self._local_id
             self._local_id += 1
-            self.last_keyframe_id = query_id
-        ms["insert"] = (time.perf_counter() - t4) * 1e3
+        ms["insert"] = (time.perf_counter() - t3) * 1e3
+        self.last_keyframe_id = keyframe_id
         self.stats.last_ms = ms
+        return Keyframe(keyframe_id, cloud, pose, accepted, self.mode == "mapping", ms)
+
+    def verify(self, keyframe: Keyframe) -> list[LoopCandidate]:
+        """Store the keyframe's cloud and check its matches: the candidates that pass."""
+        t0 = time.perf_counter()
+        out: list[LoopCandidate] = []
+        query = None
+        if self.verifier is not None:
+            if keyframe.inserted:
+                query = self.verifier.add_cloud(keyframe.id, keyframe.cloud.xyz)
+            elif keyframe.matches:
+                query = self.verifier.prepare(self.verifier.downsample(keyframe.cloud.xyz))
+        for match, distance, yaw in keyframe.matches:
+            T, fitness = None, NAN
+            if query is not None and match.keyframe_id in self.verifier:
+                result = self.verifier.check(query, match.keyframe_id, yaw if math.isfinite(yaw) else 0.0)
+                if not result.accepted:
+                    self.stats.rejected_by_verification += 1
+                    self.stats.rejected_degenerate_registration += result.reason == "degenerate"
+                    continue
+                T, fitness, yaw = result.T, result.fitness, result.yaw
+            elif self.verifier is not None:
+                self.stats.unverified += 1
+            out.append(self._candidate(keyframe, match, distance, yaw, T, fitness))
+        keyframe.ms["verify"] = (time.perf_counter() - t0) * 1e3
+        self._count(out)
+        return out
+
+    def unverified(self, keyframe: Keyframe) -> list[LoopCandidate]:
+        """The keyframe's matches as candidates without a check (NaN pose and fitness); its
+        cloud is still stored (not prepared) so later keyframes can be checked against it."""
+        if self.verifier is not None and keyframe.inserted:
+            self.verifier.store_cloud(keyframe.id, keyframe.cloud.xyz)
+        out = [self._candidate(keyframe, m, d, y, None, NAN) for m, d, y in keyframe.matches]
+        self.stats.unverified += len(out)
+        self._count(out)
+        return out
+
+    def store_only(self, keyframe: Keyframe) -> None:
+        """Drop the keyframe's matches unpublished, but store its cloud for later checks."""
+        if self.verifier is not None and keyframe.inserted:
+            self.verifier.store_cloud(keyframe.id, keyframe.cloud.xyz)
+
+    def _count(self, candidates: list[LoopCandidate]) -> None:
         if candidates:
             self.stats.keyframes_with_candidates += 1
             self.stats.candidates += len(candidates)
-        return candidates
 
-    def _candidates(self, cloud: Cloud, query_id: int, ranked: list[tuple[Any, float, float]]) -> list[LoopCandidate]:
-        out: list[LoopCandidate] = []
-        query_down = None
-        for match, distance, yaw in ranked:
-            T, fitness = None, NAN
-            if self.verifier is not None and match.keyframe_id in self.verifier:
-                if query_down is None:
-                    query_down = self.verifier.downsample(cloud.xyz)
-                y0 = yaw if math.isfinite(yaw) else 0.0
-                T, fitness = self.verifier.register(query_down, self.verifier.cloud(match.keyframe_id), y0)
-                if fitness < self.verifier.min_fitness:
-                    self.stats.rejected_by_verification += 1
-                    continue
-                yaw = math.atan2(T[1, 0], T[0, 0])
-            elif self.verifier is not None:
-                self.stats.unverified += 1
-            out.append(self._candidate(cloud.stamp_s, query_id, match, distance, yaw, T, fitness))
-        return out
-
-    def _candidate(self, stamp: float, query_id: int, match: Any, distance: float, yaw: float,
+    def _candidate(self, keyframe: Keyframe, match: Any, distance: float, yaw: float,
                    T: np.ndarray | None, fitness: float) -> LoopCandidate:
         if T is None:
             x = y = z = qx = qy = qz = qw = NAN
@@ -263,13 +305,13 @@ class PlaceRecognizer:
             x, y, z = (float(v) for v in Tb[:3, 3])
             qx, qy, qz, qw = quat_from_matrix(Tb[:3, :3])
         return LoopCandidate(
-            query_stamp=float(stamp), match_stamp=float(match.stamp_s), query_id=int(query_id),
+            query_stamp=float(keyframe.stamp_s), match_stamp=float(match.stamp_s), query_id=int(keyframe.id),
             match_id=int(match.keyframe_id), distance=float(distance), yaw=float(yaw),
             x=x, y=y, z=z, qx=qx, qy=qy, qz=qz, qw=qw, fitness=float(fitness),
         )
 
     def save_database(self, path: str | Path) -> Path:
-        """Write the database atomically to ``path``."""
+        """Write the database atomically to ``path`` (through a symbolic link to its target)."""
         self.database.save(path)
         return Path(path)
 

@@ -31,7 +31,7 @@ from mptf_ros.config import RecognizerConfig, render_yaml
 from mptf_ros.loop_candidates import FIELDS, LoopCandidate
 from mptf_ros.pointcloud import Cloud, cloud_from_msg
 from mptf_ros.poses import PoseBuffer, pose_from_xyzquat, pose_from_xyzrpy
-from mptf_ros.recognizer import PlaceRecognizer
+from mptf_ros.recognizer import Keyframe, PlaceRecognizer
 
 __all__ = ["ReplayError", "BagClouds", "ReplayResult", "replay", "evaluate", "write_results", "CANDIDATES_TOPIC"]
 
@@ -145,6 +145,34 @@ class ReplayResult:
     out_dir: Path | None = None
 
 
+class _Collector:
+    """Gathers what the recognizer produced, keyframe by keyframe (in keyframe order)."""
+
+    def __init__(self, base_from_lidar: np.ndarray) -> None:
+        self.result = ReplayResult()
+        self.frames: list[tuple[int, list[LoopCandidate]]] = []
+        self.odometry: list[tuple[float, np.ndarray]] = []  # base-frame poses, as the candidates are
+        self.critical_ms: list[float] = []
+        self.verify_ms: list[float] = []
+        self.base_from_lidar = base_from_lidar
+
+    def __call__(self, keyframe: Keyframe, cands: list[LoopCandidate], verified: bool, poses: Any) -> None:
+        odom, gt = poses
+        where = gt if gt is not None else odom
+        self.result.keyframes.append((keyframe.id, keyframe.stamp_s, None if where is None else where[:3, 3].copy()))
+        ms = keyframe.ms
+        self.critical_ms.append(sum(v for k, v in ms.items() if k != "verify"))
+        if "verify" in ms:
+            self.verify_ms.append(ms["verify"])
+        if cands:
+            self.result.candidates += cands
+            self.frames.append((keyframe.cloud.stamp_ns, cands))
+
+    def pose(self, stamp_s: float, odom: np.ndarray | None) -> None:
+        if odom is not None:
+            self.odometry.append((stamp_s, odom @ self.base_from_lidar))
+
+
 def replay(
     bag: str | Path,
     cfg: RecognizerConfig,
@@ -156,37 +184,41 @@ def replay(
     radius: float = 9.0,
     progress: bool = True,
     recognizer: PlaceRecognizer | None = None,
+    rate: float | None = None,
+    log: Callable[[str], Any] | None = None,
 ) -> ReplayResult:
     """Replay ``bag`` through a recognizer built from ``cfg`` and write the results folder
     (when ``out_dir`` is given). Odometry poses feed the keyframe policy; ground truth (or the
-    odometry when there is none) grades the candidates."""
+    odometry when there is none) grades the candidates.
+
+    ``rate`` None: every cloud is processed in turn (describe, then verify). ``rate`` R > 0:
+    the clouds are handed over at R times the bag's pace to the node's own pipeline
+    (:class:`~mptf_ros.live.LivePipeline`: the newest cloud wins, verification in its own
+    thread with a bounded queue), so the dropped clouds and the candidate latency are what the
+    node would see live. A cloud that cannot be processed is skipped and counted
+    (``failed_clouds``); in mapping mode with ``database_path`` set the map is saved
+    atomically at the end.
+    """
+    if rate is not None and not (math.isfinite(rate) and rate > 0):
+        raise ReplayError(f"--rate must be a positive number, got {rate}")
     source = BagClouds(bag, topic, odom_topic or cfg.odom_topic or None, gt_topic, cfg.intensity_field or None,
                        cfg.odom_tolerance_s, cfg.lidar_to_base)
-    rec = recognizer or PlaceRecognizer.from_config(cfg)
-    result = ReplayResult()
-    frames: list[tuple[int, list[LoopCandidate]]] = []
-    odometry: list[tuple[float, np.ndarray]] = []  # base-frame poses, as the candidates are
-    base_from_lidar = np.linalg.inv(source.lidar_to_base)
-    total_ms: list[float] = []
-    started = time.perf_counter()
+    rec = recognizer or PlaceRecognizer.from_config(cfg, log)
+    collect = _Collector(np.linalg.inv(source.lidar_to_base))
     iterator: Any = source
     if progress:
         from tqdm import tqdm
 
         iterator = tqdm(source, total=len(source), unit="cloud", desc="replay", dynamic_ncols=True)
-    for cloud, odom, gt in iterator:
-        t0 = time.perf_counter()
-        cands = rec.process(cloud, odom)
-        if odom is not None:
-            odometry.append((cloud.stamp_s, odom @ base_from_lidar))
-        if rec.last_keyframe_id is not None:
-            total_ms.append((time.perf_counter() - t0) * 1e3)
-            where = gt if gt is not None else odom
-            result.keyframes.append((rec.last_keyframe_id, cloud.stamp_s, None if where is None else where[:3, 3].copy()))
-        if cands:
-            result.candidates += cands
-            frames.append((cloud.stamp_ns, cands))
+    started = time.perf_counter()
+    live: dict[str, Any] = {}
+    failures: list[str] = []
+    if rate is None:
+        failed = _replay_in_turn(rec, iterator, collect, failures)
+    else:
+        failed, live = _replay_paced(rec, iterator, collect, cfg, rate, failures)
     elapsed = time.perf_counter() - started
+    result = collect.result
     stats = rec.stats.to_dict()
     stats.pop("last_ms", None)
     summary: dict[str, Any] = {
@@ -195,34 +227,97 @@ def replay(
         "odom_topic": source.odom_topic,
         "ground_truth_topic": source.gt_topic,
         "descriptor": rec.backend.name,
+        "sensor": rec.backend.sensor.name,
         "model_sha256": rec.backend.model_sha256,
         "distance_threshold": rec.distance_threshold,
+        "rate": rate,
         "clouds_in_bag": len(source),
         "malformed_clouds": source.bad,
+        "failed_clouds": failed,
         **stats,
+        **live,
         "database_size": len(rec.database),
         "seconds": round(elapsed, 3),
-        "keyframe_ms_median": round(float(np.median(total_ms)), 3) if total_ms else None,
-        "keyframe_ms_p95": round(float(np.percentile(total_ms, 95)), 3) if total_ms else None,
+        **_percentiles("critical_path_ms", collect.critical_ms),
+        **_percentiles("verify_ms", collect.verify_ms),
+        **_percentiles("keyframe_ms", [a + b for a, b in zip(collect.critical_ms, collect.verify_ms)]
+                       if collect.verify_ms else collect.critical_ms),
     }
     if source.errors:
         summary["malformed_examples"] = source.errors
+    if failures:
+        summary["failure_examples"] = failures
     if rec.mode == "mapping":
         summary["evaluation"] = evaluate(result.keyframes, result.candidates, radius, cfg.exclude_recent_s,
                                          cfg.exclude_recent_frames, "ground_truth" if source.gt_topic else "odometry")
     else:
         summary["evaluation"] = None  # matches are in another session's map
+    if cfg.database_path and rec.mode == "mapping":
+        rec.save_database(cfg.database_path)  # atomic; a failure raises: a map is never lost silently
+        summary["database_saved"] = str(cfg.database_path)
     result.summary = summary
     if out_dir is not None:
-        result.out_dir = write_results(Path(out_dir), result, cfg)
-        if odometry and any(c.has_pose for c in result.candidates):
-            summary["optimized_trajectory"] = str(write_optimized_trajectory(result.out_dir, odometry, result.candidates))
-            (result.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        if collect.odometry and any(c.has_pose for c in result.candidates):
+            summary["optimized_trajectory"] = str(write_optimized_trajectory(out, collect.odometry, result.candidates))
         if output_bag:
-            write_candidates_bag(result.out_dir / "candidates_bag", frames)
-            summary["output_bag"] = str(result.out_dir / "candidates_bag")
-            (result.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+            write_candidates_bag(out / "candidates_bag", collect.frames)
+            summary["output_bag"] = str(out / "candidates_bag")
+        result.out_dir = write_results(out, result, cfg)
+    if recognizer is None:
+        rec.close()
     return result
+
+
+def _replay_in_turn(rec: PlaceRecognizer, clouds: Any, collect: _Collector, failures: list[str]) -> int:
+    """Every cloud through describe and verify, one after the other; returns the failures."""
+    failed = 0
+    for cloud, odom, gt in clouds:
+        collect.pose(cloud.stamp_s, odom)
+        try:
+            keyframe = rec.describe(cloud, odom)
+            if keyframe is not None:
+                collect(keyframe, rec.verify(keyframe), True, (odom, gt))
+        except Exception as err:  # noqa: BLE001 - skip and count the cloud, like the node
+            failed += 1
+            if len(failures) < 10:
+                failures.append(f"cloud at {cloud.stamp_s:.3f} s: {type(err).__name__}: {err}")
+    return failed
+
+
+def _replay_paced(rec: PlaceRecognizer, clouds: Any, collect: _Collector, cfg: RecognizerConfig, rate: float,
+                  failures: list[str]) -> tuple[int, dict[str, Any]]:
+    """The clouds handed to the node's pipeline at ``rate`` times the bag's pace."""
+    from mptf_ros.live import LivePipeline
+
+    def warn(text: str) -> None:
+        if text.startswith(("processing", "verifying")) and len(failures) < 10:
+            failures.append(text)
+
+    pipeline = LivePipeline(rec, lambda item: item, collect, queue_size=cfg.verification.queue_size,
+                            on_overflow=cfg.verification.on_overflow, warn=warn).start()
+    wall0 = stamp0 = None
+    for cloud, odom, gt in clouds:
+        collect.pose(cloud.stamp_s, odom)
+        if wall0 is None:
+            wall0, stamp0 = time.monotonic(), cloud.stamp_s
+        delay = wall0 + (cloud.stamp_s - stamp0) / rate - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        pipeline.submit((cloud, odom, (odom, gt)))
+    pipeline.stop(drain=True, timeout=600.0)
+    p = pipeline.counters.to_dict()
+    live = {"dropped_clouds": p["dropped"], "verification_dropped": p["verification_dropped"],
+            "published_unverified": p["published_unverified"], "verification_queue_peak": p["queue_peak"],
+            "latency_ms_median": p["latency_ms_median"], "latency_ms_p95": p["latency_ms_p95"]}
+    return p["failed"], live
+
+
+def _percentiles(name: str, values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {f"{name}_median": None, f"{name}_p95": None}
+    return {f"{name}_median": round(float(np.median(values)), 3), f"{name}_p95": round(float(np.percentile(values, 95)), 3)}
 
 
 def write_optimized_trajectory(out: Path, odometry: list[tuple[float, np.ndarray]], candidates: list[LoopCandidate]) -> Path:
@@ -291,12 +386,11 @@ def write_results(out: Path, result: ReplayResult, cfg: RecognizerConfig) -> Pat
         w.writerow(FIELDS)
         for c in result.candidates:
             w.writerow([_csv_value(getattr(c, f)) for f in FIELDS])
-    (out / "summary.json").write_text(json.dumps(result.summary, indent=2) + "\n")
     (out / "config.yaml").write_text(render_yaml(cfg, ros=False))
     if result.keyframes and all(p is not None for _, _, p in result.keyframes):
         plot_trajectory(out / "trajectory.png", result, float((result.summary.get("evaluation") or {}).get("radius_m", 9.0)))
         result.summary["plot"] = str(out / "trajectory.png")
-        (out / "summary.json").write_text(json.dumps(result.summary, indent=2) + "\n")
+    (out / "summary.json").write_text(json.dumps(result.summary, indent=2) + "\n")
     return out
 
 
@@ -392,9 +486,17 @@ def print_summary(summary: dict[str, Any], echo: Callable[[str], Any] = print) -
     """The few lines a user reads after a replay."""
     echo(f"{summary['descriptor']}: {summary['clouds']} clouds, {summary['keyframes']} keyframes, "
          f"{summary['candidates']} candidates on {summary['keyframes_with_candidates']} keyframes "
-         f"(skipped: {summary['skipped_sparse']} sparse, {summary['malformed_clouds']} malformed)")
+         f"(skipped: {summary['skipped_sparse']} sparse, {summary['skipped_degenerate']} degenerate, "
+         f"{summary['malformed_clouds']} malformed, {summary['failed_clouds']} failed)")
     if summary.get("keyframe_ms_median") is not None:
-        echo(f"per keyframe: {summary['keyframe_ms_median']:.1f} ms median, {summary['keyframe_ms_p95']:.1f} ms p95")
+        echo(f"per keyframe: {summary['keyframe_ms_median']:.1f} ms median, {summary['keyframe_ms_p95']:.1f} ms p95 "
+             f"(critical path {summary['critical_path_ms_median']:.1f} / {summary['critical_path_ms_p95']:.1f} ms)")
+    if summary.get("rate") is not None:
+        lat = summary.get("latency_ms_median")
+        echo(f"at {summary['rate']:g}x the bag's pace: {summary['dropped_clouds']} clouds dropped, "
+             f"{summary['verification_dropped']} keyframes' candidates dropped unverified, "
+             f"{summary['published_unverified']} published unverified; candidate latency "
+             + ("n/a" if lat is None else f"{lat:.0f} ms median, {summary['latency_ms_p95']:.0f} ms p95"))
     ev = summary.get("evaluation")
     if ev:
         fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
@@ -403,3 +505,5 @@ def print_summary(summary: dict[str, Any], echo: Callable[[str], Any] = print) -
              f"{ev['keyframes_with_revisit']} keyframes with a revisit)")
     elif ev is None and summary.get("ground_truth_topic") is None and summary.get("odom_topic") is None:
         echo("no poses in the bag (give --odom-topic or --gt-topic): precision and recall not computed")
+    if summary.get("database_saved"):
+        echo(f"map saved to {summary['database_saved']} ({summary['database_size']} keyframes)")

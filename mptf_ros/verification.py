@@ -3,16 +3,23 @@
 A descriptor match only says "these places look alike". Before a candidate reaches the pose
 graph it is checked here:
 
-1. ``azimuth_signature`` keeps one byte per azimuth column (the mean horizontal range of the
-   column, quantised to 0..255 over ``[0, max_range]``), small enough to live in the descriptor
-   database. ``yaw_from_signatures`` finds the circular shift between two signatures with an
-   FFT cross-correlation and refines the peak to a fraction of a column (parabola through the
-   peak and its two neighbours).
-2. ``refine`` / ``Verifier.verify`` register the voxel-downsampled query cloud onto the match
-   cloud with small_gicp (GICP), starting from that yaw and zero translation, and score the
-   result by its *fitness*: the share of query points with a match point within
-   ``inlier_distance`` after registration. A candidate is accepted when the fitness reaches
-   ``min_fitness``.
+1. ``yaw_from_signatures`` finds the circular shift between two azimuth signatures
+   (``projection.azimuth_signature``: one byte per column, small enough to live in the
+   descriptor database) with an FFT cross-correlation and refines the peak to a fraction of a
+   column (parabola through the peak and its two neighbours).
+2. :class:`Verifier` registers the voxel-downsampled query cloud onto the match cloud with
+   small_gicp (GICP), starting from that yaw and zero translation, and accepts the pair only
+   when (a) the *fitness*, the share of query points with a match point within
+   ``inlier_distance`` after registration, reaches ``min_fitness`` and (b) the registration
+   is *constrained*: the weakest direction of the translation part of the GICP Hessian, per
+   inlier, reaches ``min_constraint``. Two look-alike straight streets fit each other well
+   while sliding along the street: fitness alone cannot tell, the Hessian can.
+
+Every keyframe cloud is prepared once (downsampled, covariances, KD-trees at two resolutions:
+most of the cost of a check) when it is added, and the prepared clouds are cached by memory
+size. A check runs coarse to fine: GICP on clouds of twice the voxel size first (it converges
+from further away, at a third of the cost), where a wrong candidate is rejected early when
+its fitness stays low, then a few fine iterations.
 
 Conventions (SPEC 3 and 6): the yaw is the rotation that takes the query scan onto the match
 scan (``match ~= Rz(yaw) @ query`` for a pure rotation); ``T_match_query`` maps query points
@@ -22,27 +29,38 @@ into the match frame. Rotating a cloud by +theta moves its columns by ``-theta *
 from __future__ import annotations
 
 import math
-import shutil
-import tempfile
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from mptf_ros.projection import SensorConfig, _columns
+from mptf_ros.cloud_store import CloudStoreError, KeyframeCloudStore
+from mptf_ros.config import VerificationConfig as _DEFAULTS
+from mptf_ros.projection import SensorConfig, azimuth_signature
+
+if TYPE_CHECKING:
+    from mptf_ros.config import VerificationConfig as VerificationConfigT
 
 __all__ = [
     "VerificationError",
     "VerificationResult",
+    "PreparedCloud",
     "Verifier",
     "azimuth_signature",
     "yaw_from_signatures",
     "relative_yaw",
     "refine",
     "yaw_matrix",
+    "REASONS",
 ]
+
+#: Why a check ended the way it did (``VerificationResult.reason``).
+REASONS = ("accepted", "low_fitness", "early_reject", "degenerate", "too_few_points")
+
+#: Bytes a prepared cloud costs per point in small_gicp (4 + 16 doubles) plus its KD-tree.
+PREPARED_BYTES_PER_POINT = 192
 
 
 class VerificationError(RuntimeError):
@@ -51,11 +69,16 @@ class VerificationError(RuntimeError):
 
 @dataclass(frozen=True)
 class VerificationResult:
-    """Outcome of one check: ``T`` (4x4, T_match_query), ``fitness`` in [0, 1], ``accepted``."""
+    """Outcome of one check: ``T`` (4x4, T_match_query), ``fitness`` in [0, 1], ``accepted``,
+    ``reason`` (one of :data:`REASONS`), GICP ``iterations`` and ``constraint`` (the weakest
+    translation direction of the Hessian per inlier; NaN where not computed)."""
 
     T: np.ndarray
     fitness: float
     accepted: bool
+    reason: str = "accepted"
+    iterations: int = 0
+    constraint: float = math.nan
 
     @property
     def yaw(self) -> float:
@@ -84,41 +107,6 @@ def yaw_matrix(yaw: float) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- yaw
-
-
-def azimuth_signature(
-    xyz: np.ndarray, cfg: SensorConfig, width: int | None = None, statistic: str = "mean"
-) -> np.ndarray:
-    """One byte per azimuth column: the column's mean (or max) horizontal range, ``(W,) uint8``.
-
-    Columns follow SPEC 3 (``projection.azimuth_columns``) with ``W = width`` (default
-    ``cfg.width``); points outside ``[min_range, max_range)`` are ignored; an empty column is 0.
-    The range is quantised linearly, 255 = ``cfg.max_range``.
-    """
-    pts = _check_xyz(xyz)
-    w = cfg.width if width is None else int(width)
-    if w <= 0:
-        raise ValueError(f"signature width must be positive, got {w}")
-    if statistic not in ("mean", "max"):
-        raise ValueError(f"statistic must be 'mean' or 'max', got {statistic!r}")
-    # float32 is ample for one byte per column, and numpy's float32 maths is vectorised.
-    x, y, z = (np.ascontiguousarray(pts[:, i], dtype=np.float32) for i in range(3))
-    rho2 = x * x
-    rho2 += y * y
-    r2 = z * z
-    r2 += rho2
-    with np.errstate(invalid="ignore"):
-        keep = (r2 >= np.float32(cfg.min_range) ** 2) & (rho2 < np.float32(cfg.max_range) ** 2)
-    keep = np.flatnonzero(keep)  # NaN coordinates fail both comparisons
-    rho = np.sqrt(rho2[keep]).astype(np.float64)
-    u = _columns(x[keep], y[keep], w).astype(np.intp)
-    if statistic == "mean":
-        count = np.bincount(u, minlength=w)
-        sig = np.bincount(u, weights=rho, minlength=w) / np.maximum(count, 1)
-    else:
-        sig = np.zeros(w)
-        np.maximum.at(sig, u, rho)
-    return np.clip(np.rint(sig * (255.0 / cfg.max_range)), 0, 255).astype(np.uint8)
 
 
 def yaw_from_signatures(sig_query: np.ndarray, sig_match: np.ndarray) -> float:
@@ -158,28 +146,78 @@ def relative_yaw(
 
 # --------------------------------------------------------------------------- GICP
 
+#: GICP stops when an iteration moves less than this (1 cm, 0.2 degrees): ample for a loop
+#: factor, and half the iterations of small_gicp's defaults (1 mm, 0.1 degrees).
+TRANSLATION_EPSILON = 0.01
+ROTATION_EPSILON = math.radians(0.2)
+
+
+class _Level:
+    """One resolution of a prepared cloud: small_gicp points with covariances and a KD-tree."""
+
+    __slots__ = ("points", "cloud", "tree")
+
+    def __init__(self, points: np.ndarray, cloud: Any, tree: Any) -> None:
+        self.points, self.cloud, self.tree = points, cloud, tree
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+class PreparedCloud:
+    """A keyframe cloud ready for GICP at two resolutions: ``fine`` (the voxel size) and
+    ``coarse`` (twice it), each with covariances and a KD-tree."""
+
+    __slots__ = ("fine", "coarse")
+
+    def __init__(self, fine: _Level, coarse: _Level) -> None:
+        self.fine, self.coarse = fine, coarse
+
+    def __len__(self) -> int:
+        return len(self.fine)
+
+    @property
+    def points(self) -> np.ndarray:
+        return self.fine.points
+
+    @property
+    def nbytes(self) -> int:
+        return (len(self.fine) + len(self.coarse)) * PREPARED_BYTES_PER_POINT
+
 
 class Verifier:
-    """GICP verification of loop candidates against stored, downsampled keyframe clouds.
+    """GICP verification of loop candidates against stored keyframe clouds.
 
-    Keyframe clouds are voxel-downsampled on ``add_cloud``; the newest
-    ``max_clouds_in_memory`` stay in memory (least recently used go first), older ones are
-    written as ``.npy`` files to ``cache_dir`` (a private temporary folder when empty, removed
-    by ``close``) and read back when a candidate needs them.
+    ``add_cloud(id, xyz)`` downsamples, stores and prepares a keyframe and returns the
+    prepared cloud, which is what a query is checked with; ``check(query, match_id, yaw0)``
+    registers a prepared query onto a stored keyframe. The downsampled clouds live in a
+    :class:`~mptf_ros.cloud_store.KeyframeCloudStore` (``max_clouds_in_memory`` in memory,
+    up to ``max_clouds_on_disk`` spilled under ``cache_root``); the prepared ones in an LRU of
+    at most ``prepared_cache_mb``.
 
-    GICP starts from the candidate's yaw and zero translation, which converges for places a
-    few metres apart; ``search_radius`` (m) adds a coarse search over initial translations for
-    candidates up to about that far apart, at the cost of one coarse GICP per grid point.
+    A check is coarse to fine: GICP on clouds of twice the voxel size (correspondences and
+    inliers twice as far) for at most ``coarse_iterations``, which converges from a few metres
+    further than the fine clouds alone and at a third of the cost; a pair whose coarse
+    fitness is under ``coarse_min_fitness`` is rejected there (``early_reject``); otherwise
+    the fine GICP refines it for at most ``fine_iterations`` and the fitness and constraint
+    rules decide. GICP starts from the candidate's yaw and zero translation; ``search_radius``
+    (m) adds a search over initial translations for candidates up to about that far apart, at
+    the cost of one coarse GICP per grid point.
     """
 
     def __init__(
         self,
-        inlier_distance: float = 0.5,
-        min_fitness: float = 0.5,
-        voxel_size: float = 0.5,
-        max_iterations: int = 50,
-        max_clouds_in_memory: int = 1000,
-        cache_dir: str | Path | None = None,
+        inlier_distance: float = _DEFAULTS.inlier_distance,
+        min_fitness: float = _DEFAULTS.min_fitness,
+        voxel_size: float = _DEFAULTS.voxel_size,
+        min_constraint: float = _DEFAULTS.min_constraint,
+        coarse_iterations: int = _DEFAULTS.coarse_iterations,
+        coarse_min_fitness: float = _DEFAULTS.coarse_min_fitness,
+        fine_iterations: int = _DEFAULTS.fine_iterations,
+        max_clouds_in_memory: int = _DEFAULTS.max_clouds_in_memory,
+        max_clouds_on_disk: int = _DEFAULTS.max_clouds_on_disk,
+        cache_root: str | Path | None = None,
+        prepared_cache_mb: float = _DEFAULTS.prepared_cache_mb,
         max_correspondence_distance: float = 1.0,
         min_range: float = 1.0,
         max_range: float = 80.0,
@@ -188,14 +226,18 @@ class Verifier:
         search_radius: float = 0.0,
         search_step: float = 4.0,
     ) -> None:
+        finite = (inlier_distance, voxel_size, max_correspondence_distance, coarse_min_fitness, min_constraint,
+                  prepared_cache_mb)
+        if not all(math.isfinite(v) for v in finite):
+            raise ValueError("verification distances, fitness and cache sizes must be finite numbers")
         if inlier_distance <= 0 or voxel_size <= 0 or max_correspondence_distance <= 0:
             raise ValueError("inlier_distance, voxel_size and max_correspondence_distance must be positive")
-        if not 0.0 <= min_fitness <= 1.0:
-            raise ValueError(f"min_fitness must lie in [0, 1], got {min_fitness}")
-        if max_iterations < 1 or max_clouds_in_memory < 0 or num_neighbors < 5 or num_threads < 1:
-            raise ValueError(
-                "need max_iterations >= 1, max_clouds_in_memory >= 0, num_neighbors >= 5, num_threads >= 1"
-            )
+        if not 0.0 <= min_fitness <= 1.0 or not 0.0 <= coarse_min_fitness <= 1.0:
+            raise ValueError(f"min_fitness and coarse_min_fitness must lie in [0, 1], got {min_fitness}, {coarse_min_fitness}")
+        if coarse_iterations < 0 or fine_iterations < 1 or num_neighbors < 5 or num_threads < 1:
+            raise ValueError("need coarse_iterations >= 0, fine_iterations >= 1, num_neighbors >= 5, num_threads >= 1")
+        if min_constraint < 0 or prepared_cache_mb < 0:
+            raise ValueError(f"need min_constraint >= 0 and prepared_cache_mb >= 0, got {min_constraint}, {prepared_cache_mb}")
         if search_radius < 0 or search_step <= 0:
             raise ValueError(f"need search_radius >= 0 and search_step > 0, got {search_radius}, {search_step}")
         if not 0.0 <= min_range < max_range:
@@ -203,8 +245,10 @@ class Verifier:
         self.inlier_distance = float(inlier_distance)
         self.min_fitness = float(min_fitness)
         self.voxel_size = float(voxel_size)
-        self.max_iterations = int(max_iterations)
-        self.max_clouds_in_memory = int(max_clouds_in_memory)
+        self.min_constraint = float(min_constraint)
+        self.coarse_iterations = int(coarse_iterations)
+        self.coarse_min_fitness = float(coarse_min_fitness)
+        self.fine_iterations = int(fine_iterations)
         self.max_correspondence_distance = float(max_correspondence_distance)
         self.min_range = float(min_range)
         self.max_range = float(max_range)
@@ -212,36 +256,39 @@ class Verifier:
         self.num_threads = int(num_threads)
         self.search_radius = float(search_radius)
         self.search_step = float(search_step)
-        self._cache_dir = Path(cache_dir) if cache_dir else None
-        self._own_cache_dir = False
-        self._memory: OrderedDict[int, np.ndarray] = OrderedDict()
-        self._on_disk: dict[int, Path] = {}
+        self.store = KeyframeCloudStore(max_clouds_in_memory, max_clouds_on_disk, cache_root)
+        self.prepared_cache_bytes = int(prepared_cache_mb * 1e6)
+        self._prepared: OrderedDict[int, PreparedCloud] = OrderedDict()
+        self._prepared_bytes = 0
+        #: clouds prepared again because they had left the prepared cache
+        self.prepared_misses = 0
 
     @classmethod
-    def from_config(cls, config: dict[str, Any]) -> Verifier:
-        """Build from a dict of constructor arguments (e.g. the ``verification`` YAML section)."""
-        import inspect
+    def from_config(cls, cfg: VerificationConfigT, sensor: SensorConfig) -> Verifier:
+        """From the ``verification`` section of the config and the sensor's range limits."""
+        return cls(
+            inlier_distance=cfg.inlier_distance, min_fitness=cfg.min_fitness, voxel_size=cfg.voxel_size,
+            min_constraint=cfg.min_constraint, coarse_iterations=cfg.coarse_iterations,
+            coarse_min_fitness=cfg.coarse_min_fitness, fine_iterations=cfg.fine_iterations,
+            max_clouds_in_memory=cfg.max_clouds_in_memory, max_clouds_on_disk=cfg.max_clouds_on_disk,
+            cache_root=cfg.cache_dir or None, prepared_cache_mb=cfg.prepared_cache_mb,
+            min_range=sensor.min_range, max_range=sensor.max_range,
+        )
 
-        known = set(inspect.signature(cls.__init__).parameters) - {"self"}
-        unknown = set(config) - known
-        if unknown:
-            raise ValueError(f"unknown verification settings {sorted(unknown)}; known: {sorted(known)}")
-        return cls(**config)
-
-    # -- keyframe store -------------------------------------------------------------------
+    # -- keyframes ------------------------------------------------------------------------
 
     def __len__(self) -> int:
-        return len(self._memory) + len(self._on_disk)
+        return len(self.store)
 
     def __contains__(self, keyframe_id: object) -> bool:
-        return keyframe_id in self._memory or keyframe_id in self._on_disk
+        return keyframe_id in self.store
 
     @property
     def in_memory(self) -> int:
-        """Number of keyframe clouds held in memory (the rest are on disk)."""
-        return len(self._memory)
+        """Number of downsampled keyframe clouds held in memory (the rest are on disk)."""
+        return self.store.in_memory
 
-    def downsample(self, xyz: np.ndarray) -> np.ndarray:
+    def downsample(self, xyz: np.ndarray, voxel_size: float | None = None) -> np.ndarray:
         """Points within ``[min_range, max_range)``, voxel-downsampled: ``(M, 3) float32``."""
         import small_gicp
 
@@ -250,151 +297,165 @@ class Verifier:
         pts = pts[np.isfinite(r) & (r >= self.min_range) & (r < self.max_range)]
         if len(pts) == 0:
             return np.zeros((0, 3), dtype=np.float32)
-        down = small_gicp.voxelgrid_sampling(np.ascontiguousarray(pts), self.voxel_size)
+        down = small_gicp.voxelgrid_sampling(np.ascontiguousarray(pts), voxel_size or self.voxel_size)
         return np.asarray(down.points())[:, :3].astype(np.float32)
 
-    def add_cloud(self, keyframe_id: int, xyz: np.ndarray) -> None:
-        """Store the downsampled cloud of keyframe ``keyframe_id`` (replacing an older one)."""
+    def prepare(self, points: np.ndarray) -> PreparedCloud:
+        """Both resolutions of already downsampled ``points``, with covariances and KD-trees
+        (the expensive step of a check: done once per keyframe while it stays cached)."""
+        import small_gicp
+
+        fine = np.ascontiguousarray(points, dtype=np.float64)
+        coarse = fine
+        if len(fine):
+            coarse = np.asarray(small_gicp.voxelgrid_sampling(fine, 2.0 * self.voxel_size).points())[:, :3]
+        return PreparedCloud(self._level(fine), self._level(np.ascontiguousarray(coarse)))
+
+    def _level(self, pts: np.ndarray) -> _Level:
+        import small_gicp
+
+        cloud = small_gicp.PointCloud(pts)
+        tree = small_gicp.KdTree(cloud, num_threads=self.num_threads)
+        if len(pts) >= self.num_neighbors:
+            small_gicp.estimate_covariances(cloud, tree, self.num_neighbors, self.num_threads)
+        return _Level(pts, cloud, tree)
+
+    def add_cloud(self, keyframe_id: int, xyz: np.ndarray) -> PreparedCloud:
+        """Downsample, store and prepare the cloud of ``keyframe_id``; returns it prepared."""
         key = int(keyframe_id)
-        self._forget(key)
-        self._memory[key] = self.downsample(xyz)
-        self._spill()
+        down = self.downsample(xyz)
+        self.store.add(key, down)
+        prepared = self.prepare(down)
+        self._cache(key, prepared)
+        return prepared
+
+    def store_cloud(self, keyframe_id: int, xyz: np.ndarray) -> None:
+        """Downsample and store the cloud of ``keyframe_id`` without preparing it (cheap: for
+        keyframes whose own check is skipped; prepared when a later query matches them)."""
+        self.store.add(int(keyframe_id), self.downsample(xyz))
 
     def cloud(self, keyframe_id: int) -> np.ndarray:
         """The stored downsampled cloud of ``keyframe_id`` (read back from disk if spilled)."""
-        key = int(keyframe_id)
-        if key in self._memory:
-            self._memory.move_to_end(key)
-            return self._memory[key]
-        path = self._on_disk.get(key)
-        if path is None:
-            raise VerificationError(f"no cloud stored for keyframe {key}")
         try:
-            pts = np.load(path)
-        except OSError as err:
-            raise VerificationError(f"cannot read the cached cloud of keyframe {key} from {path}") from err
-        if self.max_clouds_in_memory > 0:
-            del self._on_disk[key]
-            path.unlink(missing_ok=True)
-            self._memory[key] = pts
-            self._spill()
-        return pts
+            return self.store.get(int(keyframe_id))
+        except KeyError:
+            raise VerificationError(f"no cloud stored for keyframe {int(keyframe_id)}") from None
+        except CloudStoreError as err:
+            raise VerificationError(str(err)) from err
+
+    def prepared(self, keyframe_id: int) -> PreparedCloud:
+        """The prepared cloud of a stored keyframe (from the cache, else prepared again)."""
+        key = int(keyframe_id)
+        hit = self._prepared.get(key)
+        if hit is not None:
+            self._prepared.move_to_end(key)
+            return hit
+        prepared = self.prepare(self.cloud(key))
+        self.prepared_misses += 1
+        self._cache(key, prepared)
+        return prepared
+
+    def _cache(self, key: int, prepared: PreparedCloud) -> None:
+        old = self._prepared.pop(key, None)
+        if old is not None:
+            self._prepared_bytes -= old.nbytes
+        if prepared.nbytes > self.prepared_cache_bytes:
+            return
+        self._prepared[key] = prepared
+        self._prepared_bytes += prepared.nbytes
+        while self._prepared_bytes > self.prepared_cache_bytes:
+            _, dropped = self._prepared.popitem(last=False)
+            self._prepared_bytes -= dropped.nbytes
 
     def close(self) -> None:
-        """Drop every stored cloud; remove the cache folder when it was created here."""
-        self._memory.clear()
-        for path in self._on_disk.values():
-            path.unlink(missing_ok=True)
-        self._on_disk.clear()
-        if self._own_cache_dir and self._cache_dir is not None:
-            shutil.rmtree(self._cache_dir, ignore_errors=True)
-            self._cache_dir, self._own_cache_dir = None, False
+        """Drop every stored cloud and remove the spill folder."""
+        self._prepared.clear()
+        self._prepared_bytes = 0
+        self.store.close()
 
-    def __del__(self) -> None:
-        try:
-            self.close()
-        except Exception:  # noqa: BLE001 - never raise from a finaliser
-            pass
+    # -- checks ---------------------------------------------------------------------------
 
-    def _forget(self, key: int) -> None:
-        self._memory.pop(key, None)
-        path = self._on_disk.pop(key, None)
-        if path is not None:
-            path.unlink(missing_ok=True)
-
-    def _spill(self) -> None:
-        while len(self._memory) > self.max_clouds_in_memory:
-            key, pts = self._memory.popitem(last=False)
-            folder = self._folder()
-            path = folder / f"keyframe_{key}.npy"
-            try:
-                np.save(path, pts)
-            except OSError as err:
-                raise VerificationError(f"cannot write the cloud of keyframe {key} to {folder}") from err
-            self._on_disk[key] = path
-
-    def _folder(self) -> Path:
-        if self._cache_dir is None:
-            self._cache_dir = Path(tempfile.mkdtemp(prefix="mptf_keyframes_"))
-            self._own_cache_dir = True
-        self._cache_dir.mkdir(parents=True, exist_ok=True)
-        return self._cache_dir
-
-    # -- registration ---------------------------------------------------------------------
+    def check(self, query: PreparedCloud, match_id: int, yaw0: float = 0.0) -> VerificationResult:
+        """Register a prepared query onto stored keyframe ``match_id`` from ``Rz(yaw0)``."""
+        return self._align(query, self.prepared(match_id), yaw0)
 
     def verify(self, query: int | np.ndarray, match_id: int, yaw0: float = 0.0) -> VerificationResult:
         """Register ``query`` (a stored keyframe id or raw points) onto keyframe ``match_id``."""
-        query_pts = self.cloud(query) if isinstance(query, (int, np.integer)) else self.downsample(query)
-        T, fitness = self.register(query_pts, self.cloud(match_id), yaw0)
-        return VerificationResult(T=T, fitness=fitness, accepted=fitness >= self.min_fitness)
+        if isinstance(query, (int, np.integer)):
+            prepared = self.prepared(int(query))
+        else:
+            prepared = self.prepare(self.downsample(query))
+        return self.check(prepared, match_id, yaw0)
 
     def register(self, query_down: np.ndarray, match_down: np.ndarray, yaw0: float = 0.0) -> tuple[np.ndarray, float]:
-        """GICP of two already downsampled clouds from ``Rz(yaw0)``: ``(T_match_query, fitness)``.
+        """GICP of two already downsampled clouds from ``Rz(yaw0)``: ``(T_match_query, fitness)``
+        (the fitness whatever the acceptance rules say; see :meth:`check` for those)."""
+        result = self._align(self.prepare(query_down), self.prepare(match_down), yaw0, reject=False)
+        return result.T, result.fitness
 
-        With ``search_radius > 0`` a coarse GICP (voxels twice as large) is first started from a
-        grid of translations (``search_step`` apart, within ``search_radius``) and the fine
-        registration starts from the coarse result with the best fitness.
-        """
+    def _align(self, source: PreparedCloud, target: PreparedCloud, yaw0: float, reject: bool = True) -> VerificationResult:
+        """Coarse, then fine GICP from ``Rz(yaw0)``; fitness and constraint. ``reject=False``:
+        the whole registration whatever the coarse fitness."""
         if not math.isfinite(yaw0):
             raise ValueError(f"yaw0 must be finite, got {yaw0}")
         init = yaw_matrix(yaw0)
-        if len(query_down) < self.num_neighbors or len(match_down) < self.num_neighbors:
+        if len(source) < self.num_neighbors or len(target) < self.num_neighbors:
             # Too few points to estimate covariances: nothing to verify, never accept.
-            return init, 0.0
-        if self.search_radius > 0:
-            init = self._coarse_search(query_down, match_down, init)
-        source, _ = self._prepare(query_down)
-        target, target_tree = self._prepare(match_down)
-        return self._gicp(source, query_down, target, target_tree, init, 1.0, self.max_iterations)
+            return VerificationResult(init, 0.0, False, "too_few_points")
+        iterations = 0
+        coarse = len(source.coarse) >= self.num_neighbors and len(target.coarse) >= self.num_neighbors
+        if coarse and self.search_radius > 0:
+            init = self._search_start(source.coarse, target.coarse, init)
+        if coarse and self.coarse_iterations > 0:
+            result = self._gicp(source.coarse, target.coarse, init, 2.0, self.coarse_iterations)
+            iterations += int(result.iterations)
+            T = np.asarray(result.T_target_source, dtype=np.float64)
+            if np.all(np.isfinite(T)):
+                fitness = self._fitness(source.coarse, target.coarse, T, 2.0)
+                if reject and fitness < self.coarse_min_fitness:
+                    return VerificationResult(T, fitness, False, "early_reject", iterations)
+                init = T
+        result = self._gicp(source.fine, target.fine, init, 1.0, self.fine_iterations)
+        iterations += int(result.iterations)
+        T = np.asarray(result.T_target_source, dtype=np.float64)
+        if not np.all(np.isfinite(T)):
+            return VerificationResult(init, 0.0, False, "low_fitness", iterations)
+        fitness = self._fitness(source.fine, target.fine, T, 1.0)
+        if fitness < self.min_fitness:
+            return VerificationResult(T, fitness, False, "low_fitness", iterations)
+        constraint = translation_constraint(np.asarray(result.H), int(result.num_inliers))
+        if constraint < self.min_constraint:
+            return VerificationResult(T, fitness, False, "degenerate", iterations, constraint)
+        return VerificationResult(T, fitness, True, "accepted", iterations, constraint)
 
-    def _prepare(self, points: np.ndarray) -> tuple[Any, Any]:
-        import small_gicp
-
-        cloud = small_gicp.PointCloud(np.ascontiguousarray(points, dtype=np.float64))
-        tree = small_gicp.KdTree(cloud, num_threads=self.num_threads)
-        small_gicp.estimate_covariances(cloud, tree, self.num_neighbors, self.num_threads)
-        return cloud, tree
-
-    def _gicp(
-        self, source: Any, source_pts: np.ndarray, target: Any, target_tree: Any, init: np.ndarray, scale: float, iterations: int
-    ) -> tuple[np.ndarray, float]:
-        """One GICP run from ``init``; distances scaled by ``scale``. Returns (T, fitness)."""
+    def _gicp(self, source: _Level, target: _Level, init: np.ndarray, scale: float, iterations: int) -> Any:
         import small_gicp
 
         try:
-            result = small_gicp.align(
-                target,
-                source,
-                target_tree,
+            return small_gicp.align(
+                target.cloud,
+                source.cloud,
+                target.tree,
                 init_T_target_source=init,
                 registration_type="GICP",
                 max_correspondence_distance=self.max_correspondence_distance * scale,
                 num_threads=self.num_threads,
                 max_iterations=iterations,
+                translation_epsilon=TRANSLATION_EPSILON,
+                rotation_epsilon=ROTATION_EPSILON,
             )
         except RuntimeError as err:
             raise VerificationError(f"GICP failed: {err}") from err
-        T = np.asarray(result.T_target_source, dtype=np.float64)
-        if not np.all(np.isfinite(T)):
-            return init, 0.0
-        moved = np.asarray(source_pts, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
-        _, sq_dist = target_tree.batch_nearest_neighbor_search(moved, num_threads=self.num_threads)
-        fitness = float(np.mean(np.asarray(sq_dist) <= (self.inlier_distance * scale) ** 2))
-        return T, fitness
 
-    def _coarse_search(self, query_down: np.ndarray, match_down: np.ndarray, init: np.ndarray) -> np.ndarray:
-        """Best coarse alignment over a grid of initial translations (the yaw of ``init`` kept)."""
-        import small_gicp
+    def _fitness(self, source: _Level, target: _Level, T: np.ndarray, scale: float) -> float:
+        """Share of ``source`` points within ``inlier_distance * scale`` of a target point."""
+        moved = source.points @ T[:3, :3].T + T[:3, 3]
+        _, sq_dist = target.tree.batch_nearest_neighbor_search(moved, num_threads=self.num_threads)
+        return float(np.mean(np.asarray(sq_dist) <= (self.inlier_distance * scale) ** 2))
 
-        def coarse(points: np.ndarray) -> np.ndarray:
-            down = small_gicp.voxelgrid_sampling(np.ascontiguousarray(points, dtype=np.float64), 2.0 * self.voxel_size)
-            return np.asarray(down.points())[:, :3]
-
-        q, m = coarse(query_down), coarse(match_down)
-        if len(q) < self.num_neighbors or len(m) < self.num_neighbors:
-            return init
-        source, _ = self._prepare(q)
-        target, target_tree = self._prepare(m)
+    def _search_start(self, source: _Level, target: _Level, init: np.ndarray) -> np.ndarray:
+        """The best coarse alignment over a grid of initial translations (the yaw of ``init``
+        kept): a start for candidates further apart than GICP converges from."""
         n = int(self.search_radius // self.search_step)
         offsets = [
             (i * self.search_step, j * self.search_step)
@@ -406,10 +467,29 @@ class Verifier:
         for dx, dy in offsets:
             start = init.copy()
             start[:2, 3] += (dx, dy)
-            T, fitness = self._gicp(source, q, target, target_tree, start, 2.0, min(self.max_iterations, 20))
+            result = self._gicp(source, target, start, 2.0, max(self.coarse_iterations, 1))
+            T = np.asarray(result.T_target_source, dtype=np.float64)
+            if not np.all(np.isfinite(T)):
+                continue
+            fitness = self._fitness(source, target, T, 2.0)
             if fitness > best_fitness:
                 best, best_fitness = T, fitness
         return best
+
+
+def translation_constraint(H: np.ndarray, inliers: int) -> float:
+    """How well a registration pins the translation down: the smallest eigenvalue of the
+    translation block of the GICP Hessian (the rotation marginalised out: its Schur
+    complement), per inlier. Small when the scene slides along some direction (a straight
+    street of walls and ground, a tunnel); 0 without inliers."""
+    if inliers <= 0 or H.shape != (6, 6) or not np.all(np.isfinite(H)):
+        return 0.0
+    Hrr, Hrt, Htt = H[:3, :3], H[:3, 3:], H[3:, 3:]
+    try:
+        schur = Htt - Hrt.T @ np.linalg.solve(Hrr, Hrt)
+    except np.linalg.LinAlgError:
+        return 0.0
+    return max(0.0, float(np.linalg.eigvalsh(0.5 * (schur + schur.T))[0])) / inliers
 
 
 def refine(
@@ -419,5 +499,5 @@ def refine(
 
     ``verifier`` supplies the settings (voxel size, inlier distance, ...); default ``Verifier()``.
     """
-    v = verifier if verifier is not None else Verifier(max_clouds_in_memory=0)
+    v = verifier if verifier is not None else Verifier(max_clouds_in_memory=0, max_clouds_on_disk=0)
     return v.register(v.downsample(xyz_query), v.downsample(xyz_match), yaw0)

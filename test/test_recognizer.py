@@ -80,9 +80,10 @@ def drive() -> tuple[list[Cloud], list[np.ndarray]]:
 
 
 def sc_recognizer(**kw) -> PlaceRecognizer:  # noqa: ANN003
+    """A Scan Context recognizer without verification, from the config (settings as keywords)."""
     kw.setdefault("exclude_recent_s", 20.0)
     kw.setdefault("exclude_recent_frames", 10)
-    return PlaceRecognizer(ScanContextBackend(), **kw)
+    return PlaceRecognizer.from_config(RecognizerConfig(descriptor="scan_context", verification={"icp": False}, **kw))
 
 
 # --------------------------------------------------------------------------- behaviour
@@ -179,9 +180,17 @@ def test_gicp_verification_fills_the_pose(drive) -> None:  # noqa: ANN001
 
 
 def test_bad_settings_are_refused(tmp_path: Path) -> None:
+    from mptf_ros.database import DescriptorDatabase
+
+    backend = ScanContextBackend()
+    empty = DescriptorDatabase(backend.dim, descriptor=backend.name)
     with pytest.raises(RecognizerError, match="localization"):
-        sc_recognizer(mode="localization")
+        PlaceRecognizer(backend, empty, mode="localization")
     with pytest.raises(RecognizerError, match="mode"):
+        PlaceRecognizer(backend, empty, mode="slam")
+    with pytest.raises(ValueError, match="localization"):
+        sc_recognizer(mode="localization")  # the same through the config: no map to localise in
+    with pytest.raises(ValueError, match="mode must be one of mapping, localization"):
         sc_recognizer(mode="slam")
     with pytest.raises(ValueError, match="descriptor"):
         RecognizerConfig(descriptor="pointnetvlad")

@@ -200,12 +200,12 @@ def test_fitness_matches_a_brute_force_count(rng: np.random.Generator) -> None:
 
 
 def test_verifier_spills_clouds_to_disk_beyond_its_cap(tmp_path: Path, rng: np.random.Generator) -> None:
-    verifier = Verifier(max_clouds_in_memory=2, cache_dir=tmp_path / "cache", voxel_size=0.5)
+    verifier = Verifier(max_clouds_in_memory=2, cache_root=tmp_path / "cache", voxel_size=0.5)
     clouds = {k: rng.uniform(-20, 20, (3000, 3)).astype(np.float32) for k in range(5)}
     for k, xyz in clouds.items():
         verifier.add_cloud(k, xyz)
     assert len(verifier) == 5 and verifier.in_memory == 2
-    assert len(list((tmp_path / "cache").glob("*.npy"))) == 3
+    assert len(list((tmp_path / "cache").glob("*/*.npy"))) == 3
     for k, xyz in clouds.items():
         np.testing.assert_array_equal(verifier.cloud(k), verifier.downsample(xyz))
     assert verifier.in_memory == 2 and len(verifier) == 5
@@ -214,14 +214,17 @@ def test_verifier_spills_clouds_to_disk_beyond_its_cap(tmp_path: Path, rng: np.r
     with pytest.raises(VerificationError, match="keyframe 99"):
         verifier.cloud(99)
     verifier.close()
-    assert not list((tmp_path / "cache").glob("*.npy"))
+    assert not list((tmp_path / "cache").glob("*/*.npy"))
 
 
 def test_verifier_from_config_and_bad_settings() -> None:
-    v = Verifier.from_config({"inlier_distance": 0.8, "min_fitness": 0.3, "voxel_size": 1.0})
+    from mptf_ros.config import config_from_dict
+
+    cfg = config_from_dict({"verification": {"inlier_distance": 0.8, "min_fitness": 0.3, "voxel_size": 1.0}})
+    v = Verifier.from_config(cfg.verification, SensorConfig.kitti())
     assert (v.inlier_distance, v.min_fitness, v.voxel_size) == (0.8, 0.3, 1.0)
     with pytest.raises(ValueError, match="unknown verification settings"):
-        Verifier.from_config({"inlier": 1.0})
+        config_from_dict({"verification": {"inlier": 1.0}})
     with pytest.raises(ValueError, match="min_fitness"):
         Verifier(min_fitness=1.5)
     with pytest.raises(ValueError, match="yaw0"):

@@ -44,6 +44,8 @@ def replay_cmd(
     sensor: Optional[str] = typer.Option(None, "--sensor", help="sensor preset: nuscenes | kitti | nclt"),
     output_bag: bool = typer.Option(False, "--output-bag", help="also write OUT/candidates_bag with /mptf/loop_candidates"),
     radius: float = typer.Option(9.0, "--radius", help="metres: a top-1 match this close to the query is a true loop"),
+    rate: Optional[float] = typer.Option(None, "--rate", help="hand the clouds over at this multiple of the bag's pace "
+                                         "through the node's live pipeline (drops, latency); default: every cloud in turn"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
 ) -> None:
     """Replay a bag through the place recognizer and write candidates.csv, summary.json,
@@ -54,14 +56,17 @@ def replay_cmd(
       mptf replay demo_out/demo_bag --descriptor scan_context --out replay_out
 
       mptf replay drive.mcap --model models/mptf_synthetic.pt --odom-topic /odom --output-bag
+
+      mptf replay drive.mcap --rate 1   # as the live node would see it: dropped clouds, latency
     """
     from mptf_ros.backends import BackendError
     from mptf_ros.replay import ReplayError, print_summary, replay
 
     try:
         cfg = _config(config, descriptor, model, sensor)
-        result = replay(bag, cfg, out, topic, odom_topic, gt_topic, output_bag, radius, progress)
-    except (BackendError, ReplayError, ValueError) as err:
+        result = replay(bag, cfg, out, topic, odom_topic, gt_topic, output_bag, radius, progress, rate=rate,
+                        log=typer.echo)
+    except (BackendError, ReplayError, ValueError, OSError) as err:
         typer.echo(f"error: {err}", err=True)
         raise typer.Exit(2) from err
     print_summary(result.summary, typer.echo)

@@ -1,14 +1,17 @@
 """The ``place_recognizer`` node: PointCloud2 in, loop candidates out (SPEC 7).
 
-A thin rclpy shell around :class:`mptf_ros.recognizer.PlaceRecognizer` (the same core that
-``mptf replay`` drives). The subscription callback only keeps the newest cloud in a one-slot
-buffer (a replaced cloud is counted as dropped), so a slow back end never queues clouds
-without bound; a worker thread decodes, describes and publishes. Parameters are the fields of
-``mptf_ros.config.RecognizerConfig`` with the same names (``config/place_recognizer.yaml``).
+A thin rclpy shell around :class:`mptf_ros.live.LivePipeline`, which runs the same
+:class:`~mptf_ros.recognizer.PlaceRecognizer` that ``mptf replay`` drives: the subscription
+callback hands each cloud to the pipeline's one-slot buffer (the newest wins, a replaced one
+is counted as dropped), a describe thread runs the critical path (decode, gate, descriptor,
+query, insert) and a verify thread checks the candidates off it and publishes them in
+keyframe order. Parameters are the fields of ``mptf_ros.config.RecognizerConfig`` with the
+same names (``config/place_recognizer.yaml``).
 """
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
 import time
@@ -26,9 +29,11 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from mptf_ros.config import RecognizerConfig, config_from_dict, flatten, parameter_help
-from mptf_ros.pointcloud import cloud_from_msg
+from mptf_ros.live import LivePipeline
+from mptf_ros.loop_candidates import LoopCandidate
+from mptf_ros.pointcloud import Cloud, cloud_from_msg
 from mptf_ros.poses import PoseBuffer, pose_from_xyzrpy
-from mptf_ros.recognizer import PlaceRecognizer
+from mptf_ros.recognizer import Keyframe, PlaceRecognizer
 from mptf_ros.ros import conversions as conv
 
 __all__ = ["PlaceRecognizerNode", "main", "OUTPUT_QOS"]
@@ -39,6 +44,10 @@ OUTPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=
 MAX_MARKER_LOOPS = 5000
 #: Odometry: best effort accepts both reliable and best-effort publishers.
 ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
+#: Parameters every rclpy node may be given besides ours.
+ROS_PARAMETERS = ("use_sim_time", "start_type_description_service")
+#: A problem counter that grew within this many seconds turns /diagnostics to WARN.
+WARN_WINDOW_S = 10.0
 
 
 class PlaceRecognizerNode(Node):
@@ -47,19 +56,20 @@ class PlaceRecognizerNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("place_recognizer", **kwargs)
         self.cfg = self._read_parameters()
-        self.recognizer = PlaceRecognizer.from_config(self.cfg)  # ValueError: main prints one line
+        self._warn_unknown_parameters()
+        self.recognizer = PlaceRecognizer.from_config(self.cfg, log=self.get_logger().info)
         self.lidar_to_base = pose_from_xyzrpy(self.cfg.lidar_to_base)
-        self.counters = {"received": 0, "dropped": 0, "malformed": 0, "no_pose": 0, "published": 0, "saves": 0}
-        self._slot: PointCloud2 | None = None
-        self._slot_lock = threading.Lock()
-        self._rec_lock = threading.Lock()
-        self._wake = threading.Event()
-        self._stop = threading.Event()
+        self.counters = {"odom_refused": 0, "no_pose": 0, "published": 0, "saves": 0, "save_failures": 0}
+        self._odom_lock = threading.Lock()
+        self._db_lock = threading.Lock()
         self._poses = PoseBuffer(self.cfg.odom_tolerance_s)
         self._odom_frame = "odom"
         self._marker_pairs: list[tuple[np.ndarray, np.ndarray]] = []
         self._last_warning = ""
-        self._saved_ok = True
+        self._save_error: str | None = None  # the last save's failure, until a save succeeds
+        self._problems: dict[str, int] = {}
+        self._problem_seen: dict[str, float] = {}
+        self._stopping = threading.Event()
 
         self.pub = self.create_publisher(Float64MultiArray, "/mptf/loop_candidates", OUTPUT_QOS)
         self.pub_lio = (self.create_publisher(Float64MultiArray, "lio_loop/loop_closure_detection", OUTPUT_QOS)
@@ -75,13 +85,14 @@ class PlaceRecognizerNode(Node):
 
             self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", OUTPUT_QOS)
             self.create_timer(1.0, self._publish_diagnostics)
-        self.create_subscription(PointCloud2, self.cfg.cloud_topic, self._on_cloud, qos_profile_sensor_data)
+        v = self.cfg.verification
+        self.pipeline = LivePipeline(self.recognizer, self._load, self._on_keyframe, queue_size=v.queue_size,
+                                     on_overflow=v.on_overflow, warn=self._warn, lock=self._db_lock).start()
+        self.create_subscription(PointCloud2, self.cfg.cloud_topic, self.pipeline.submit, qos_profile_sensor_data)
         if self.cfg.odom_topic:
             self.create_subscription(Odometry, self.cfg.odom_topic, self._on_odom, ODOM_QOS)
         self.create_service(Trigger, "~/save_database", self._on_save)
         self.add_on_set_parameters_callback(self._refuse_changes)
-        self._worker = threading.Thread(target=self._work, name="place_recognizer_worker", daemon=True)
-        self._worker.start()
         db = self.recognizer.database
         self.get_logger().info(
             f"{self.recognizer.backend.name} back end, sensor {self.cfg.sensor}, mode {self.cfg.mode}, "
@@ -101,168 +112,201 @@ class PlaceRecognizerNode(Node):
             values[name] = self.declare_parameter(name, default, desc).value
         return config_from_dict(values)
 
+    def _warn_unknown_parameters(self) -> None:
+        """ROS keeps parameters given for names the node never declares: name them once."""
+        given = set(getattr(self, "_parameter_overrides", {}))
+        unknown = sorted(n for n in given - set(flatten(RecognizerConfig())) - set(ROS_PARAMETERS)
+                         if not n.startswith("qos_overrides."))
+        if unknown:
+            self.get_logger().warning(f"ignoring unknown parameters {', '.join(unknown)} (not parameters of "
+                                      "place_recognizer: see config/place_recognizer.yaml)")
+
     def _refuse_changes(self, params: list[Any]) -> SetParametersResult:
         return SetParametersResult(successful=False, reason="parameters are read at start: restart the node to change them")
 
-    # -- callbacks ----------------------------------------------------------------------
+    # -- inputs -------------------------------------------------------------------------
 
-    def _on_cloud(self, msg: PointCloud2) -> None:
-        with self._slot_lock:
-            if self._slot is not None:
-                self.counters["dropped"] += 1
-            self._slot = msg
-            self.counters["received"] += 1
-        self._wake.set()
+    def _load(self, msg: PointCloud2) -> tuple[Cloud, np.ndarray | None, None]:
+        """Decode a cloud and find its pose (the pipeline's describe thread)."""
+        cloud = cloud_from_msg(msg, self.cfg.intensity_field or None)
+        pose = self._pose_for(cloud.stamp_s) if self.cfg.odom_topic else None
+        return cloud, pose, None
 
     def _on_odom(self, msg: Odometry) -> None:
-        self._odom_frame = msg.header.frame_id or self._odom_frame
-        pose = conv.pose_of_odometry(msg) @ self.lidar_to_base
-        with self._slot_lock:
-            self._poses.add(conv.stamp_ns(msg.header) * 1e-9, pose)
-
-    def _on_save(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        if not self.cfg.database_path:
-            response.success, response.message = False, "database_path is empty: the database lives in memory only"
-            return response
         try:
-            n = self.save_database()
-        except (OSError, ValueError) as err:
-            response.success, response.message = False, f"saving {self.cfg.database_path} failed: {err}"
-            return response
-        response.success, response.message = True, f"saved {n} keyframes to {self.cfg.database_path}"
-        return response
-
-    # -- work ---------------------------------------------------------------------------
-
-    def _work(self) -> None:
-        while not self._stop.is_set():
-            if not self._wake.wait(0.1):
-                continue
-            with self._slot_lock:
-                msg, self._slot = self._slot, None
-                self._wake.clear()
-            if msg is None:
-                continue
-            try:
-                self._handle(msg)
-            except Exception as err:  # noqa: BLE001 - the node keeps running; the error is logged
-                if self._stop.is_set():
-                    return
-                self._warn(f"processing a cloud failed: {type(err).__name__}: {err}")
-
-    def _handle(self, msg: PointCloud2) -> None:
-        try:
-            cloud = cloud_from_msg(msg, self.cfg.intensity_field or None)
-        except ValueError as err:
-            self.counters["malformed"] += 1
-            self._warn(f"skipping a malformed PointCloud2: {err}")
+            pose = conv.pose_of_odometry(msg) @ self.lidar_to_base
+        except ValueError as err:  # a quaternion without a direction
+            pose, reason = None, str(err)
+        else:
+            reason = "pose contains NaN or inf"
+        if pose is None or not np.all(np.isfinite(pose)):
+            self.counters["odom_refused"] += 1
+            self._warn(f"refusing an odometry message at {conv.stamp_ns(msg.header) * 1e-9:.3f} s: {reason}")
             return
-        pose = self._pose_for(cloud.stamp_s) if self.cfg.odom_topic else None
-        with self._rec_lock:
-            sparse_before = self.recognizer.stats.skipped_sparse
-            cands = self.recognizer.process(cloud, pose)
-            keyframe = self.recognizer.last_keyframe_id
-            if self.recognizer.stats.skipped_sparse > sparse_before:
-                self._warn(f"skipping a sparse cloud: {len(cloud)} points < min_points {self.cfg.min_points}")
-            match_poses = [self.recognizer.database.pose(int(c.match_id)) for c in cands] if pose is not None else []
-        if cands:
-            self.pub.publish(conv.candidates_msg(cands))
-            self.counters["published"] += 1
-            if self.pub_lio is not None:
-                self.pub_lio.publish(conv.lio_sam_msg(cands[0]))
-            if self.pub_markers is not None and pose is not None:
-                for mp in match_poses:
-                    if mp is not None:
-                        self._marker_pairs.append((pose[:3, 3].copy(), np.asarray(mp)[:3, 3].copy()))
-                del self._marker_pairs[:-MAX_MARKER_LOOPS]  # bounded on a long run
-                self.pub_markers.publish(conv.markers_msg(self._marker_pairs, self._odom_frame, cloud.stamp_ns, 0))
-        n = self.cfg.save_every_n_keyframes
-        periodic = keyframe is not None and self.cfg.mode == "mapping" and self.cfg.database_path and n > 0
-        if periodic and self.recognizer.stats.inserted % n == 0:
-            try:
-                self.save_database()
-            except (OSError, ValueError) as err:
-                self._warn(f"periodic save of {self.cfg.database_path} failed: {err}")
+        self._odom_frame = msg.header.frame_id or self._odom_frame
+        with self._odom_lock:
+            self._poses.add(conv.stamp_ns(msg.header) * 1e-9, pose)
 
     def _pose_for(self, stamp: float) -> np.ndarray | None:
         """The odometry pose at ``stamp``, waiting briefly for odometry that lags the cloud."""
         deadline = time.monotonic() + 2 * self.cfg.odom_tolerance_s + 0.05
         while True:
-            with self._slot_lock:
+            with self._odom_lock:
                 pose = self._poses.lookup(stamp)
                 newest = self._poses.newest_stamp
             if pose is not None and (newest is not None and newest >= stamp):
                 return pose
-            if time.monotonic() > deadline or self._stop.is_set():
+            if time.monotonic() > deadline or self._stopping.is_set():
                 if pose is None:
                     self.counters["no_pose"] += 1
                     self._warn(f"no odometry within {self.cfg.odom_tolerance_s} s of the cloud at {stamp:.3f} s")
                 return pose
             time.sleep(0.005)
 
+    # -- outputs ------------------------------------------------------------------------
+
+    def _on_keyframe(self, keyframe: Keyframe, cands: list[LoopCandidate], verified: bool, extra: object) -> None:
+        """Publish a keyframe's candidates (the pipeline's verify thread, in keyframe order)."""
+        if cands:
+            try:
+                self.pub.publish(conv.candidates_msg(cands))
+                self.counters["published"] += 1
+                if self.pub_lio is not None:
+                    self.pub_lio.publish(conv.lio_sam_msg(cands[0]))
+                if self.pub_markers is not None and keyframe.pose is not None:
+                    self._publish_markers(keyframe, cands)
+            except Exception as err:  # noqa: BLE001 - publishers are gone while shutting down
+                if not self._stopping.is_set():
+                    raise
+                self.get_logger().debug(f"not published while shutting down: {err}")
+        n = self.cfg.save_every_n_keyframes
+        periodic = keyframe.inserted and self.cfg.database_path and n > 0
+        if periodic and self.recognizer.stats.inserted % n == 0:
+            self._try_save("periodic save")
+
+    def _publish_markers(self, keyframe: Keyframe, cands: list[LoopCandidate]) -> None:
+        by_id = {int(m.keyframe_id): m for m, _, _ in keyframe.matches}
+        for c in cands:
+            match = by_id.get(int(c.match_id))
+            if match is not None and match.pose is not None:
+                self._marker_pairs.append((keyframe.pose[:3, 3].copy(), np.asarray(match.pose)[:3, 3].copy()))
+        del self._marker_pairs[:-MAX_MARKER_LOOPS]  # bounded on a long run
+        self.pub_markers.publish(conv.markers_msg(self._marker_pairs, self._odom_frame, keyframe.cloud.stamp_ns, 0))
+
+    def _on_save(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        if not self.cfg.database_path:
+            response.success, response.message = False, "database_path is empty: the database lives in memory only"
+            return response
+        error = self._try_save("save on request")
+        if error is not None:
+            response.success, response.message = False, error
+            return response
+        response.success, response.message = True, f"saved {len(self.recognizer.database)} keyframes to {self.cfg.database_path}"
+        return response
+
     def save_database(self) -> int:
-        with self._rec_lock:
+        """Write the database now (atomic); raises on failure."""
+        with self._db_lock:
             self.recognizer.save_database(self.cfg.database_path)
             n = len(self.recognizer.database)
         self.counters["saves"] += 1
+        self._save_error = None
         return n
+
+    def _try_save(self, what: str) -> str | None:
+        """Save, and on failure count it, keep /diagnostics at WARN and return the reason."""
+        try:
+            self.save_database()
+        except (OSError, ValueError) as err:
+            self.counters["save_failures"] += 1
+            self._save_error = f"{what} of {self.cfg.database_path} failed: {err}"
+            self._warn(self._save_error)
+            return self._save_error
+        return None
 
     def _warn(self, text: str) -> None:
         self._last_warning = text
         self.get_logger().warning(text, throttle_duration_sec=self.cfg.log_throttle_s)
 
-    def _publish_diagnostics(self) -> None:
-        s = self.recognizer.stats
-        values: dict[str, object] = {**self.counters, "clouds": s.clouds, "keyframes": s.keyframes,
-                                     "skipped_sparse": s.skipped_sparse, "candidates": s.candidates,
-                                     "rejected_by_verification": s.rejected_by_verification,
-                                     "database_size": len(self.recognizer.database),
-                                     "descriptor": self.recognizer.backend.name}
+    def _diagnostics_values(self) -> dict[str, object]:
+        s, p = self.recognizer.stats, self.pipeline.counters
+        values: dict[str, object] = {
+            "received": p.received, "dropped": p.dropped, "malformed": p.malformed, "failed": p.failed,
+            **self.counters,
+            "clouds": s.clouds, "keyframes": s.keyframes, "skipped_sparse": s.skipped_sparse,
+            "skipped_degenerate": s.skipped_degenerate, "candidates": s.candidates,
+            "rejected_by_verification": s.rejected_by_verification,
+            "rejected_degenerate_registration": s.rejected_degenerate_registration,
+            "verification_queue": self.pipeline.queue_length, "verification_queue_peak": p.queue_peak,
+            "verification_dropped": p.verification_dropped, "published_unverified": p.published_unverified,
+            "database_size": len(self.recognizer.database), "descriptor": self.recognizer.backend.name,
+        }
+        for key, ms in p.latency_summary().items():
+            values[key] = math.nan if ms is None else float(ms)
         for step, ms in s.last_ms.items():
             values[f"last_{step}_ms"] = float(ms)
-        warn = None
-        if self.counters["malformed"] or s.skipped_sparse or self.counters["dropped"]:
-            warn = self._last_warning or "clouds were dropped or skipped"
+        return values
+
+    def _warning(self, values: dict[str, object]) -> str | None:
+        """The WARN message of /diagnostics, or None (OK): a failed last save, or a problem
+        counter that grew in the last ``WARN_WINDOW_S`` seconds."""
+        if self._save_error is not None:
+            return self._save_error
+        now = time.monotonic()
+        for key in ("malformed", "failed", "skipped_sparse", "skipped_degenerate", "odom_refused", "no_pose",
+                    "dropped", "verification_dropped", "published_unverified"):
+            if int(values[key]) > self._problems.get(key, 0):  # type: ignore[call-overload]
+                self._problems[key] = int(values[key])  # type: ignore[call-overload]
+                self._problem_seen[key] = now
+        recent = [k for k, t in self._problem_seen.items() if now - t <= WARN_WINDOW_S]
+        if not recent:
+            return None
+        return self._last_warning or f"{', '.join(sorted(recent))} in the last {WARN_WINDOW_S:g} s"
+
+    def _publish_diagnostics(self) -> None:
+        values = self._diagnostics_values()
+        warn = self._warning(values)
         self.pub_diag.publish(conv.diagnostics_msg("mptf_ros: place_recognizer", values, warn, self.get_clock().now().nanoseconds))
 
     # -- shutdown -----------------------------------------------------------------------
 
-    def shutdown(self) -> None:
-        """Stop the worker (after the cloud in hand) and save the database."""
-        self._stop.set()
-        self._wake.set()
-        self._worker.join(timeout=30.0)
+    def shutdown(self) -> bool:
+        """Stop the pipeline (after the cloud in hand and the waiting keyframes) and save the
+        database; returns False when the final save failed."""
+        self._stopping.set()
+        self.pipeline.stop(drain=True, timeout=30.0)
+        ok = True
         if self.cfg.database_path and self.cfg.mode == "mapping":
             try:
-                with self._rec_lock:
-                    self.recognizer.save_database(self.cfg.database_path)
-                print(f"place_recognizer: saved {len(self.recognizer.database)} keyframes to {self.cfg.database_path}",
-                      flush=True)
+                n = self.save_database()
+                print(f"place_recognizer: saved {n} keyframes to {self.cfg.database_path}", flush=True)
             except (OSError, ValueError) as err:
                 print(f"place_recognizer: saving {self.cfg.database_path} failed: {err}", file=sys.stderr, flush=True)
+                ok = False
         self.recognizer.close()
+        return ok
 
 
 def main(args: list[str] | None = None) -> None:
     rclpy.init(args=args)
     try:
         node = PlaceRecognizerNode()
-    except (ValueError, OSError) as err:  # missing/broken model, bad parameter, refused database
+    except (ValueError, OSError, rclpy.exceptions.InvalidParameterTypeException) as err:
+        # missing/broken model, bad parameter, refused database: one line, exit status 1
         print(f"place_recognizer: {err}", file=sys.stderr, flush=True)
         rclpy.try_shutdown()
         raise SystemExit(1) from None
-    except rclpy.exceptions.InvalidParameterTypeException as err:
-        print(f"place_recognizer: {err}", file=sys.stderr, flush=True)
-        rclpy.try_shutdown()
-        raise SystemExit(1) from None
+    saved = True
     try:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        node.shutdown()
+        saved = node.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
+    if not saved:
+        raise SystemExit(1)
 
 
 if __name__ == "__main__":
