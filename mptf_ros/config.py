@@ -41,7 +41,7 @@ SHIPPED_MODEL_NAME = "mptf_synthetic.pt"
 COARSE_ITERATIONS = 20
 COARSE_MIN_FITNESS = 0.5
 FINE_ITERATIONS = 10
-MIN_CONSTRAINT = 0.0
+MIN_CONSTRAINT = 1.0
 #: ROS graph names: tokens of letters, digits and underscores (not starting with a digit),
 #: joined by single slashes; ``~`` for private names.
 _TOPIC_RE = re.compile(r"^(~/|/)?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
@@ -222,7 +222,7 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
     known = {f.name: f for f in fields(cls)}
     unknown = set(data) - set(known)
     if unknown:
-        raise ValueError(f"unknown {where} settings {sorted(unknown)}; known: {sorted(known)}")
+        raise ValueError(f"unknown {where + ' ' if where else ''}settings {sorted(unknown)}; known: {sorted(known)}")
     values = {}
     for name, value in data.items():
         default = known[name].default

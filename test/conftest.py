@@ -55,6 +55,15 @@ def ros_env(tmp_path: Path) -> dict[str, str]:
     return env
 
 
+@pytest.fixture(scope="session", autouse=True)
+def keyframe_cache_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Spilled keyframe clouds of every test (and of the nodes it starts) go to a temporary
+    folder, not the user's ~/.cache."""
+    root = tmp_path_factory.mktemp("mptf_cache")
+    os.environ["MPTF_CACHE_DIR"] = str(root)
+    return root
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(1234)

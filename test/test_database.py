@@ -426,3 +426,50 @@ def test_database_benchmark_runs_small() -> None:
     # clusters are rebuilt on load, not saved.
     assert rows[0]["mem_bytes"] == 32 * 4 + 32 + 8 + 4 + 360 + 96 + 17
     assert rows[0]["disk_bytes"] == pytest.approx(rows[0]["mem_bytes"] - 44, rel=0.05)
+
+
+def test_paths_that_are_not_regular_files_are_refused_without_hanging(rng: np.random.Generator, tmp_path: Path) -> None:
+    db, _ = filled(rng, n=20)
+    fifo = tmp_path / "map.mptfdb"
+    os.mkfifo(fifo)
+    # Opening a FIFO for reading blocks until a writer comes: it must be refused before that.
+    code = textwrap.dedent(f"""
+        from mptf_ros.database import DatabaseError, DescriptorDatabase
+        try:
+            DescriptorDatabase.load({str(fifo)!r})
+        except DatabaseError as err:
+            print(err)
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert "is a FIFO, not a regular file" in out.stdout, out.stdout + out.stderr
+    with pytest.raises(DatabaseError, match="is a FIFO"):
+        db.save(fifo)
+    with pytest.raises(DatabaseError, match="is a directory"):
+        db.save(tmp_path)
+
+
+def test_a_save_through_a_symlink_replaces_its_target(rng: np.random.Generator, tmp_path: Path) -> None:
+    db, _ = filled(rng, n=30)
+    target = tmp_path / "maps" / "day1.mptfdb"
+    target.parent.mkdir()
+    link = tmp_path / "current.mptfdb"
+    link.symlink_to(target)  # dangling until the first save
+    db.save(link)
+    assert link.is_symlink() and target.is_file()
+    db.add(unit(rng, 1, 16)[0], 500.0)
+    db.save(link)
+    assert link.is_symlink() and len(DescriptorDatabase.load(target)) == 31 == len(DescriptorDatabase.load(link))
+
+
+@pytest.mark.parametrize("index", ["flat", "hnsw", "ivf"])
+def test_with_index_keeps_every_entry(rng: np.random.Generator, index: str) -> None:
+    db, x = filled(rng, n=300, nlist=8)
+    other = db.with_index(index)
+    assert other.index_type == index and len(other) == len(db) and other.next_keyframe_id == db.next_keyframe_id
+    np.testing.assert_array_equal(other.descriptors(), x)
+    for kf in (0, 1, 2, 299):
+        p, q = db.pose(kf), other.pose(kf)
+        assert (p is None and q is None) or np.array_equal(p, q)
+        np.testing.assert_array_equal(other.signature(kf), db.signature(kf))
+    q = x[10] + 0.01
+    assert [m.keyframe_id for m in other.query(q, 400.0, k=3)] == [m.keyframe_id for m in db.query(q, 400.0, k=3)]

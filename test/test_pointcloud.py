@@ -181,6 +181,20 @@ def test_malformed_messages_raise_value_error_naming_the_problem(builder):
             cloud_from_msg(msg)
 
 
+def test_duplicate_fields_and_negative_sizes_are_refused_by_name():
+    data, fields, point_step, row_step = _good()
+    # x defined twice, the second time over the ring field: the last definition used to win
+    twice = rosbags_msg(data, [*fields, ("x", 16, U16)], point_step, row_step, 1, 10)
+    with pytest.raises(ValueError, match="defines field 'x' more than once"):
+        cloud_from_msg(twice)
+    with pytest.raises(ValueError, match="more than once"):
+        cloud_from_msg(rclpy_msg(data, [*fields, ("x", 16, U16)], point_step, row_step, 1, 10))
+    # rosbags messages take any int: a negative width used to decode as an empty cloud
+    for height, width, name in ((1, -10, "width"), (-1, 10, "height"), (-1, -1, "height")):
+        with pytest.raises(ValueError, match=f"PointCloud2 {name} must not be negative"):
+            cloud_from_msg(rosbags_msg(data, fields, point_step, row_step, height, width))
+
+
 @pytest.mark.parametrize("bag,valid,total", [("os0_32_bag", 21631, 32768), ("os2_128_bag", 119682, 131072)])
 def test_real_ouster_frames_decode(bag, valid, total):
     path = SHARED_DATA / "ouster" / bag

@@ -276,3 +276,22 @@ def test_views_do_not_share_memory_across_calls_or_threads(rng):
     for got, want in zip(parallel, sequential * 3):
         np.testing.assert_array_equal(got[0], want[0])
         np.testing.assert_array_equal(got[1], want[1])
+
+
+def test_every_cloud_the_decoder_can_return_projects() -> None:
+    """Clouds with no point in the grid (all at the origin, all beyond the range, empty, one
+    point) used to crash the NDT view (int64 sums); every view now gives zeros or a cell."""
+    from test_gate import degenerate_clouds
+
+    clouds = {name: c.xyz for name, c in degenerate_clouds(500).items()}
+    clouds.update(empty=np.zeros((0, 3), np.float32), one=np.array([[5.0, 0.0, 0.0]], np.float32))
+    for cfg in (SensorConfig.nuscenes(), SensorConfig.kitti()):
+        for name, xyz in clouds.items():
+            intensity = np.zeros(len(xyz), np.float32)
+            for bev in ("ndt", "standard"):
+                riv, view = input_views(xyz, intensity, cfg, bev=bev)
+                assert riv.shape == (2, cfg.height, cfg.width) and np.isfinite(riv).all() and np.isfinite(view).all()
+            raw = ndt_bev(xyz, intensity, cfg, raw=True)
+            assert np.isfinite(raw).all()
+            if name in ("at_origin", "empty"):
+                assert not raw.any(), name  # no point in the BEV grid: every cell empty

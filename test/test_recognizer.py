@@ -256,3 +256,57 @@ def test_shipped_model_is_looked_up_in_the_checkout_first() -> None:
         assert path.parent == REPO / "models"
         with pytest.raises(BackendError, match="shipped model .* is not installed"):
             make_backend(RecognizerConfig())
+
+
+def test_degenerate_clouds_are_skipped_never_inserted_nor_queried(drive) -> None:  # noqa: ANN001
+    from test_gate import degenerate_clouds
+
+    clouds, _ = drive
+    rec = sc_recognizer()
+    kinds = list(degenerate_clouds().values())
+    inserted = []
+    for i, cloud in enumerate(clouds):
+        if i % 5 == 4:  # every fifth cloud is degenerate: a covered sensor, zeros, out of range
+            bad = kinds[(i // 5) % 3]
+            bad = Cloud(bad.xyz, bad.intensity, stamp_ns=cloud.stamp_ns)
+            assert rec.describe(bad) is None and rec.last_keyframe_id is None
+            assert rec.last_gate is not None and not rec.last_gate.passed
+            continue
+        kf = rec.describe(cloud)
+        assert kf is not None
+        inserted.append(kf.id)
+        rec.verify(kf)
+    n_bad = len(range(4, len(clouds), 5))
+    assert rec.stats.skipped_degenerate + rec.stats.skipped_sparse == n_bad
+    assert rec.stats.skipped_degenerate == sum(1 for i in range(4, len(clouds), 5) if (i // 5) % 3 == 0)
+    assert len(rec.database) == len(inserted) == rec.stats.keyframes
+
+
+def test_process_is_describe_then_verify(drive) -> None:  # noqa: ANN001
+    clouds, _ = drive
+    cfg = RecognizerConfig(descriptor="scan_context", exclude_recent_s=20.0, exclude_recent_frames=10)
+    a, b = PlaceRecognizer.from_config(cfg), PlaceRecognizer.from_config(cfg)
+    for cloud in clouds:
+        kf = b.describe(cloud)
+        assert [vars(c) for c in a.process(cloud)] == [vars(c) for c in b.verify(kf)]
+
+
+def test_a_loaded_map_follows_the_config(drive, tmp_path: Path) -> None:  # noqa: ANN001
+    clouds, _ = drive
+    rec = sc_recognizer(exclude_recent_s=30.0, exclude_recent_frames=50)
+    for cloud in clouds[:40]:
+        rec.process(cloud)
+    path = rec.save_database(tmp_path / "map.mptfdb")
+    said: list[str] = []
+    cfg = RecognizerConfig(descriptor="scan_context", database_path=str(path), exclude_recent_s=5.0,
+                           exclude_recent_frames=3, index="hnsw", verification={"icp": False})
+    loaded = PlaceRecognizer.from_config(cfg, log=said.append)
+    db = loaded.database
+    assert (db.exclude_recent_s, db.exclude_recent_frames, db.index_type) == (5.0, 3, "hnsw")
+    assert len(db) == 40 and db.keyframe_ids.tolist() == list(range(40))
+    np.testing.assert_array_equal(db.descriptors(), rec.database.descriptors())
+    assert len(said) == 3 and all(str(path) in line for line in said)
+    loaded.save_database(path)
+    from mptf_ros.database import read_header
+
+    assert read_header(path)["index"] == "hnsw"

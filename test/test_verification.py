@@ -229,3 +229,57 @@ def test_verifier_from_config_and_bad_settings() -> None:
         Verifier(min_fitness=1.5)
     with pytest.raises(ValueError, match="yaw0"):
         Verifier().register(np.zeros((20, 3)), np.zeros((20, 3)), float("nan"))
+
+
+def _corridor(rng: np.random.Generator, length: float = 60.0, n: int = 4000) -> np.ndarray:
+    """Two parallel walls and a floor along x: nothing pins a shift along the corridor."""
+    x = rng.uniform(-length / 2, length / 2, (3, n))
+    walls = [np.column_stack([x[0], np.full(n, -4.0), rng.uniform(0, 4, n)]),
+             np.column_stack([x[1], np.full(n, 4.0), rng.uniform(0, 4, n)]),
+             np.column_stack([x[2], rng.uniform(-4, 4, n), np.full(n, -1.8)])]
+    return np.vstack(walls) + rng.normal(0, 0.02, (3 * n, 3))
+
+
+def test_a_sliding_registration_is_refused_by_its_hessian(rng: np.random.Generator) -> None:
+    match = _corridor(rng)
+    query = _corridor(rng) - [7.0, 0.0, 0.0]  # another stretch of the same corridor: fits anywhere along x
+    open_verifier = Verifier(min_range=0.0, min_constraint=0.0)
+    open_verifier.add_cloud(0, match)
+    slid = open_verifier.verify(query, 0, 0.0)
+    assert slid.accepted and slid.fitness > 0.8  # fitness alone accepts it
+    guarded = Verifier(min_range=0.0)
+    guarded.add_cloud(0, match)
+    result = guarded.verify(query, 0, 0.0)
+    assert not result.accepted and result.reason == "degenerate" and result.fitness > 0.8
+    assert result.constraint < guarded.min_constraint
+    # a box-shaped room pins every direction: accepted, with a large constraint
+    end_wall = np.column_stack([np.full(3000, 12.0), rng.uniform(-4, 4, 3000), rng.uniform(0, 4, 3000)])
+    room = np.vstack([match[match[:, 0] < 12.0], end_wall])
+    guarded.add_cloud(1, room)
+    boxed = guarded.verify(room[rng.random(len(room)) < 0.8] + [0.3, 0.0, 0.0], 1, 0.0)
+    assert boxed.accepted and boxed.constraint >= guarded.min_constraint, boxed
+
+
+def test_prepared_clouds_are_cached_by_size_and_prepared_again_when_evicted(rng: np.random.Generator) -> None:
+    clouds = [rng.uniform(-20, 20, (3000, 3)).astype(np.float32) for _ in range(4)]
+    probe = Verifier()
+    one = probe.prepare(probe.downsample(clouds[0])).nbytes
+    verifier = Verifier(prepared_cache_mb=2.5 * one / 1e6)  # room for two
+    for k, xyz in enumerate(clouds):
+        verifier.add_cloud(k, xyz)
+    assert verifier.prepared_misses == 0
+    query = verifier.prepared(3)
+    assert verifier.check(query, 2, 0.0).fitness >= 0.0 and verifier.prepared_misses == 0  # 2 and 3 still prepared
+    first = verifier.check(query, 0, 0.0)
+    assert verifier.prepared_misses == 1  # 0 had left the cache: prepared again, same answer
+    again = verifier.check(query, 0, 0.0)
+    assert verifier.prepared_misses == 1 and again.fitness == first.fitness and np.array_equal(again.T, first.T)
+
+
+def test_a_wrong_candidate_is_rejected_early_and_cheaply() -> None:
+    query = _kitti_frame(0)
+    wrong = load_scan(real_scan_path("nuscenes"), "nuscenes").xyz
+    verifier = Verifier()
+    verifier.add_cloud(0, wrong)
+    result = verifier.verify(query, 0, 0.0)
+    assert result.reason == "early_reject" and result.iterations <= verifier.coarse_iterations
