@@ -100,6 +100,7 @@ class BagClouds:
         self.odom = PoseBuffer(tolerance_s)
         self.gt = PoseBuffer(tolerance_s)
         self.bad = 0
+        self.refused_poses = 0
         self.errors: list[str] = []
         self._read_poses()
 
@@ -114,7 +115,14 @@ class BagClouds:
             conns = [c for c in reader.connections if c.topic in wanted]
             for conn, _, raw in reader.messages(connections=conns):
                 msg = reader.deserialize(raw, conn.msgtype)
-                wanted[conn.topic].add(_stamp_ns(msg.header) * 1e-9, _pose_of(msg) @ self.lidar_to_base)
+                try:
+                    pose = _pose_of(msg) @ self.lidar_to_base
+                except ValueError:  # a quaternion without a direction (zeros, NaN)
+                    pose = None
+                if pose is None or not np.all(np.isfinite(pose)):
+                    self.refused_poses += 1  # like the node: refused, counted, never a keyframe pose
+                    continue
+                wanted[conn.topic].add(_stamp_ns(msg.header) * 1e-9, pose)
 
     def __iter__(self) -> Iterator[tuple[Cloud, np.ndarray | None, np.ndarray | None]]:
         """``(cloud, odometry LiDAR pose or None, ground-truth LiDAR pose or None)``; malformed
@@ -234,6 +242,7 @@ def replay(
         "clouds_in_bag": len(source),
         "malformed_clouds": source.bad,
         "failed_clouds": failed,
+        "refused_poses": source.refused_poses,
         **stats,
         **live,
         "database_size": len(rec.database),

@@ -252,3 +252,80 @@ def test_replay_writes_the_optimised_trajectory(tmp_path: Path) -> None:
     odo = {i: od_at[t] for i, t in enumerate(stamps)}
     assert ate_rmse(est, truth) < 0.5 * ate_rmse(odo, truth)
     assert json.loads((result.out_dir / "summary.json").read_text())["optimized_trajectory"].endswith(".tum")
+
+
+def test_replay_skips_and_counts_clouds_it_cannot_process(drive, tmp_path: Path) -> None:  # noqa: ANN001
+    """A cloud of points all at the origin used to kill ``mptf replay`` with the network (an
+    int64 sum in the NDT view) and write nothing; now it is skipped as sparse. A cloud that
+    makes a step raise is skipped and counted, and the replay goes on."""
+    from mptf_ros.backends import ScanContextBackend
+    from mptf_ros.model import ModelConfig, MPTFNet, export_torchscript
+    from mptf_ros.projection import SensorConfig
+
+    clouds, poses = drive
+    zeros = Cloud(np.zeros((5000, 3), np.float32), np.zeros(5000, np.float32), stamp_ns=clouds[3].stamp_ns)
+    bag = write_bag(tmp_path / "zeros", [*clouds[:3], zeros, *clouds[4:12]], poses[:12])
+    model = tmp_path / "tiny.pt"
+    export_torchscript(MPTFNet(ModelConfig.small()).eval(), model, SensorConfig.nuscenes())
+    cfg = RecognizerConfig(descriptor="mptf", model_path=str(model), device="cpu", verification={"icp": False})
+    result = replay(bag, cfg, tmp_path / "out", progress=False)
+    assert result.summary["skipped_sparse"] == 1 and result.summary["keyframes"] == 11
+    assert (tmp_path / "out" / "candidates.csv").exists()
+
+    class Failing(ScanContextBackend):
+        def project(self, cloud: Cloud):  # noqa: ANN201
+            if cloud.stamp_ns in (clouds[5].stamp_ns, clouds[7].stamp_ns):
+                raise RuntimeError("this step broke")
+            return super().project(cloud)
+
+    from mptf_ros.database import DescriptorDatabase
+
+    backend = Failing()
+    rec = PlaceRecognizer(backend, DescriptorDatabase(backend.dim, descriptor=backend.name))
+    result = replay(bag, CFG, tmp_path / "out2", progress=False, recognizer=rec)
+    assert result.summary["failed_clouds"] == 2 and result.summary["keyframes"] == 11
+    assert result.summary["inserted"] == 9 and "RuntimeError: this step broke" in result.summary["failure_examples"][0]
+    assert json.loads((tmp_path / "out2" / "summary.json").read_text())["failed_clouds"] == 2
+
+
+def test_replay_saves_the_map_for_a_second_day(drive, tmp_path: Path) -> None:  # noqa: ANN001
+    """``database_path`` with ``mode: mapping`` used to be ignored by replay: no file, no
+    message. Day 1 maps, day 2 localises in the saved map."""
+    clouds, poses = drive
+    lap = len(clouds) // 2
+    day1 = write_bag(tmp_path / "day1", clouds[:lap], poses[:lap])
+    path = tmp_path / "maps" / "town.mptfdb"
+    cfg = CFG.replace(database_path=str(path))
+    result = replay(day1, cfg, tmp_path / "o1", progress=False)
+    assert path.is_file() and result.summary["database_saved"] == str(path)
+    from mptf_ros.database import DescriptorDatabase
+
+    assert len(DescriptorDatabase.load(path)) == lap
+    later = [Cloud(c.xyz, c.intensity, stamp_ns=c.stamp_ns + 86_400_000_000_000) for c in clouds[lap:]]
+    day2 = write_bag(tmp_path / "day2", later, poses[lap:])
+    result = replay(day2, cfg.replace(mode="localization"), tmp_path / "o2", progress=False)
+    assert result.summary["keyframes_with_candidates"] >= lap // 2
+    assert len(DescriptorDatabase.load(path)) == lap  # localisation never writes the map
+
+
+def test_non_finite_odometry_is_refused_and_counted(drive, tmp_path: Path) -> None:  # noqa: ANN001
+    clouds, poses = drive
+    bad = [p.copy() for p in poses[:20]]
+    bad[4][0, 3] = np.nan
+    bag = write_bag(tmp_path / "nan_gt", clouds[:20], bad)
+    result = replay(bag, CFG, progress=False)
+    assert result.summary["refused_poses"] == 1 and result.summary["keyframes"] == 20
+
+
+def test_replay_at_a_rate_goes_through_the_live_pipeline(drive, direct, mcap_bag: Path, tmp_path: Path) -> None:  # noqa: ANN001
+    clouds, _ = drive
+    result = replay(mcap_bag, CFG, tmp_path / "out", progress=False, rate=50.0)
+    s = result.summary
+    assert s["rate"] == 50.0 and s["clouds_in_bag"] == len(clouds)
+    assert s["clouds"] + s["dropped_clouds"] == len(clouds)  # every cloud described or dropped
+    assert s["latency_ms_median"] is not None and s["latency_ms_p95"] >= s["latency_ms_median"]
+    assert s["verification_dropped"] == 0  # no verifier (icp off): nothing waits
+    if s["dropped_clouds"] == 0:
+        same_rows(result.candidates, direct)
+    with pytest.raises(ReplayError, match="--rate must be a positive number"):
+        replay(mcap_bag, CFG, progress=False, rate=0.0)
