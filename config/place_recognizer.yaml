@@ -52,8 +52,10 @@
     lio_sam_compat: false
     # publish /mptf/loop_markers (MarkerArray) when poses are known (node only)
     publish_markers: true
-    # publish /diagnostics once a second (node only)
+    # publish /diagnostics every diagnostics_period_s (node only)
     publish_diagnostics: true
+    # seconds between /diagnostics messages (node only)
+    diagnostics_period_s: 1.0
     # seconds between repeated warnings about bad or sparse clouds (node only)
     log_throttle_s: 5.0
     # GICP check
@@ -67,7 +69,7 @@
       # metres; voxel grid of the keyframe clouds kept for registration
       voxel_size: 0.5
       # weakest translation direction of the GICP Hessian per inlier needed to accept: refuses registrations that slide (a straight street of walls, a tunnel); 0: fitness only
-      min_constraint: 0.0
+      min_constraint: 1.0
       # GICP iterations at most on clouds of twice voxel_size, before the fine registration (0: fine only)
       coarse_iterations: 20
       # fitness a candidate needs after the coarse registration (inliers within twice inlier_distance) to be refined; below, it is rejected early

@@ -157,7 +157,8 @@ class RecognizerConfig:
         False, "also publish lio_loop/loop_closure_detection: [query_stamp, match_stamp] (LIO-SAM)", node_only=True
     )
     publish_markers: bool = _f(True, "publish /mptf/loop_markers (MarkerArray) when poses are known", node_only=True)
-    publish_diagnostics: bool = _f(True, "publish /diagnostics once a second", node_only=True)
+    publish_diagnostics: bool = _f(True, "publish /diagnostics every diagnostics_period_s", node_only=True)
+    diagnostics_period_s: float = _f(1.0, "seconds between /diagnostics messages", node_only=True, low=0.05, high=60.0)
     log_throttle_s: float = _f(5.0, "seconds between repeated warnings about bad or sparse clouds", node_only=True,
                                low=0.0, high=3600.0)
     verification: VerificationConfig = field(default_factory=VerificationConfig, metadata={"help": "GICP check"})

@@ -264,3 +264,130 @@ def test_missing_model_stops_the_node_with_one_line(ros_env: dict[str, str], tmp
     proc = start_node(ros_env, descriptor="mptf", model_path=str(broken))
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 1 and "cannot load model" in out and len(out.strip().splitlines()) == 1, out
+
+
+def wait_handled(peer: Peer, n: int, proc: subprocess.Popen, timeout: float = 60.0) -> None:
+    """Until the node has described or refused ``n`` clouds (its diagnostics say so)."""
+    wait_for(lambda: peer.diag_value("clouds") + peer.diag_value("malformed") >= n, timeout,
+             f"{n} clouds handled", proc, peer.diag_state)
+
+
+def test_fault_injection_counts_every_bad_input_exactly(ros_env: dict[str, str], drive) -> None:  # noqa: ANN001
+    """A long interleaved stream of good, malformed, degenerate and sparse clouds and
+    non-finite odometry: every one is counted where it belongs, nothing degenerate enters the
+    map, and the candidates are those of the same clouds processed in turn."""
+    from mptf_ros.config import RecognizerConfig
+    from mptf_ros.loop_candidates import decode, to_rows
+    from mptf_ros.pointcloud import Cloud
+    from mptf_ros.recognizer import PlaceRecognizer
+    from test_gate import degenerate_clouds
+
+    clouds, poses = drive
+    params = dict(descriptor="scan_context", odom_topic="/odom", exclude_recent_s=20.0, exclude_recent_frames=10,
+                  diagnostics_period_s=0.1, log_throttle_s=0.0)
+    degenerate = list(degenerate_clouds(3000).values())  # within 1.5 m (degenerate), at the origin, beyond range (sparse)
+    expected = dict(malformed=0, skipped_degenerate=0, skipped_sparse=0, odom_refused=0, keyframes=0)
+    feed: list[tuple[Cloud | None, object, np.ndarray | None, bool]] = []  # (cloud, msg, pose, nan_odom)
+    for i, (cloud, pose) in enumerate(zip(clouds, poses)):
+        kind = i % 8
+        if kind == 2:
+            feed.append((None, malformed_messages(cloud)[(i // 8) % 3], None, False))
+            expected["malformed"] += 1
+        elif kind == 5:
+            bad = degenerate[(i // 8) % 3]
+            feed.append((Cloud(bad.xyz, bad.intensity, cloud.stamp_ns), None, pose, False))
+            expected["skipped_degenerate" if (i // 8) % 3 == 0 else "skipped_sparse"] += 1
+        elif kind == 7:
+            feed.append((Cloud(cloud.xyz[:500], cloud.intensity[:500], cloud.stamp_ns), None, pose, False))
+            expected["skipped_sparse"] += 1
+        else:
+            nan_odom = i % 11 == 0
+            feed.append((cloud, None, pose, nan_odom))
+            expected["keyframes"] += 1
+            expected["odom_refused"] += nan_odom
+    proc = start_node(ros_env, **params)
+    peer = Peer()
+    try:
+        wait_for(lambda: peer.clouds.get_subscription_count() > 0 and peer.odom.get_subscription_count() > 0
+                 and peer.diag_value("clouds") == 0, 60, "the node's endpoints", proc)
+        for n, (cloud, msg, pose, nan_odom) in enumerate(feed, start=1):
+            if msg is not None:
+                peer.clouds.publish(msg)
+            else:
+                peer.publish(cloud, np.full((4, 4), np.nan) if nan_odom else pose)
+            wait_handled(peer, n, proc)
+        wait_for(lambda: peer.diag_value("verification_queue") == 0 and peer.diag_value("keyframes") == expected["keyframes"],
+                 60, "the verification queue to drain", proc, peer.diag_state)
+        time.sleep(0.5)  # the last candidates on their way
+        state = peer.diag_state()
+        got = {k: int(state[k]) for k in expected}
+        assert got == expected, state
+        assert int(state["received"]) == len(feed) and int(state["dropped"]) == 0 and int(state["failed"]) == 0
+        assert int(state["no_pose"]) == expected["odom_refused"]  # those clouds went on without a pose
+        assert int(state["database_size"]) == expected["keyframes"]
+        live = [c for m in peer.got["cands"] for c in decode(m)]
+    finally:
+        out = stop_node(proc)
+        peer.close()
+    assert proc.returncode == 0, out
+    assert "refusing an odometry message" in out and "skipping a degenerate cloud" in out
+    # the same clouds in turn through the core give the very same candidates
+    rec = PlaceRecognizer.from_config(RecognizerConfig(**{k: v for k, v in params.items()
+                                                          if k not in ("diagnostics_period_s",)}))
+    in_turn = []
+    for cloud, msg, pose, nan_odom in feed:
+        if cloud is not None:
+            in_turn += rec.process(cloud, None if nan_odom else pose)
+    assert len(live) > 10 and any(c.has_pose for c in live)
+    np.testing.assert_array_equal(to_rows(live), to_rows(in_turn))  # NaN where not estimated, on both sides
+
+
+def test_failed_saves_show_in_diagnostics_and_the_exit_status(ros_env: dict[str, str], drive) -> None:  # noqa: ANN001
+    """A database_path that can never be written: every save used to fail with a WARN line
+    only, /diagnostics stayed OK and the node exited 0, having lost every keyframe. An unknown
+    parameter used to be ignored without a word."""
+    clouds, _ = drive
+    proc = start_node(ros_env, descriptor="scan_context", database_path="/etc/hostname/x.mptfdb",
+                      save_every_n_keyframes=3, diagnostics_period_s=0.1, descriptr="mptf")
+    peer = Peer()
+    try:
+        wait_for(lambda: peer.clouds.get_subscription_count() > 0 and peer.diag_value("clouds") == 0, 60,
+                 "the node's subscription", proc)
+        for n, cloud in enumerate(clouds[:4], start=1):
+            peer.publish(cloud)
+            wait_handled(peer, n, proc)
+        wait_for(lambda: peer.diag_value("save_failures") >= 1, 30, "a failed periodic save", proc, peer.diag_state)
+        from diagnostic_msgs.msg import DiagnosticStatus
+
+        wait_for(lambda: peer.got["diag"][-1].status[0].level == DiagnosticStatus.WARN, 10, "WARN", proc)
+        status = peer.got["diag"][-1].status[0]
+        assert "periodic save of /etc/hostname/x.mptfdb failed" in status.message
+    finally:
+        out = stop_node(proc)
+        peer.close()
+    assert proc.returncode == 1, out
+    assert "saving /etc/hostname/x.mptfdb failed" in out
+    assert "ignoring unknown parameters descriptr" in out
+
+
+@pytest.mark.parametrize("param,value,message", [
+    ("cpu_threads", "100000", "cpu_threads must lie in"),
+    ("cloud_topic", "'bad topic!'", "is not a valid ROS topic name"),
+    ("verification.voxel_size", "1e-6", "verification.voxel_size must lie in"),
+])
+def test_bad_parameters_stop_the_node_with_one_line(ros_env: dict[str, str], param: str, value: str, message: str) -> None:
+    proc = subprocess.Popen([str(EXE), "--ros-args", "-p", "descriptor:=scan_context", "-p", f"{param}:={value}"],
+                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
+    out, _ = proc.communicate(timeout=60)
+    lines = [ln for ln in out.splitlines() if ln.strip()]
+    assert proc.returncode == 1 and len(lines) == 1 and message in lines[0], out
+
+
+def test_a_fifo_as_database_path_is_refused_at_start(ros_env: dict[str, str], tmp_path: Path) -> None:
+    import os
+
+    fifo = tmp_path / "f.mptfdb"
+    os.mkfifo(fifo)
+    proc = start_node(ros_env, descriptor="scan_context", database_path=str(fifo))
+    out, _ = proc.communicate(timeout=60)  # used to hang here, reading the FIFO
+    assert proc.returncode == 1 and "is a FIFO, not a regular file" in out and len(out.strip().splitlines()) == 1, out

@@ -70,6 +70,7 @@ class PlaceRecognizerNode(Node):
         self._problems: dict[str, int] = {}
         self._problem_seen: dict[str, float] = {}
         self._stopping = threading.Event()
+        self._inserted = 0
 
         self.pub = self.create_publisher(Float64MultiArray, "/mptf/loop_candidates", OUTPUT_QOS)
         self.pub_lio = (self.create_publisher(Float64MultiArray, "lio_loop/loop_closure_detection", OUTPUT_QOS)
@@ -84,7 +85,7 @@ class PlaceRecognizerNode(Node):
             from diagnostic_msgs.msg import DiagnosticArray
 
             self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", OUTPUT_QOS)
-            self.create_timer(1.0, self._publish_diagnostics)
+            self.create_timer(self.cfg.diagnostics_period_s, self._publish_diagnostics)
         v = self.cfg.verification
         self.pipeline = LivePipeline(self.recognizer, self._load, self._on_keyframe, queue_size=v.queue_size,
                                      on_overflow=v.on_overflow, warn=self._warn, lock=self._db_lock).start()
@@ -179,10 +180,11 @@ class PlaceRecognizerNode(Node):
                 if not self._stopping.is_set():
                     raise
                 self.get_logger().debug(f"not published while shutting down: {err}")
-        n = self.cfg.save_every_n_keyframes
-        periodic = keyframe.inserted and self.cfg.database_path and n > 0
-        if periodic and self.recognizer.stats.inserted % n == 0:
-            self._try_save("periodic save")
+        if keyframe.inserted:
+            self._inserted += 1  # counted here, in keyframe order: the describe thread runs ahead
+            n = self.cfg.save_every_n_keyframes
+            if self.cfg.database_path and n > 0 and self._inserted % n == 0:
+                self._try_save("periodic save")
 
     def _publish_markers(self, keyframe: Keyframe, cands: list[LoopCandidate]) -> None:
         by_id = {int(m.keyframe_id): m for m, _, _ in keyframe.matches}
