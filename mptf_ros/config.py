@@ -24,6 +24,7 @@ __all__ = [
     "flatten",
     "render_yaml",
     "parameter_help",
+    "parameter_table",
     "shipped_model_path",
     "shipped_model_candidates",
     "SHIPPED_MODEL_NAME",
@@ -137,7 +138,7 @@ class RecognizerConfig:
     mode: str = _f("mapping", "mapping: query, then insert | localization: query the loaded database only", choices=MODES)
     top_k: int = _f(5, "candidates per keyframe at most, best first", low=1, high=100)
     distance_threshold: float = _f(
-        -1.0, "accept a match under this descriptor distance; negative: the back end's default", low=-1e9, high=1e9
+        -1.0, "accept a match under this descriptor distance; negative: the back end's default"
     )
     exclude_recent_s: float = _f(30.0, "seconds; entries newer than this before the query are not matched",
                                  low=0.0, high=1e9)
@@ -325,6 +326,31 @@ def parameter_help() -> dict[str, str]:
         else:
             out[f.name] = f.metadata["help"]
     return out
+
+
+def parameter_table() -> str:
+    """The README's parameter table (markdown): name, type, default, accepted values, meaning,
+    generated from the schema so the README cannot drift from it (a test compares them)."""
+    rows = ["| parameter | type | default | accepted | meaning |", "| --- | --- | --- | --- | --- |"]
+    for section, prefix in ((RecognizerConfig(), ""), (RecognizerConfig().verification, "verification.")):
+        for f in fields(section):
+            value = getattr(section, f.name)
+            if is_dataclass(value):
+                continue
+            kind = ("bool" if isinstance(value, bool) else "int" if isinstance(value, int) else "double"
+                    if isinstance(value, float) else "double[6]" if isinstance(value, list) else "string")
+            meta = f.metadata
+            if meta.get("choices"):
+                accepted = " \\| ".join(meta["choices"])
+            elif meta.get("low") is not None:
+                accepted = f"{meta['low']:g} .. {meta['high']:g}"
+            else:
+                accepted = {"topic": "a topic name", "topic_or_empty": "a topic name or empty", "device": "auto, cpu, cuda[:N]",
+                            "pose6": "6 finite numbers"}.get(meta.get("check") or "", "")
+            default = _yaml_value(value) if not isinstance(value, str) or value else '""'
+            help_text = meta["help"].replace("|", "\\|") + (" (node only)" if meta.get("node_only") else "")
+            rows.append(f"| `{prefix}{f.name}` | {kind} | `{default}` | {accepted} | {help_text} |")
+    return "\n".join(rows) + "\n"
 
 
 def shipped_model_candidates() -> list[Path]:

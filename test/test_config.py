@@ -71,3 +71,12 @@ def test_good_values_pass_and_keep_their_types() -> None:
     assert cfg.lidar_to_base == [0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
     assert cfg.verification.voxel_size == 0.3 and cfg.verification.on_overflow == "publish_unverified"
     assert config_from_dict(flatten(cfg)) == cfg
+
+
+def test_the_readme_parameter_table_is_the_schema() -> None:
+    from pathlib import Path
+
+    from mptf_ros.config import parameter_table
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert parameter_table() in readme, "README parameter table out of date: paste mptf_ros.config.parameter_table()"

@@ -264,6 +264,20 @@ def test_missing_model_stops_the_node_with_one_line(ros_env: dict[str, str], tmp
     proc = start_node(ros_env, descriptor="mptf", model_path=str(broken))
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 1 and "cannot load model" in out and len(out.strip().splitlines()) == 1, out
+    # a model file that loads but whose network gives NaN used to be accepted; every cloud failed
+    import torch
+
+    from mptf_ros.model import ModelConfig, MPTFNet, export_torchscript
+    from mptf_ros.projection import SensorConfig
+
+    net = MPTFNet(ModelConfig.small()).eval()
+    with torch.no_grad():
+        next(net.parameters()).fill_(float("nan"))
+    nan_model = tmp_path / "nan.pt"
+    export_torchscript(net, nan_model, SensorConfig.nuscenes())
+    proc = start_node(ros_env, descriptor="mptf", model_path=str(nan_model))
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 1 and "non-finite" in out and len(out.strip().splitlines()) == 1, out
 
 
 def wait_handled(peer: Peer, n: int, proc: subprocess.Popen, timeout: float = 60.0) -> None:

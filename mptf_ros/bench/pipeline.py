@@ -2,10 +2,14 @@
 
 Each keyframe is a serialised PointCloud2 (the real nuScenes scan when ``../shared/data`` has
 it, rotated and jittered per keyframe; otherwise a generated street cloud), decoded with
-``cloud_from_msg`` and processed against a database pre-filled with ``database`` entries.
-Steps: decode, projection, descriptor, query (FAISS + rerank), verify (GICP, only with
-``icp``), insert. The ``mptf`` back end runs the paper-size network (untrained weights: the
-timing does not depend on them) unless a model file is given.
+``cloud_from_msg`` and described against a database pre-filled with ``database`` entries.
+The *critical path* (decode, projection, descriptor, query, insert) is what the node runs per
+cloud; verification runs in its own thread and is timed apart with ``icp``: per keyframe, the
+preparation of its cloud for later checks, and per candidate the GICP check, on a realistic
+mix of true candidates (the scan seen again from 0-6 m away, another yaw, 70 % of its points)
+and wrong ones (a quarter: other real places, the KITTI and NCLT scans). The ``mptf`` back end
+runs the paper-size network (untrained weights: the timing does not depend on them) unless a
+model file is given.
 """
 
 from __future__ import annotations
@@ -23,10 +27,13 @@ from mptf_ros.bench.preprocess import synthetic_cloud
 from mptf_ros.pointcloud import cloud_from_msg, load_scan
 from mptf_ros.projection import rotate_z
 
-REAL_NUSCENES = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "nuscenes" / (
-    "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin"
-)
-STEPS = ("decode", "projection", "descriptor", "query", "verify", "insert")
+SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+REAL_NUSCENES = SHARED_DATA / "nuscenes" / "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin"
+#: Other real places: the wrong candidates of the verification timing.
+OTHER_PLACES = [(SHARED_DATA / "kitti00" / "velodyne" / f"{i:06d}.bin", "kitti") for i in (0, 5, 15)] + [
+    (SHARED_DATA / "nclt" / "velodyne_sync" / "1326652795280148.bin", "nclt")]
+STEPS = ("decode", "projection", "descriptor", "query", "insert")
+WRONG_SHARE = 0.25
 
 
 def cloud_message(xyz: np.ndarray, intensity: np.ndarray, stamp_ns: int) -> SimpleNamespace:
@@ -67,7 +74,8 @@ def _prefill(rec, n: int, xyz: np.ndarray, it: np.ndarray, rng: np.random.Genera
 def run_pipeline_bench(keyframes: int = 60, database: int = 2000, descriptors: list[str] | None = None,
                        model: Path | None = None, device: str = "cpu", icp: bool = False,
                        echo: Callable[[str], None] = print, network: str = "paper", cpu_threads: int = 0) -> list[dict]:
-    """Time every back end; print one table row per back end and return the rows."""
+    """Time every back end; print one table row per back end (and with ``icp`` the
+    verification table) and return the rows."""
     from mptf_ros.config import RecognizerConfig
     from mptf_ros.recognizer import PlaceRecognizer
 
@@ -80,12 +88,12 @@ def run_pipeline_bench(keyframes: int = 60, database: int = 2000, descriptors: l
         moved = rotate_z(xyz, float(rng.uniform(-math.pi, math.pi))) + rng.normal(0, 0.02, xyz.shape).astype(np.float32)
         msgs.append(cloud_message(moved, it, start_ns + i * 100_000_000))
     echo(f"pipeline: {keyframes} keyframes of the {label}, database of {database} entries, "
-         f"{'with' if icp else 'without'} GICP, torch threads {cpu_threads or 'default'}")
+         f"torch threads {cpu_threads or 'default'}")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in descriptors:
-            cfg = RecognizerConfig(descriptor=name, device=device, cpu_threads=cpu_threads, exclude_recent_s=0.0, exclude_recent_frames=0,
-                                   distance_threshold=10.0, verification={"icp": icp})
+            cfg = RecognizerConfig(descriptor=name, device=device, cpu_threads=cpu_threads, exclude_recent_s=0.0,
+                                   exclude_recent_frames=0, distance_threshold=10.0, verification={"icp": False})
             what = name
             if name == "mptf":
                 path = model
@@ -110,7 +118,7 @@ def run_pipeline_bench(keyframes: int = 60, database: int = 2000, descriptors: l
                 t0 = time.perf_counter()
                 cloud = cloud_from_msg(msg)
                 t1 = time.perf_counter()
-                rec.process(cloud)
+                rec.describe(cloud)
                 t2 = time.perf_counter()
                 if i < 3:  # warm-up (TorchScript profiling runs, caches)
                     continue
@@ -124,9 +132,85 @@ def run_pipeline_bench(keyframes: int = 60, database: int = 2000, descriptors: l
             rows.append(row)
             rec.close()
     head = f"{'back end':24s} {'device':6s} {'median':>8s} {'p95':>8s}  " + " ".join(f"{s:>10s}" for s in STEPS)
+    echo("critical path per keyframe (what the node runs per cloud):")
     echo(head)
     for r in rows:
         echo(f"{r['backend']:24s} {r['device']:6s} {r['median_ms']:8.1f} {r['p95_ms']:8.1f}  "
              + " ".join(f"{r[s + '_ms']:10.2f}" for s in STEPS))
-    echo("milliseconds per keyframe; step columns are medians; GPU: not measured here")
+    echo("milliseconds; step columns are medians; GPU: not measured here")
+    if icp:
+        rows.append(run_verification_bench(xyz, keyframes, rng, echo))
     return rows
+
+
+def _other_places(xyz: np.ndarray) -> list[np.ndarray]:
+    """Clouds of places other than ``xyz``'s: the real KITTI and NCLT scans when present."""
+    places = [load_scan(p, fmt).xyz for p, fmt in OTHER_PLACES if p.exists()]
+    if not places:
+        from mptf_ros.bench.preprocess import synthetic_cloud
+
+        places = [synthetic_cloud(len(xyz), seed=s)[0] for s in (11, 12, 13)]
+    return places
+
+
+def _seen_again(xyz: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+    """``xyz`` seen from another pose 0-6 m away with another yaw, 70 % of its points, 2 cm
+    noise: a true candidate; returns it and the yaw that takes ``xyz`` onto it."""
+    yaw = float(rng.uniform(-math.pi, math.pi))
+    offset = rng.uniform(0.0, 6.0) * np.array([math.cos(a := rng.uniform(0, 2 * math.pi)), math.sin(a), 0.0])
+    keep = rng.random(len(xyz)) < 0.7
+    moved = rotate_z(xyz[keep] - offset.astype(np.float32), yaw)
+    return (moved + rng.normal(0, 0.02, moved.shape)).astype(np.float32), yaw
+
+
+def run_verification_bench(xyz: np.ndarray, keyframes: int, rng: np.random.Generator,
+                           echo: Callable[[str], None] = print, candidates_per_keyframe: int = 2) -> dict:
+    """GICP verification as the node's verify thread runs it, with the default settings: per
+    keyframe the preparation of its cloud (``Verifier.add_cloud``), per candidate the check
+    from the signature yaw, a quarter of the candidates wrong."""
+    from mptf_ros.config import RecognizerConfig
+    from mptf_ros.projection import SensorConfig, azimuth_signature
+    from mptf_ros.verification import Verifier, yaw_from_signatures
+
+    cfg = RecognizerConfig()
+    sensor = SensorConfig.nuscenes()
+    verifier = Verifier.from_config(cfg.verification, sensor)
+    others = _other_places(xyz)
+    matches: list[tuple[int, bool, np.ndarray]] = []
+    for k in range(20):  # the stored keyframes candidates point at: 10 true views, 10 other places
+        true = k % 2 == 0
+        cloud = _seen_again(xyz, rng)[0] if true else rotate_z(others[k % len(others)], float(rng.uniform(0, 6.3)))
+        verifier.add_cloud(k, cloud)
+        matches.append((k, true, azimuth_signature(cloud, sensor, width=360)))
+    prepare_ms, check_ms, kinds = [], [], []
+    accepted = {True: 0, False: 0}
+    for i in range(keyframes):
+        query, _ = _seen_again(xyz, rng)
+        t0 = time.perf_counter()
+        prepared = verifier.add_cloud(1000 + i, query)
+        prepare_ms.append((time.perf_counter() - t0) * 1e3)
+        sig = azimuth_signature(query, sensor, width=360)
+        for _ in range(candidates_per_keyframe):
+            wrong = rng.random() < WRONG_SHARE
+            k, true, msig = matches[2 * int(rng.integers(0, 10)) + int(wrong)]
+            yaw0 = yaw_from_signatures(sig, msig)
+            t0 = time.perf_counter()
+            result = verifier.check(prepared, k, yaw0)
+            check_ms.append((time.perf_counter() - t0) * 1e3)
+            kinds.append(true)
+            accepted[true] += result.accepted
+    verifier.close()
+    kinds_a, ms = np.array(kinds), np.array(check_ms)
+    row = {"backend": "verification", "candidates": len(ms), "wrong": int((~kinds_a).sum()),
+           "check_median_ms": float(np.median(ms)), "check_p95_ms": float(np.percentile(ms, 95)),
+           "true_median_ms": float(np.median(ms[kinds_a])), "wrong_median_ms": float(np.median(ms[~kinds_a])) if (~kinds_a).any() else math.nan,
+           "prepare_median_ms": float(np.median(prepare_ms)), "prepare_p95_ms": float(np.percentile(prepare_ms, 95)),
+           "true_accepted": accepted[True], "wrong_accepted": accepted[False]}
+    echo(f"verification (verify thread, default settings): {row['candidates']} candidates, {row['wrong']} of them "
+         f"wrong ({'real KITTI/NCLT scans' if OTHER_PLACES[0][0].exists() else 'generated clouds'})")
+    echo(f"  per candidate: median {row['check_median_ms']:.1f} ms, p95 {row['check_p95_ms']:.1f} ms "
+         f"(true {row['true_median_ms']:.1f}, wrong {row['wrong_median_ms']:.1f} ms median); accepted "
+         f"{row['true_accepted']} of {len(ms) - row['wrong']} true, {row['wrong_accepted']} of {row['wrong']} wrong")
+    echo(f"  per keyframe, preparing its cloud for later checks: median {row['prepare_median_ms']:.1f} ms, "
+         f"p95 {row['prepare_p95_ms']:.1f} ms")
+    return row
