@@ -238,11 +238,15 @@ class PlaceRecognizerNode(Node):
             "clouds": s.clouds, "keyframes": s.keyframes, "skipped_sparse": s.skipped_sparse,
             "skipped_degenerate": s.skipped_degenerate, "candidates": s.candidates,
             "rejected_by_verification": s.rejected_by_verification,
-            "rejected_degenerate_registration": s.rejected_degenerate_registration,
+            "rejected_degenerate_registration": s.rejected_degenerate_registration, "unverified": s.unverified,
             "verification_queue": self.pipeline.queue_length, "verification_queue_peak": p.queue_peak,
             "verification_dropped": p.verification_dropped, "published_unverified": p.published_unverified,
             "database_size": len(self.recognizer.database), "descriptor": self.recognizer.backend.name,
         }
+        verifier = self.recognizer.verifier
+        if verifier is not None:
+            values["clouds_evicted"] = verifier.store.evicted
+            values["prepared_misses"] = verifier.prepared_misses
         for key, ms in p.latency_summary().items():
             values[key] = math.nan if ms is None else float(ms)
         for step, ms in s.last_ms.items():
