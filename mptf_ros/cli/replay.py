@@ -17,6 +17,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     app.command(name="replay")(replay_cmd)
     app.command(name="demo")(demo_cmd)
     bench.command("pipeline")(bench_pipeline_cmd)
+    bench.command("live")(bench_live_cmd)
 
 
 def _config(config: Optional[Path], descriptor: Optional[str], model: Optional[Path], sensor: Optional[str]):  # noqa: ANN202
@@ -169,3 +170,32 @@ def bench_pipeline_cmd(
     for row in run_pipeline_bench(keyframes, database, [d.strip() for d in descriptors.split(",") if d.strip()],
                                   model, device, icp, echo=typer.echo, network=network, cpu_threads=threads):
         pass
+
+
+def bench_live_cmd(
+    bag: Path = typer.Argument(..., help="rosbag2 folder or file with /ground_truth (e.g. from mptf simulate --format rosbag)"),
+    rate: float = typer.Option(1.0, "--rate", help="multiple of the bag's pace the clouds are played at"),
+    model: Optional[Path] = typer.Option(None, "--model", help="TorchScript MPTF model (implies --descriptor mptf)"),
+    descriptor: Optional[str] = typer.Option(None, "--descriptor", help="mptf | scan_context (default: the config's)"),
+    config: Optional[Path] = typer.Option(None, "--config", help="YAML config of the node"),
+    sensor: Optional[str] = typer.Option(None, "--sensor", help="sensor preset"),
+    out: Optional[Path] = typer.Option(None, "--out", help="folder for live_summary.json and node.log"),
+    radius: float = typer.Option(9.0, "--radius", help="metres: a top-1 match this close to the query is a true loop"),
+) -> None:
+    """Start the place_recognizer node, play the bag's clouds to it at --rate over DDS, and
+    grade what it publishes against the bag's ground truth (dropped clouds count as misses).
+    Needs the ROS 2 wheels (make install); run it where DDS may talk (here: inside
+    `unshare -rn` with loopback up, as make test does).
+
+    Example:
+
+      mptf bench live /tmp/town/session_0 --rate 1 --out live_out
+    """
+    from mptf_ros.ros.live_bench import run_live_bench
+
+    try:
+        cfg = _config(config, descriptor, model, sensor)
+        run_live_bench(bag, cfg, rate=rate, radius=radius, out=out, echo=typer.echo)
+    except (ValueError, RuntimeError, OSError) as err:
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(2) from err

@@ -1,0 +1,148 @@
+"""``mptf bench live``: the ``place_recognizer`` node fed a bag at sensor rate, graded like replay.
+
+What a replay reports is not what the node does live: the node drops the clouds that arrive
+while it is busy. This benchmark starts the installed ``place_recognizer`` executable, plays
+the bag's clouds to it over real DDS at ``rate`` times the bag's pace (our own player: the
+clouds re-sent as x, y, z, intensity PointCloud2), records ``/mptf/loop_candidates`` and
+``/diagnostics``, stops the node and grades the candidates against the bag's ground truth with
+:func:`mptf_ros.replay.evaluate`, over every cloud of the bag (a dropped cloud is a revisit
+the node did not find). The same config can be replayed with ``mptf replay --config`` for the
+offline figure.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from mptf_ros.config import RecognizerConfig, flatten
+from mptf_ros.loop_candidates import LoopCandidate
+from mptf_ros.replay import BagClouds, evaluate
+
+__all__ = ["run_live_bench"]
+
+
+def _node_args(cfg: RecognizerConfig) -> list[str]:
+    args = [str(Path(sys.executable).parent / "place_recognizer"), "--ros-args"]
+    defaults = flatten(RecognizerConfig())
+    for name, value in flatten(cfg).items():
+        if value == defaults[name]:
+            continue
+        if isinstance(value, bool):
+            text = "true" if value else "false"
+        elif isinstance(value, list):
+            text = "[" + ",".join(repr(float(v)) for v in value) + "]"
+        elif isinstance(value, str):
+            text = value if value else "''"
+        else:
+            text = repr(value)
+        args += ["-p", f"{name}:={text}"]
+    return args
+
+
+def run_live_bench(bag: str | Path, cfg: RecognizerConfig, rate: float = 1.0, radius: float = 9.0,
+                   out: Path | None = None, echo: Callable[[str], Any] = print, timeout_s: float = 600.0) -> dict[str, Any]:
+    """Play ``bag`` to a fresh node built from ``cfg``; return (and write to ``out``) the summary."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import PointCloud2
+    from std_msgs.msg import Float64MultiArray
+
+    from mptf_ros.loop_candidates import decode
+    from mptf_ros.ros.conversions import cloud_to_msg
+    from mptf_ros.ros.place_recognizer_node import OUTPUT_QOS
+
+    cfg = cfg.replace(diagnostics_period_s=0.5, odom_topic="")
+    source = BagClouds(bag, intensity_field=cfg.intensity_field or None)
+    clouds = [(c, gt) for c, _, gt in source]
+    if not clouds or any(gt is None for _, gt in clouds):
+        raise ValueError(f"{bag} needs a ground-truth topic (/ground_truth) for every cloud to be graded")
+    proc = subprocess.Popen(_node_args(cfg), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    log: list[str] = []
+    reader = threading.Thread(target=lambda: log.extend(proc.stdout), daemon=True)  # type: ignore[arg-type]
+    reader.start()
+    rclpy.init()
+    node = rclpy.create_node("mptf_live_bench")
+    lock = threading.Lock()
+    got: dict[str, list] = {"cands": [], "diag": []}
+    node.create_subscription(Float64MultiArray, "/mptf/loop_candidates",
+                             lambda m: got["cands"].append((time.monotonic(), m)), OUTPUT_QOS)
+    node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: got["diag"].append(m), OUTPUT_QOS)
+    pub = node.create_publisher(PointCloud2, cfg.cloud_topic, qos_profile_sensor_data)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+
+    def diag() -> dict[str, str]:
+        with lock:
+            return {kv.key: kv.value for kv in got["diag"][-1].status[0].values} if got["diag"] else {}
+
+    def wait(cond: Callable[[], bool], what: str, limit: float) -> None:
+        deadline = time.monotonic() + limit
+        while not cond():
+            if proc.poll() is not None:
+                raise RuntimeError(f"the node exited ({proc.returncode}) while waiting for {what}:\n{''.join(log)}")
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"timed out waiting for {what}: {diag()}")
+            time.sleep(0.02)
+
+    try:
+        wait(lambda: pub.get_subscription_count() > 0 and bool(diag()), "the node", 120.0)
+        msgs = [cloud_to_msg(c.xyz, c.intensity, c.stamp_ns) for c, _ in clouds]
+        echo(f"playing {len(msgs)} clouds of {bag} at {rate:g}x ({(clouds[-1][0].stamp_s - clouds[0][0].stamp_s) / rate:.0f} s)")
+        t0, s0 = time.monotonic(), clouds[0][0].stamp_s
+        for (cloud, _), msg in zip(clouds, msgs):
+            delay = t0 + (cloud.stamp_s - s0) / rate - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            pub.publish(msg)
+        wait(lambda: int(diag().get("clouds", -1)) + int(diag().get("malformed", 0)) + int(diag().get("dropped", 0))
+             >= int(diag().get("received", 1 << 30)) and diag().get("verification_queue") == "0", "the node to finish", timeout_s)
+        time.sleep(1.0)  # the last candidates and diagnostics on their way
+        state = diag()
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    candidates: list[LoopCandidate] = [c for _, m in got["cands"] for c in decode(m)]
+    index = {round(c.stamp_s, 6): i for i, (c, _) in enumerate(clouds)}
+    keyframes = [(i, c.stamp_s, gt[:3, 3].copy()) for i, (c, gt) in enumerate(clouds)]
+    graded = [LoopCandidate(**{**vars(c), "query_id": index[round(c.query_stamp, 6)], "match_id": index[round(c.match_stamp, 6)]})
+              for c in candidates if round(c.query_stamp, 6) in index and round(c.match_stamp, 6) in index]
+    summary: dict[str, Any] = {
+        "bag": str(bag), "rate": rate, "clouds_in_bag": len(clouds), "descriptor": cfg.descriptor,
+        "received": int(state["received"]), "dropped": int(state["dropped"]),
+        "dropped_share": int(state["dropped"]) / max(len(clouds), 1),
+        "keyframes": int(state["keyframes"]), "candidates": len(candidates),
+        "verification_dropped": int(state["verification_dropped"]), "published_unverified": int(state["published_unverified"]),
+        "verification_queue_peak": int(state["verification_queue_peak"]),
+        "latency_ms_median": float(state["latency_ms_median"]), "latency_ms_p95": float(state["latency_ms_p95"]),
+        "evaluation": evaluate(keyframes, graded, radius, cfg.exclude_recent_s, cfg.exclude_recent_frames),
+    }
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "live_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        (out / "node.log").write_text("".join(log))
+    ev = summary["evaluation"] or {}
+    echo(f"live node at {rate:g}x: {summary['dropped']} of {len(clouds)} clouds dropped ({100 * summary['dropped_share']:.1f} %), "
+         f"{summary['verification_dropped']} keyframes' candidates dropped unverified; candidate latency "
+         f"{summary['latency_ms_median']:.0f} ms median, {summary['latency_ms_p95']:.0f} ms p95")
+    echo(f"top-1 precision {ev.get('precision')}, recall {ev.get('recall')} ({ev.get('true_positives')} true, "
+         f"{ev.get('false_positives')} false, {ev.get('keyframes_with_revisit')} clouds with a revisit)")
+    return summary
