@@ -405,3 +405,27 @@ def test_a_fifo_as_database_path_is_refused_at_start(ros_env: dict[str, str], tm
     proc = start_node(ros_env, descriptor="scan_context", database_path=str(fifo))
     out, _ = proc.communicate(timeout=60)  # used to hang here, reading the FIFO
     assert proc.returncode == 1 and "is a FIFO, not a regular file" in out and len(out.strip().splitlines()) == 1, out
+
+
+def test_live_node_keeps_up_with_the_shipped_model(ros_env: dict[str, str], tmp_path: Path) -> None:
+    """The shipped model with verification on, fed a short synthetic drive at 10 Hz over DDS
+    (every cloud a keyframe): the node keeps up (the README's figure is the long drive of
+    `mptf bench live`), and finds what an offline replay of the same bag finds."""
+    from mptf_ros.cli.replay import demo_frames
+    from mptf_ros.config import RecognizerConfig, shipped_model_path
+    from mptf_ros.projection import SensorConfig
+    from mptf_ros.replay import replay
+    from mptf_ros.ros.live_bench import run_live_bench
+    from mptf_ros.world import write_rosbag
+
+    if not shipped_model_path().is_file():
+        pytest.skip("the shipped model is not in this checkout")
+    bag = tmp_path / "drive"
+    write_rosbag(bag, demo_frames(200), SensorConfig.nuscenes())  # 0.5 s apart: rate 5 is 10 Hz
+    cfg = RecognizerConfig(cpu_threads=1)
+    offline = replay(bag, cfg, progress=False).summary["evaluation"]
+    live = run_live_bench(bag, cfg, rate=5.0, echo=lambda line: None)
+    ev = live["evaluation"]
+    assert offline["recall"] > 0.3 and offline["precision"] == 1.0
+    assert live["dropped_share"] < 0.05, live
+    assert ev["precision"] == 1.0 and ev["recall"] >= offline["recall"] - 0.1, (live, offline)
