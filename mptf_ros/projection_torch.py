@@ -44,6 +44,7 @@ from mptf_ros.projection import (
 
 __all__ = [
     "azimuth_columns_torch",
+    "bev_cells_torch",
     "range_image_torch",
     "ndt_bev_torch",
     "standard_bev_torch",
@@ -157,6 +158,23 @@ def _range_image(pts: _Points, cfg: SensorConfig) -> torch.Tensor:
     return out.view(2, h, w)
 
 
+def bev_cells_torch(xyz: Any, cfg: SensorConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """``projection.bev_cells`` in torch: the cell ``row * W + col`` of every kept point and the
+    keep mask (rho in ``[min_range, max_range)``)."""
+    pts = _Points(xyz, torch.zeros(len(xyz)), cfg.width)
+    cell, keep = _bev_cells(pts, cfg)
+    return cell[keep], keep
+
+
+def _bev_cells(pts: _Points, cfg: SensorConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cell of every point (meaningless where not kept) and the keep mask."""
+    rho = _sqrt_f32(pts.rho2)
+    keep = (rho >= _f32(cfg.min_range)) & (rho < _f32(cfg.max_range))
+    row = (rho * _f32(cfg.height / cfg.max_range)).long()  # rho >= 0: truncation floors
+    row.clamp_(max=cfg.height - 1)  # float rounding just under max_range
+    return row * cfg.width + pts.col, keep
+
+
 class _Cells:
     """Occupied cells of the polar grid, compacted as in ``projection._Cells``: only the points
     with rho in [min_range, max_range) are kept, per-cell work runs over the K occupied cells,
@@ -164,13 +182,10 @@ class _Cells:
 
     def __init__(self, pts: _Points, cfg: SensorConfig) -> None:
         ncell = cfg.height * cfg.width
-        rho = _sqrt_f32(pts.rho2)
-        keep = (rho >= _f32(cfg.min_range)) & (rho < _f32(cfg.max_range))
+        cell, keep = _bev_cells(pts, cfg)
         self.kept = torch.nonzero(keep).squeeze(1)
         self.n = int(self.kept.numel())
-        row = (rho[self.kept] * _f32(cfg.height / cfg.max_range)).long()  # rho >= 0: truncation floors
-        row.clamp_(max=cfg.height - 1)  # float rounding just under max_range
-        cell = row * cfg.width + pts.col[self.kept]
+        cell = cell[self.kept]
         count = torch.bincount(cell, minlength=ncell)
         self.occupied = torch.nonzero(count).squeeze(1)
         k = self.size = int(self.occupied.numel())
