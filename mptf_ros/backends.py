@@ -18,6 +18,7 @@ the candidates and gives the yaw.
 
 from __future__ import annotations
 
+import logging
 import math
 from pathlib import Path
 from typing import Any, Protocol, Sequence
@@ -112,7 +113,11 @@ class MptfBackend:
     default_distance_threshold = 0.8
 
     def __init__(self, model_path: str | Path, sensor: SensorConfig | None = None, device: str = "auto",
-                 signature_width: int = 360, cpu_threads: int = 0) -> None:
+                 signature_width: int = 360, cpu_threads: int = 0, device_pipeline: bool | None = None,
+                 precision: str = "fp32") -> None:
+        """``device_pipeline``: project on the model's device with torch (``model.device``); the
+        default (None) does so on CUDA only, so the CPU keeps the numpy views. ``precision``
+        (fp32 | bf16 | fp16) applies to that pipeline, within ``device.PRECISION_TOLERANCE``."""
         import torch
 
         from mptf_ros.model import load_model
@@ -137,8 +142,33 @@ class MptfBackend:
         threshold = getattr(self.model, "distance_threshold", None)
         if isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold > 0:
             self.default_distance_threshold = float(threshold)
+        self._device_path: Any = None
+        if device_pipeline if device_pipeline is not None else torch.device(dev).type == "cuda":
+            from mptf_ros.model.device import DeviceError, DevicePipeline
 
-    def project(self, cloud: Cloud) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            try:
+                self._device_path = DevicePipeline(self.model, self.signature_width, precision=precision)
+            except DeviceError as err:
+                self._leave_device(err)
+
+    def _leave_device(self, err: Exception) -> None:
+        """After a device failure: one log line, then the CPU path (numpy views, CPU model) for
+        the rest of the run."""
+        from mptf_ros.model import load_model
+
+        logging.getLogger(__name__).error("mptf back end on %s: %s; running on the CPU from now on", self.device, err)
+        self._device_path = None
+        self.model = load_model(self.model_path, "cpu", sensor=self.sensor)
+        self.device = "cpu"
+
+    def project(self, cloud: Cloud) -> Any:
+        if self._device_path is not None:
+            from mptf_ros.model.device import DeviceError
+
+            try:
+                return self._device_path.project(cloud)
+            except DeviceError as err:
+                self._leave_device(err)
         from mptf_ros.projection import input_views
         from mptf_ros.verification import azimuth_signature
 
@@ -146,7 +176,16 @@ class MptfBackend:
         sig = azimuth_signature(cloud.xyz, self.sensor, width=self.signature_width)
         return riv, bev, sig
 
-    def embed(self, inputs: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    def embed(self, inputs: Any) -> tuple[np.ndarray, np.ndarray]:
+        from mptf_ros.model.device import DeviceError, DeviceInputs
+
+        if isinstance(inputs, DeviceInputs):
+            if self._device_path is not None:
+                try:
+                    return self._device_path.embed(inputs)
+                except DeviceError as err:
+                    self._leave_device(err)
+            return self.embed(self.project(inputs.cloud))  # the CPU path, from the cloud
         riv, bev, sig = inputs
         desc = np.asarray(self.model(riv, bev), dtype=np.float32).reshape(-1)
         return desc, sig
