@@ -68,9 +68,13 @@ def run_pipeline_bench(keyframes: int = 60, database: int = 2000, descriptors: l
                        model: Path | None = None, device: str = "cpu", icp: bool = False,
                        echo: Callable[[str], None] = print, network: str = "paper", cpu_threads: int = 0) -> list[dict]:
     """Time every back end; print one table row per back end and return the rows."""
+    from mptf_ros.bench.timing import cuda_missing, peak_gpu_mb, reset_peak_gpu
     from mptf_ros.config import RecognizerConfig
     from mptf_ros.recognizer import PlaceRecognizer
 
+    missing = cuda_missing(device)
+    if missing:
+        raise ValueError(missing)
     descriptors = descriptors or ["scan_context", "mptf"]
     label, xyz, it = _base_cloud()
     rng = np.random.default_rng(0)
@@ -106,6 +110,7 @@ def run_pipeline_bench(keyframes: int = 60, database: int = 2000, descriptors: l
             _prefill(rec, database, xyz, it, rng)
             per_step: dict[str, list[float]] = {s: [] for s in STEPS}
             total: list[float] = []
+            reset_peak_gpu(device)
             for i, msg in enumerate(msgs):
                 t0 = time.perf_counter()
                 cloud = cloud_from_msg(msg)
@@ -118,15 +123,25 @@ def run_pipeline_bench(keyframes: int = 60, database: int = 2000, descriptors: l
                 for s in STEPS[1:]:
                     per_step[s].append(rec.stats.last_ms.get(s, 0.0))
                 total.append((t2 - t0) * 1e3)
-            row = {"backend": what, "device": getattr(rec.backend, "device", "cpu"),
+            on_device = getattr(rec.backend, "_device_path", None) is not None
+            row = {"backend": what, "device": str(getattr(rec.backend, "device", "cpu")),
+                   "views": "torch" if on_device else "numpy", "peak_gpu_mb": peak_gpu_mb(device) if on_device else None,
                    "median_ms": float(np.median(total)), "p95_ms": float(np.percentile(total, 95)),
                    **{f"{s}_ms": float(np.median(v)) for s, v in per_step.items()}}
             rows.append(row)
             rec.close()
-    head = f"{'back end':24s} {'device':6s} {'median':>8s} {'p95':>8s}  " + " ".join(f"{s:>10s}" for s in STEPS)
+    if device.startswith("cuda"):
+        import torch
+
+        echo(f"GPU: {torch.cuda.get_device_name(device)}, torch {torch.__version__}")
+    head = (f"{'back end':24s} {'device':6s} {'views':5s} {'median':>8s} {'p95':>8s} {'peak MB':>7s}  "
+            + " ".join(f"{s:>10s}" for s in STEPS))
     echo(head)
     for r in rows:
-        echo(f"{r['backend']:24s} {r['device']:6s} {r['median_ms']:8.1f} {r['p95_ms']:8.1f}  "
+        peak = "-" if r["peak_gpu_mb"] is None else f"{r['peak_gpu_mb']:.0f}"
+        echo(f"{r['backend']:24s} {r['device']:6s} {r['views']:5s} {r['median_ms']:8.2f} {r['p95_ms']:8.2f} {peak:>7s}  "
              + " ".join(f"{r[s + '_ms']:10.2f}" for s in STEPS))
-    echo("milliseconds per keyframe; step columns are medians; GPU: not measured here")
+    note = ("; on CUDA the kernels run asynchronously, so the projection / descriptor split is by host time (the total "
+            "is exact); peak MB: GPU memory allocated by torch" if device.startswith("cuda") else "")
+    echo(f"milliseconds per keyframe from the serialised PointCloud2 to candidates; step columns are medians{note}")
     return rows

@@ -1,9 +1,9 @@
-"""Preprocessing benchmark: the two input views on one thread, real and generated clouds."""
+"""Preprocessing benchmark: the two input views on one CPU thread, numpy against torch (CPU, and
+CUDA when asked for), on the real scans and on generated clouds."""
 
 from __future__ import annotations
 
 import os
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -30,24 +30,7 @@ def synthetic_cloud(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return xyz.astype(np.float32), rng.uniform(0, 255, n).astype(np.float32)
 
 
-def median_ms(fn: Callable[[], object], repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1e3)
-
-
-def run_preprocess_bench(data: Path, repeats: int, echo: Callable[[str], None] = print) -> list[dict]:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    try:
-        from threadpoolctl import threadpool_limits
-
-        threadpool_limits(1)
-    except ImportError:
-        pass
+def _cases(data: Path, echo: Callable[[str], None]) -> list[tuple[str, SensorConfig, np.ndarray, np.ndarray]]:
     cases = []
     for fmt, rel in REAL:
         path = Path(data) / rel
@@ -59,13 +42,90 @@ def run_preprocess_bench(data: Path, repeats: int, echo: Callable[[str], None] =
     for n in (30_000, 120_000, 300_000):
         xyz, it = synthetic_cloud(n)
         cases.append((f"generated {n // 1000}k", SensorConfig.kitti(), xyz, it))
-    echo(f"{'cloud':18s} {'points':>8s} {'range_image':>12s} {'ndt_bev':>9s} {'both':>8s} {'Mpts/s':>7s}   (median ms, one thread)")
+    return cases
+
+
+def _torch_calls(xyz: np.ndarray, it: np.ndarray, cfg: SensorConfig, device: str) -> dict[str, Callable[[], object]]:
+    """The torch views of one cloud on ``device``: from points already there, and (``from
+    host``) from the host arrays through the back end's pinned upload."""
+    import torch
+
+    from mptf_ros.model.device import PointUpload
+    from mptf_ros.projection_torch import input_views_torch, ndt_bev_torch, range_image_torch
+
+    xt = torch.from_numpy(xyz).to(device)
+    itt = torch.from_numpy(it).to(device)
+    upload = PointUpload(device)
+
+    def from_host() -> object:
+        points = upload(xyz, it)
+        return input_views_torch(points[:, :3], points[:, 3], cfg)
+
+    return {
+        "range_image": lambda: range_image_torch(xt, itt, cfg),
+        "ndt_bev": lambda: ndt_bev_torch(xt, itt, cfg),
+        "both": lambda: input_views_torch(xt, itt, cfg),
+        "from host": from_host,
+    }
+
+
+def run_preprocess_bench(data: Path, repeats: int, echo: Callable[[str], None] = print, device: str = "cpu") -> list[dict]:
+    """Median ms of the numpy views and of the torch views on the CPU, and with ``device`` cuda
+    on the GPU too (synchronised), all on one CPU thread, the implementations taking turns."""
+    import torch
+
+    from mptf_ros.bench.timing import cuda_missing, cuda_sync, interleaved_ms, median_p95, peak_gpu_mb, reset_peak_gpu
+
+    missing = cuda_missing(device)
+    if missing:
+        raise ValueError(missing)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1)
+    except ImportError:
+        pass
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    impls = ["numpy", "torch cpu"] + ([f"torch {device}"] if device.startswith("cuda") else [])
+    if device.startswith("cuda"):
+        echo(f"GPU: {torch.cuda.get_device_name(device)}, torch {torch.__version__}")
+    echo(f"{'cloud':16s} {'points':>7s} {'views':12s} {'range_image':>11s} {'ndt_bev':>8s} {'both':>7s} {'p95':>7s} "
+         f"{'from host':>9s} {'vs numpy':>8s} {'peak MB':>7s}   (median ms, one CPU thread, {repeats} interleaved runs)")
     rows = []
-    for name, cfg, xyz, it in cases:
-        t_riv = median_ms(lambda: range_image(xyz, it, cfg), repeats)
-        t_bev = median_ms(lambda: ndt_bev(xyz, it, cfg), repeats)
-        t_both = median_ms(lambda: input_views(xyz, it, cfg), repeats)
-        mpts = len(xyz) / t_both / 1e3
-        echo(f"{name:18s} {len(xyz):8d} {t_riv:12.2f} {t_bev:9.2f} {t_both:8.2f} {mpts:7.2f}")
-        rows.append({"cloud": name, "points": len(xyz), "range_image_ms": t_riv, "ndt_bev_ms": t_bev, "both_ms": t_both})
+    try:
+        for name, cfg, xyz, it in _cases(data, echo):
+            fns: dict[str, Callable[[], object]] = {
+                "numpy/range_image": lambda: range_image(xyz, it, cfg),
+                "numpy/ndt_bev": lambda: ndt_bev(xyz, it, cfg),
+                "numpy/both": lambda: input_views(xyz, it, cfg),
+            }
+            syncs = {}
+            for impl in impls[1:]:
+                dev = impl.split()[1]
+                for step, fn in _torch_calls(xyz, it, cfg, dev).items():
+                    fns[f"{impl}/{step}"] = fn
+                    syncs[f"{impl}/{step}"] = cuda_sync(dev)
+            reset_peak_gpu(device)
+            times = interleaved_ms(fns, repeats, sync=syncs)
+            peak = peak_gpu_mb(device)
+            base = float(np.median(times["numpy/both"]))
+            for impl in impls:
+                med = {step: float(np.median(times[f"{impl}/{step}"])) for step in ("range_image", "ndt_bev", "both")}
+                p95 = median_p95(times[f"{impl}/both"])[1]
+                host = float(np.median(times[f"{impl}/from host"])) if f"{impl}/from host" in times else None
+                on_gpu = impl.startswith("torch cuda")
+                row = {"cloud": name, "points": len(xyz), "views": impl, "range_image_ms": med["range_image"],
+                       "ndt_bev_ms": med["ndt_bev"], "both_ms": med["both"], "both_p95_ms": p95,
+                       "from_host_ms": host, "peak_gpu_mb": peak if on_gpu else None}
+                rows.append(row)
+                echo(f"{name if impl == 'numpy' else '':16s} {len(xyz) if impl == 'numpy' else '':>7} {impl:12s} "
+                     f"{med['range_image']:11.2f} {med['ndt_bev']:8.2f} {med['both']:7.2f} {p95:7.2f} "
+                     f"{'-' if host is None else f'{host:.2f}':>9s} {base / med['both']:7.2f}x "
+                     f"{f'{peak:.0f}' if on_gpu and peak is not None else '-':>7s}")
+    finally:
+        torch.set_num_threads(old_threads)
+    echo("both: input_views (RIV + NDT-BEV, one shared column pass); from host: the same from host arrays "
+         "(torch: through the back end's pinned upload); vs numpy: numpy's 'both' over this row's")
     return rows

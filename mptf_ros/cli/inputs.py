@@ -35,15 +35,23 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     def bench_preprocess(
         repeats: int = typer.Option(30, help="Timed runs per case (the median is reported)."),
         data: Path = typer.Option(Path(__file__).resolve().parents[2].parent / "shared" / "data", help="Folder of the real scans."),
+        device: str = typer.Option("cpu", help="cpu: numpy and torch views on the CPU; cuda[:N]: the torch views on that GPU too."),
     ) -> None:
-        """Median ms of range_image, ndt_bev and both (input_views) on one thread, points per second.
+        """Median ms of range_image, ndt_bev and both (input_views) on one CPU thread: the numpy
+        views, the torch views on the CPU, and with --device cuda the torch views on the GPU
+        (synchronised; p95, from host arrays, peak GPU memory), the implementations taking turns.
 
         Real scans from ../shared/data when present, and generated clouds of 30k, 120k, 300k points.
-        Example: mptf bench preprocess --repeats 50
+        Example: mptf bench preprocess --repeats 50 --device cuda
         """
         from mptf_ros.bench.preprocess import run_preprocess_bench
+        from mptf_ros.bench.timing import cuda_missing
 
-        run_preprocess_bench(data, repeats, echo=typer.echo)
+        missing = cuda_missing(device)
+        if missing:
+            typer.echo(missing, err=True)
+            raise typer.Exit(1)
+        run_preprocess_bench(data, repeats, echo=typer.echo, device=device)
 
 
 def guess_format(path: Path) -> str:

@@ -42,11 +42,13 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         model: Path = typer.Option(None, help="Also measure the yaw robustness of this model file."),
         data: Path = typer.Option(SHARED_DATA, help="Folder of the real scans (../shared/data)."),
         json_out: Path = typer.Option(None, "--json", help="Also write the numbers to this JSON file."),
+        device: str = typer.Option("auto", help="auto: CPU latency, and CUDA latency when present; cpu; cuda: the GPU table only."),
     ) -> None:
         """Parameters, MACs, median ms per scan (eager and TorchScript, CPU threads, CUDA when
         present), memory, and the descriptor's cosine similarity under yaw rotation of a real scan.
 
         Example: mptf bench model --configs paper --threads 2 --repeats 30
+        Example: mptf bench model --configs paper --device cuda --repeats 100
         """
         import json
 
@@ -54,6 +56,14 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         from mptf_ros.pointcloud import load_scan
         from mptf_ros.projection import SensorConfig
 
+        from mptf_ros.bench.timing import cuda_missing
+
+        if device not in ("auto", "cpu", "cuda"):
+            raise typer.BadParameter(f"unknown device {device!r}; choose auto, cpu or cuda")
+        missing = cuda_missing(device)
+        if missing:
+            typer.echo(missing, err=True)
+            raise typer.Exit(1)
         cfg = SensorConfig.preset(sensor)
         names = [c.strip() for c in configs.split(",") if c.strip()]
         for name in names:
@@ -81,7 +91,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 # KITTI reflectance is in [0, 1]; scale to the preset's units so only the place differs.
                 others["other place"] = (o.xyz, o.intensity * cfg.intensity_max)
         results = run_model_bench(
-            names, cfg, scan, others, repeats, [int(t) for t in threads.split(",")], model, echo=typer.echo
+            names, cfg, scan, others, repeats, [int(t) for t in threads.split(",")], model, echo=typer.echo, device=device
         )
         if json_out is not None:
             json_out.write_text(json.dumps(results, indent=2, default=str))

@@ -147,7 +147,7 @@ def bench_pipeline_cmd(
     database: int = typer.Option(2000, "--database", help="entries in the database before timing"),
     descriptors: str = typer.Option("scan_context,mptf", "--descriptors", help="comma-separated back ends"),
     model: Optional[Path] = typer.Option(None, "--model", help="TorchScript model (default: the paper config, untrained, exported to a temp file)"),
-    device: str = typer.Option("cpu", "--device", help="torch device for mptf"),
+    device: str = typer.Option("cpu", "--device", help="torch device for mptf: cpu (numpy views) | cuda[:N] (the device pipeline: torch views, network, descriptor back)"),
     icp: bool = typer.Option(False, "--icp/--no-icp", help="include GICP verification of candidates"),
     network: str = typer.Option("paper", "--network", help="size of the untrained mptf network timed without --model: paper | shipped | small"),
     threads: int = typer.Option(0, "--threads", help="torch CPU threads (the node's cpu_threads; 0: torch's default)"),
@@ -158,9 +158,15 @@ def bench_pipeline_cmd(
     Example:
 
       mptf bench pipeline --keyframes 60
+
+      mptf bench pipeline --device cuda --descriptors mptf
     """
     from mptf_ros.bench.pipeline import run_pipeline_bench
+    from mptf_ros.bench.timing import cuda_missing
 
-    for row in run_pipeline_bench(keyframes, database, [d.strip() for d in descriptors.split(",") if d.strip()],
-                                  model, device, icp, echo=typer.echo, network=network, cpu_threads=threads):
-        pass
+    missing = cuda_missing(device)
+    if missing:
+        typer.echo(missing, err=True)
+        raise typer.Exit(1)
+    run_pipeline_bench(keyframes, database, [d.strip() for d in descriptors.split(",") if d.strip()],
+                       model, device, icp, echo=typer.echo, network=network, cpu_threads=threads)

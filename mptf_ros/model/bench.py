@@ -145,8 +145,14 @@ def run_model_bench(
     model_path: Path | None,
     echo: Callable[[str], None] = print,
     seed: int = 0,
+    device: str = "auto",
 ) -> dict[str, Any]:
-    """Run the benchmark and print it; returns the numbers as a dict."""
+    """Run the benchmark and print it; returns the numbers as a dict. ``device``: ``auto`` (CPU
+    latency, and CUDA latency when present), ``cpu`` or ``cuda`` (that latency table only)."""
+    if device not in ("auto", "cpu", "cuda"):
+        raise ValueError(f"device must be auto, cpu or cuda, got {device!r}")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"no CUDA: --device cuda needs a CUDA device; torch {torch.__version__} sees none")
     results: dict[str, Any] = {"sensor": sensor.name, "configs": {}}
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -159,7 +165,6 @@ def run_model_bench(
             (rng.random((4, sensor.height, sensor.width)) * (rng.random((4, sensor.height, sensor.width)) > 0.8)).astype(np.float32),
         )
         echo("inputs: random sparse images (no real scan found)")
-    old_threads = torch.get_num_threads()
     echo("")
     echo(f"{'config':8s} {'params':>9s} {'vs paper':>8s} {'GMAC/scan':>9s} {'az stride':>9s}")
     models: dict[str, MPTFNet] = {}
@@ -173,35 +178,14 @@ def run_model_bench(
         echo(f"{name:8s} {n / 1e6:8.2f}M {100 * (n / PAPER_PARAMS - 1):+7.1f}% {macs / 1e9:9.2f} {model.azimuth_stride:9d}")
     echo(f"(paper: {PAPER_PARAMS / 1e6:.2f}M parameters)")
 
-    echo("")
-    echo("CPU latency at batch 1, median of %d (wall ms / process CPU ms):" % repeats)
-    echo(f"{'config':8s} {'mode':12s} " + " ".join(f"{f'{t} thread' + ('s' if t > 1 else ''):>17s}" for t in threads) + f" {'max RSS MB':>10s}")
-    riv_t = torch.from_numpy(inputs_np[0])[None]
-    bev_t = torch.from_numpy(inputs_np[1])[None]
-    with tempfile.TemporaryDirectory() as tmp:
-        for name, model in models.items():
-            path = export_torchscript(model, Path(tmp) / f"{name}.pt", sensor)
-            loaded = load_model(path, "cpu")
-            modes: dict[str, Callable[[], Any]] = {
-                "eager": lambda m=model: _eager_call(m, riv_t, bev_t),
-                "torchscript": lambda lm=loaded: lm.descriptors(riv_t, bev_t),
-            }
-            for mode, fn in modes.items():
-                cells = []
-                for t in threads:
-                    torch.set_num_threads(t)
-                    wall, cpu = _median_ms(fn, repeats)
-                    results["configs"][name]["latency"][f"cpu_{mode}_{t}t"] = {"wall_ms": wall, "cpu_ms": cpu}
-                    cells.append(f"{wall:8.1f} /{cpu:7.1f}")
-                echo(f"{name:8s} {mode:12s} " + " ".join(f"{c:>17s}" for c in cells) + f" {_max_rss_mb():10.0f}")
-            torch.set_num_threads(old_threads)
-    torch.set_num_threads(old_threads)
-    echo("Target: paper config, TorchScript, 2 threads <= 80 ms.")
-
-    if torch.cuda.is_available():
+    if device != "cuda":
+        _cpu_latency(models, inputs_np, sensor, repeats, threads, results, echo)
+    if device != "cpu" and torch.cuda.is_available():
+        riv_t = torch.from_numpy(inputs_np[0])[None]
+        bev_t = torch.from_numpy(inputs_np[1])[None]
         _cuda_bench(models, riv_t, bev_t, sensor, repeats, results, echo)
-    else:
-        echo("CUDA: not available on this machine; GPU latency not measured (target <= 5 ms; paper 11.70 ms on an RTX 4090).")
+    elif device != "cpu":
+        echo("CUDA: not available on this machine; GPU latency not measured (target <= 4 ms; paper 11.70 ms on an RTX 4090).")
 
     if scan is not None:
         echo("")
@@ -242,6 +226,37 @@ def run_model_bench(
     return results
 
 
+def _cpu_latency(
+    models: dict[str, MPTFNet], inputs_np: tuple[np.ndarray, np.ndarray], sensor: SensorConfig, repeats: int,
+    threads: list[int], results: dict[str, Any], echo: Callable[[str], None],
+) -> None:
+    old_threads = torch.get_num_threads()
+    echo("")
+    echo("CPU latency at batch 1, median of %d (wall ms / process CPU ms):" % repeats)
+    echo(f"{'config':8s} {'mode':12s} " + " ".join(f"{f'{t} thread' + ('s' if t > 1 else ''):>17s}" for t in threads) + f" {'max RSS MB':>10s}")
+    riv_t = torch.from_numpy(inputs_np[0])[None]
+    bev_t = torch.from_numpy(inputs_np[1])[None]
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, model in models.items():
+            path = export_torchscript(model, Path(tmp) / f"{name}.pt", sensor)
+            loaded = load_model(path, "cpu")
+            modes: dict[str, Callable[[], Any]] = {
+                "eager": lambda m=model: _eager_call(m, riv_t, bev_t),
+                "torchscript": lambda lm=loaded: lm.descriptors(riv_t, bev_t),
+            }
+            for mode, fn in modes.items():
+                cells = []
+                for t in threads:
+                    torch.set_num_threads(t)
+                    wall, cpu = _median_ms(fn, repeats)
+                    results["configs"][name]["latency"][f"cpu_{mode}_{t}t"] = {"wall_ms": wall, "cpu_ms": cpu}
+                    cells.append(f"{wall:8.1f} /{cpu:7.1f}")
+                echo(f"{name:8s} {mode:12s} " + " ".join(f"{c:>17s}" for c in cells) + f" {_max_rss_mb():10.0f}")
+            torch.set_num_threads(old_threads)
+    torch.set_num_threads(old_threads)
+    echo("Target: paper config, TorchScript, 2 threads <= 80 ms.")
+
+
 def _eager_call(model: MPTFNet, riv: torch.Tensor, bev: torch.Tensor) -> torch.Tensor:
     with torch.inference_mode():
         return model(riv, bev)
@@ -249,31 +264,54 @@ def _eager_call(model: MPTFNet, riv: torch.Tensor, bev: torch.Tensor) -> torch.T
 
 def _cuda_bench(
     models: dict[str, MPTFNet], riv: torch.Tensor, bev: torch.Tensor, sensor: SensorConfig, repeats: int,
-    results: dict[str, Any], echo: Callable[[str], None],
+    results: dict[str, Any], echo: Callable[[str], None], device: str = "cuda",
 ) -> None:
-    dev = torch.device("cuda")
+    """Batch-1 forwards on the GPU: the TorchScript file as the back end's device pipeline runs it
+    (strict fp32, bf16 / fp16 autocast), with torch's default TF32 convolutions, and eager
+    references; median and p95 ms, peak MB, and each descriptor's L2 distance from strict fp32.
+    (``device`` cpu runs the same table on the CPU, for the tests.)"""
+    from mptf_ros.bench.timing import cuda_sync, interleaved_ms, median_p95, peak_gpu_mb, reset_peak_gpu
+
+    from .device import PRECISION_TOLERANCE, precision_mode
+
+    dev = torch.device(device)
+    name_of = torch.cuda.get_device_name(dev) if dev.type == "cuda" else "the CPU"
     echo("")
-    echo(f"CUDA latency at batch 1 on {torch.cuda.get_device_name(dev)}, median of {repeats} (wall ms; peak MB allocated):")
+    echo(f"{dev.type.upper()} latency at batch 1 on {name_of} (torch {torch.__version__}), {repeats} interleaved runs "
+         "(ms; peak MB allocated by one forward; L2 of the descriptor from strict fp32):")
+    echo(f"{'config':8s} {'mode':26s} {'median':>8s} {'p95':>8s} {'peak MB':>8s} {'L2 vs fp32':>10s}")
     r, b = riv.to(dev), bev.to(dev)
-    sync = torch.cuda.synchronize
+    sync = cuda_sync(device)
     with tempfile.TemporaryDirectory() as tmp:
         for name, model in models.items():
             m = model.to(dev)
             loaded = load_model(export_torchscript(model, Path(tmp) / f"{name}.pt", sensor), dev)
+
+            def run(precision: str, eager: bool = False) -> torch.Tensor:
+                with precision_mode(precision, dev.type):
+                    return _eager_call(m, r, b) if eager else loaded.descriptors(r, b)
+
+            def tf32() -> torch.Tensor:
+                return loaded.descriptors(r, b)  # torch's defaults: cuDNN may use TF32
+
             cases: dict[str, Callable[[], Any]] = {
-                "eager fp32": lambda: _eager_call(m, r, b),
-                "torchscript fp32": lambda: loaded.descriptors(r, b),
+                "torchscript fp32 (strict)": lambda: run("fp32"),
+                "torchscript default (tf32)": tf32,
+                "torchscript autocast bf16": lambda: run("bf16"),
+                "torchscript autocast fp16": lambda: run("fp16"),
+                "eager fp32 (strict)": lambda: run("fp32", eager=True),
+                "eager autocast fp16": lambda: run("fp16", eager=True),
             }
-            for dtype_name, dtype in (("bf16", torch.bfloat16), ("fp16", torch.float16)):
-                def amp(dt: torch.dtype = dtype) -> torch.Tensor:
-                    with torch.autocast("cuda", dtype=dt):
-                        return _eager_call(m, r, b)
-                cases[f"eager autocast {dtype_name}"] = amp
+            times = interleaved_ms(cases, repeats, warmup=10 if dev.type == "cuda" else 1, sync={case: sync for case in cases})
+            reference = run("fp32").float()
             for case, fn in cases.items():
-                torch.cuda.reset_peak_memory_stats(dev)
-                wall, _ = _median_ms(fn, repeats, warmup=10, sync=sync)
-                peak = torch.cuda.max_memory_allocated(dev) / 2**20
-                results["configs"][name]["latency"][f"cuda_{case.replace(' ', '_')}"] = {"wall_ms": wall, "peak_mb": peak}
-                echo(f"{name:8s} {case:22s} {wall:8.2f} ms {peak:8.0f} MB")
+                reset_peak_gpu(device)
+                l2 = float((fn().float() - reference).norm())
+                peak = peak_gpu_mb(device)
+                med, p95 = median_p95(times[case])
+                key = f"{dev.type}_{case.split(' (')[0].replace(' ', '_')}"
+                results["configs"][name]["latency"][key] = {"wall_ms": med, "p95_ms": p95, "peak_mb": peak, "l2_vs_fp32": l2}
+                echo(f"{name:8s} {case:26s} {med:8.2f} {p95:8.2f} {'-' if peak is None else f'{peak:.0f}':>8s} {l2:10.2e}")
             model.cpu()
-    echo("Target: paper config <= 5 ms (paper: 11.70 ms on an RTX 4090).")
+    echo(f"Target: paper config <= 4 ms (paper: 11.70 ms on an RTX 4090). bf16 / fp16 run in the back end only "
+         f"within L2 {PRECISION_TOLERANCE} of strict fp32.")

@@ -29,7 +29,16 @@ from ..pointcloud import Cloud
 from ..projection_torch import azimuth_signature_torch, input_views_torch
 from .export import LoadedModel
 
-__all__ = ["DeviceError", "DeviceInputs", "DevicePipeline", "PRECISIONS", "PRECISION_TOLERANCE", "warmup_cloud"]
+__all__ = [
+    "DeviceError",
+    "DeviceInputs",
+    "DevicePipeline",
+    "PointUpload",
+    "precision_mode",
+    "PRECISIONS",
+    "PRECISION_TOLERANCE",
+    "warmup_cloud",
+]
 
 log = logging.getLogger(__name__)
 
@@ -94,6 +103,40 @@ def _strict_fp32() -> Iterator[None]:
         torch.backends.cudnn.allow_tf32 = old
 
 
+def precision_mode(precision: str, device_type: str) -> Any:
+    """The context the network runs in: strict fp32, or autocast to bf16 / fp16."""
+    dtype = PRECISIONS[precision]
+    return torch.autocast(device_type, dtype=dtype) if dtype is not None else _strict_fp32()
+
+
+class PointUpload:
+    """Host points to one ``(N, 4)`` float32 device tensor ``[x, y, z, intensity]``: on CUDA
+    through a pinned staging buffer reused from cloud to cloud (one asynchronous copy), elsewhere
+    a plain copy."""
+
+    def __init__(self, device: torch.device | str) -> None:
+        self.device = torch.device(device)
+        self._pinned: torch.Tensor | None = None
+        self._copied: Any = None  # CUDA event: the last copy out of the buffer is done
+
+    def __call__(self, xyz: np.ndarray, intensity: np.ndarray) -> torch.Tensor:
+        n = len(xyz)
+        if self.device.type != "cuda":
+            return torch.from_numpy(np.concatenate([xyz, intensity[:, None]], axis=1).astype(np.float32, copy=False))
+        if self._copied is not None:
+            self._copied.synchronize()  # the previous cloud has left the buffer
+        if self._pinned is None or self._pinned.shape[0] < n:
+            size = max(n, PINNED_POINTS, 0 if self._pinned is None else self._pinned.shape[0] * 3 // 2)
+            self._pinned = torch.empty((size, 4), dtype=torch.float32, pin_memory=True)
+        staging = self._pinned.numpy()
+        staging[:n, :3] = xyz
+        staging[:n, 3] = intensity
+        points = self._pinned[:n].to(self.device, non_blocking=True)
+        self._copied = torch.cuda.Event()
+        self._copied.record()
+        return points
+
+
 class DevicePipeline:
     """Cloud -> device views -> TorchScript network -> host descriptor, on ``model.device``.
 
@@ -114,8 +157,7 @@ class DevicePipeline:
         self.precision = "fp32"
         #: L2 distance between the reduced-precision and fp32 descriptors of the warm-up cloud
         self.precision_error: float | None = None
-        self._pinned: torch.Tensor | None = None
-        self._copied: Any = None  # CUDA event: the last host-to-device copy from the buffer is done
+        self._upload = PointUpload(self.device)
         try:
             self._warm_up(warmup_cloud(), precision, tolerance, warmup)
         except DeviceError as err:
@@ -137,30 +179,10 @@ class DevicePipeline:
                         "running fp32", precision, self.precision_error, tolerance)
             self.precision = "fp32"
 
-    def _to_device(self, cloud: Cloud) -> torch.Tensor:
-        """``(N, 4)`` float32 [x, y, z, intensity] on the device, copied once through pinned memory."""
-        n = len(cloud)
-        if self.device.type != "cuda":
-            return torch.from_numpy(np.concatenate([cloud.xyz, cloud.intensity[:, None]], axis=1).astype(np.float32))
-        if self._pinned is None or self._pinned.shape[0] < n:
-            size = max(n, PINNED_POINTS, 0 if self._pinned is None else self._pinned.shape[0] * 3 // 2)
-            if self._copied is not None:
-                self._copied.synchronize()
-            self._pinned = torch.empty((size, 4), dtype=torch.float32, pin_memory=True)
-        elif self._copied is not None:
-            self._copied.synchronize()  # the previous cloud's copy has left the buffer
-        staging = self._pinned.numpy()
-        staging[:n, :3] = cloud.xyz
-        staging[:n, 3] = cloud.intensity
-        points = self._pinned[:n].to(self.device, non_blocking=True)
-        self._copied = torch.cuda.Event()
-        self._copied.record()
-        return points
-
     def project(self, cloud: Cloud) -> DeviceInputs:
         """Both views and the yaw signature of ``cloud``, on the device."""
         with _device_errors("projection"), torch.inference_mode():
-            points = self._to_device(cloud)
+            points = self._upload(cloud.xyz, cloud.intensity)
             xyz, intensity = points[:, :3], points[:, 3]
             riv, bev = input_views_torch(xyz, intensity, self.sensor, bev=self.bev)
             sig = azimuth_signature_torch(xyz, self.sensor, self.signature_width)
@@ -169,8 +191,6 @@ class DevicePipeline:
     def embed(self, inputs: DeviceInputs) -> tuple[np.ndarray, np.ndarray]:
         """``(descriptor float32 (D,), signature uint8 (W,))`` on the host."""
         with _device_errors("network"), torch.inference_mode():
-            dtype = PRECISIONS[self.precision]
-            mode = torch.autocast(self.device.type, dtype=dtype) if dtype is not None else _strict_fp32()
-            with mode:
+            with precision_mode(self.precision, self.device.type):
                 desc = self.model.module(inputs.riv[None], inputs.bev[None])[0]
             return desc.float().cpu().numpy(), inputs.signature.cpu().numpy()
