@@ -153,7 +153,7 @@ def _range_image(pts: _Points, cfg: SensorConfig) -> torch.Tensor:
     seen = depth < math.inf  # empty pixels hold inf
     out[0] = torch.where(seen, depth.clamp(max=1.0), 0.0)
     winner = winner[:npix]
-    it = (pts.intensity * _f32(1.0 / cfg.intensity_max)).clamp_(0.0, 1.0)
+    it = _unit_intensity(pts.intensity, cfg)
     out[1] = torch.where(winner >= 0, it[winner.clamp(min=0)], 0.0)
     return out.view(2, h, w)
 
@@ -210,19 +210,33 @@ def ndt_bev_torch(xyz: Any, intensity: Any, cfg: SensorConfig, raw: bool = False
     return _ndt_bev(_Points(xyz, intensity, cfg.width), cfg, raw)
 
 
+def _occupied(pts: _Points, cfg: SensorConfig) -> _Cells | None:
+    """The occupied cells of the cloud, ``None`` when no point is in the grid."""
+    cells = _Cells(pts, cfg) if pts.n else None
+    return cells if cells is not None and cells.size else None
+
+
+def _grid(cells: _Cells | None, channels: list[torch.Tensor], cfg: SensorConfig, device: torch.device) -> torch.Tensor:
+    """``(C, H, W)`` float32: per-cell ``channels`` in the occupied cells, 0 elsewhere."""
+    out = torch.zeros((len(channels), cfg.height * cfg.width), dtype=torch.float32, device=device)
+    if cells is not None:
+        out[:, cells.occupied] = torch.stack(channels).float()
+    return out.view(len(channels), cfg.height, cfg.width)
+
+
+def _unit_intensity(values: torch.Tensor, cfg: SensorConfig) -> torch.Tensor:
+    return (values * _f32(1.0 / cfg.intensity_max)).clamp_(0.0, 1.0)
+
+
 def _ndt_bev(pts: _Points, cfg: SensorConfig, raw: bool) -> torch.Tensor:
-    h, w = cfg.height, cfg.width
-    out = torch.zeros((4, h * w), dtype=torch.float32, device=pts.device)
-    if pts.n == 0:
-        return out.view(4, h, w)
-    cells = _Cells(pts, cfg)
-    if cells.size == 0:
-        return out.view(4, h, w)
+    cells = _occupied(pts, cfg)
+    if cells is None:
+        return _grid(None, [torch.empty(0)] * 4, cfg, pts.device)
     cid = cells.cid
     inv_count = 1.0 / cells.count
     inv_dof = torch.where(cells.count > 1, 1.0 / (cells.count - 1.0).clamp(min=1.0), 0.0)
     x, y, z = (cells.points(v) for v in (pts.x, pts.y, pts.z))
-    it = (cells.points(pts.intensity) * _f32(1.0 / cfg.intensity_max)).clamp_(0.0, 1.0)
+    it = _unit_intensity(cells.points(pts.intensity), cfg)
 
     def centred(v: torch.Tensor) -> torch.Tensor:
         # float64 cell means; float32 offsets from them keep full relative precision.
@@ -260,8 +274,7 @@ def _ndt_bev(pts: _Points, cfg: SensorConfig, raw: bool) -> torch.Tensor:
             (en_it - EN_IT_MIN) / (EN_IT_MAX - EN_IT_MIN),
         ]
         channels = [c.clamp(0.0, 1.0) for c in channels]
-    out[:, cells.occupied] = torch.stack(channels).float()
-    return out.view(4, h, w)
+    return _grid(cells, channels, cfg, pts.device)
 
 
 def standard_bev_torch(xyz: Any, intensity: Any, cfg: SensorConfig) -> torch.Tensor:
@@ -270,25 +283,17 @@ def standard_bev_torch(xyz: Any, intensity: Any, cfg: SensorConfig) -> torch.Ten
 
 
 def _standard_bev(pts: _Points, cfg: SensorConfig) -> torch.Tensor:
-    h, w = cfg.height, cfg.width
-    out = torch.zeros((4, h * w), dtype=torch.float32, device=pts.device)
-    if pts.n == 0:
-        return out.view(4, h, w)
-    cells = _Cells(pts, cfg)
-    if cells.size == 0:
-        return out.view(4, h, w)
+    cells = _occupied(pts, cfg)
+    if cells is None:
+        return _grid(None, [torch.empty(0)] * 4, cfg, pts.device)
     z = cells.points(pts.z)
     z = ((z - _f32(STD_BEV_Z_MIN)) * _f32(1.0 / (STD_BEV_Z_MAX - STD_BEV_Z_MIN))).clamp_(0.0, 1.0)
-    it = (cells.points(pts.intensity) * _f32(1.0 / cfg.intensity_max)).clamp_(0.0, 1.0)
+    it = _unit_intensity(cells.points(pts.intensity), cfg)
     zmax = torch.zeros(cells.size, dtype=torch.float32, device=pts.device)
     zmax.scatter_reduce_(0, cells.cid, z, reduce="amax")
     count = cells.count
-    occ = cells.occupied
-    out[0, occ] = torch.clamp(torch.log1p(count) / math.log1p(PDS_REF), max=1.0).float()
-    out[1, occ] = zmax
-    out[2, occ] = (cells.sum(z) / count).float()
-    out[3, occ] = (cells.sum(it) / count).float()
-    return out.view(4, h, w)
+    occupancy = torch.clamp(torch.log1p(count) / math.log1p(PDS_REF), max=1.0)
+    return _grid(cells, [occupancy, zmax, cells.sum(z) / count, cells.sum(it) / count], cfg, pts.device)
 
 
 def input_views_torch(xyz: Any, intensity: Any, cfg: SensorConfig, bev: str = "ndt") -> tuple[torch.Tensor, torch.Tensor]:
