@@ -87,6 +87,26 @@ def test_reduced_precision_only_within_tolerance(model_path, caplog):
     assert PRECISION_TOLERANCE == 0.01  # the README quotes it
 
 
+def test_a_failing_reduced_precision_runs_fp32_on_the_device(model_path, caplog, monkeypatch):
+    import mptf_ros.model.device as device
+
+    real = device.precision_mode
+
+    def no_half_kernels(precision, device_type):  # e.g. an old GPU without fp16 kernels
+        if precision != "fp32":
+            raise RuntimeError("CUDA error: no kernel image is available for execution on the device")
+        return real(precision, device_type)
+
+    monkeypatch.setattr(device, "precision_mode", no_half_kernels)
+    model = MptfBackend(model_path, device="cpu").model
+    with caplog.at_level(logging.WARNING, logger="mptf_ros.model.device"):
+        pipeline = DevicePipeline(model, 360, precision="fp16")
+    assert pipeline.precision == "fp32"
+    (record,) = caplog.records
+    assert "fp16 failed on the warm-up cloud" in record.getMessage() and "running fp32" in record.getMessage()
+    assert pipeline.embed(pipeline.project(_clouds()[0]))[0].shape == (256,)
+
+
 def _errors(caplog) -> list[str]:
     return [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
 

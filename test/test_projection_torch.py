@@ -52,6 +52,7 @@ OUSTER_BAGS = {
     "os2_128_bag": SensorConfig(name="os2_128", height=128, fov_up=11.25, fov_down=-11.25, max_range=200.0, intensity_max=1000.0),
 }
 ROW_EDGE = 1e-5  # rows: float32 asin differs between libraries by an ulp, so within this of an edge either row is right
+COLUMN_EDGE = 1e-9  # columns on the GPU: CUDA's float64 atan2 may differ from glibc's by an ulp
 
 
 def _ouster_cloud(bag: str):
@@ -67,21 +68,32 @@ def _ouster_cloud(bag: str):
         return cloud_from_msg(reader.deserialize(raw, conn.msgtype))
 
 
-def _row_edge_pixels(xyz: np.ndarray, cfg: SensorConfig) -> np.ndarray:
-    """Pixels (and their vertical neighbours) of the points whose float64 row lies within
-    ROW_EDGE of a row edge: the only pixels where numpy and torch may legitimately differ."""
+def _ambiguous(xyz: np.ndarray, cfg: SensorConfig, device: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where numpy and torch may legitimately differ: the points within float rounding of a
+    bin edge (RIV rows everywhere; columns on the GPU only, the CPU's equal glibc's), and the
+    RIV pixels and BEV cells (with their neighbours) those points could fall into.
+    Returns (points on a column edge, pixel mask, cell mask)."""
     p = xyz.astype(np.float64)
+    h, w = cfg.height, cfg.width
+    u = (math.pi - np.arctan2(p[:, 1], p[:, 0])) / (2 * math.pi) * w
+    on_column_edge = (np.abs(u - np.round(u)) < COLUMN_EDGE) if device != "cpu" else np.zeros(len(p), bool)
+    col = azimuth_columns(xyz, w)
     r = np.linalg.norm(p, axis=1)
-    keep = r >= cfg.min_range
-    pitch = np.degrees(np.arcsin(np.clip(p[keep, 2] / r[keep], -1.0, 1.0)))
-    v = (cfg.fov_up - pitch) / (cfg.fov_up - cfg.fov_down) * cfg.height
-    near = np.abs(v - np.round(v)) < ROW_EDGE
-    mask = np.zeros((cfg.height, cfg.width), dtype=bool)
-    cols = azimuth_columns(xyz[keep][near], cfg.width)
-    rows = np.clip(np.floor(v[near]).astype(int), 0, cfg.height - 1)
-    for dv in (-1, 0, 1):
-        mask[np.clip(rows + dv, 0, cfg.height - 1), cols] = True
-    return mask
+    with np.errstate(invalid="ignore", divide="ignore"):
+        pitch = np.degrees(np.arcsin(np.clip(p[:, 2] / r, -1.0, 1.0)))
+    v = (cfg.fov_up - pitch) / (cfg.fov_up - cfg.fov_down) * h
+    in_riv = r >= cfg.min_range
+    near = in_riv & ((np.abs(v - np.round(v)) < ROW_EDGE) | on_column_edge)
+    pixels = np.zeros((h, w), dtype=bool)
+    rows = np.clip(np.floor(v[near]).astype(int), 0, h - 1)
+    cells = np.zeros((h, w), dtype=bool)
+    rho = np.hypot(p[:, 0], p[:, 1])
+    bev_rows = np.clip(np.floor(rho[on_column_edge] / cfg.max_range * h).astype(int), 0, h - 1)
+    for d in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            pixels[np.clip(rows + d, 0, h - 1), (col[near] + du) % w] = True
+            cells[np.clip(bev_rows + d, 0, h - 1), (col[on_column_edge] + du) % w] = True
+    return on_column_edge, pixels, cells.ravel()
 
 
 def _close(a: np.ndarray, b: np.ndarray) -> None:
@@ -91,42 +103,48 @@ def _close(a: np.ndarray, b: np.ndarray) -> None:
 
 def assert_views_agree(xyz: np.ndarray, intensity: np.ndarray, cfg: SensorConfig, device: str = "cpu") -> int:
     """Columns, BEV cells, occupied pixels and cells and every value of the torch views equal the
-    numpy views; returns the number of occupied BEV cells."""
+    numpy views, away from the points within float rounding of a bin edge (see _ambiguous);
+    returns the number of occupied BEV cells."""
     xt = torch.from_numpy(xyz).to(device)
     it = torch.from_numpy(intensity).to(device)
-    np.testing.assert_array_equal(azimuth_columns_torch(xt[:, 0], xt[:, 1], cfg.width).cpu().numpy(), azimuth_columns(xyz, cfg.width))
+    on_edge, pixel_ok, cell_ok = _ambiguous(xyz, cfg, device)
+    pixel_ok, cell_ok = ~pixel_ok, ~cell_ok
+    assert on_edge.mean() < 0.01 if len(xyz) > 1000 else True
+    cols = azimuth_columns_torch(xt[:, 0], xt[:, 1], cfg.width).cpu().numpy()
+    np.testing.assert_array_equal(cols[~on_edge], azimuth_columns(xyz, cfg.width)[~on_edge])
     cell_np, keep_np = bev_cells(xyz, cfg)
     cell_t, keep_t = bev_cells_torch(xt, cfg)
     np.testing.assert_array_equal(keep_t.cpu().numpy(), keep_np)
-    np.testing.assert_array_equal(cell_t.cpu().numpy(), cell_np)
+    np.testing.assert_array_equal(cell_t.cpu().numpy()[~on_edge[keep_np]], cell_np[~on_edge[keep_np]])
 
     riv = range_image(xyz, intensity, cfg).copy()
     riv_t = range_image_torch(xt, it, cfg).cpu().numpy()
     differ = (riv != riv_t).any(axis=0)
-    if differ.any():  # only where a point sits on a row edge (none on the real scans)
-        assert not (differ & ~_row_edge_pixels(xyz, cfg)).any(), f"{int(differ.sum())} RIV pixels differ off row edges"
-    ok = ~differ
-    np.testing.assert_array_equal(riv_t[0][ok] > 0, riv[0][ok] > 0)
-    _close(riv[:, ok], riv_t[:, ok])
+    assert not (differ & pixel_ok).any(), f"{int((differ & pixel_ok).sum())} RIV pixels differ away from bin edges"
+    np.testing.assert_array_equal(riv_t[0][pixel_ok] > 0, riv[0][pixel_ok] > 0)
+    _close(riv[:, pixel_ok], riv_t[:, pixel_ok])
 
     occupied = np.zeros(cfg.height * cfg.width, dtype=bool)
     occupied[cell_np] = True
     for raw in (True, False):
-        bev_t = ndt_bev_torch(xt, it, cfg, raw=raw).cpu().numpy()
+        bev_t = ndt_bev_torch(xt, it, cfg, raw=raw).cpu().numpy().reshape(4, -1)
         if len(xyz) and not keep_np.any():  # numpy's ndt_bev raises here (see the xfail test below)
             assert not bev_t.any()
             continue
-        bev = ndt_bev(xyz, intensity, cfg, raw=raw).copy()
-        np.testing.assert_array_equal(bev[0].ravel() > 0, occupied)  # a cell's density is > 0
-        np.testing.assert_array_equal(bev_t[0].ravel() > 0, occupied)
-        _close(bev, bev_t)
-    _close(standard_bev(xyz, intensity, cfg), standard_bev_torch(xt, it, cfg).cpu().numpy())
+        bev = ndt_bev(xyz, intensity, cfg, raw=raw).reshape(4, -1)
+        np.testing.assert_array_equal(bev[0] > 0, occupied)  # a cell's density is > 0
+        np.testing.assert_array_equal(bev_t[0][cell_ok] > 0, occupied[cell_ok])
+        _close(bev[:, cell_ok], bev_t[:, cell_ok])
+    std = standard_bev(xyz, intensity, cfg).reshape(4, -1)
+    _close(std[:, cell_ok], standard_bev_torch(xt, it, cfg).cpu().numpy().reshape(4, -1)[:, cell_ok])
     for kind in ("ndt", "standard") if keep_np.any() or not len(xyz) else ("standard",):
-        for view, view_t in zip(input_views(xyz, intensity, cfg, bev=kind), input_views_torch(xt, it, cfg, bev=kind)):
-            _close(view.copy(), view_t.cpu().numpy())
+        (riv_v, bev_v), (riv_vt, bev_vt) = input_views(xyz, intensity, cfg, bev=kind), input_views_torch(xt, it, cfg, bev=kind)
+        _close(riv_v[:, pixel_ok], riv_vt.cpu().numpy()[:, pixel_ok])
+        _close(bev_v.reshape(4, -1)[:, cell_ok], bev_vt.cpu().numpy().reshape(4, -1)[:, cell_ok])
     sig = azimuth_signature(xyz, cfg, width=360)
     sig_t = azimuth_signature_torch(xt, cfg, 360).cpu().numpy()
-    assert np.abs(sig.astype(int) - sig_t.astype(int)).max(initial=0) <= 1  # a mean on a .5 may round either way
+    if device == "cpu" or not on_edge.any():  # a point moving column moves a mean
+        assert np.abs(sig.astype(int) - sig_t.astype(int)).max(initial=0) <= 1  # a mean on a .5 may round either way
     return int(occupied.sum())
 
 
@@ -193,7 +211,8 @@ def test_edge_cases(device):
     assert occupied == len(one)
     # Points on column edges (the axes and diagonals) and exact duplicates with other intensities
     # (a depth tie: numpy keeps the last point, so must torch).
-    edges = np.array([[5, 0, 0], [-5, 0, 0], [0, 5, 0], [0, -5, 0], [3, 3, 0], [-3, 3, 1], [3, -3, -1], [-3, -3, 0]], np.float32)
+    edges = np.array([[5, 0, 0], [-5, 0, 0], [0, 5, 0], [0, -5, 0], [3, 3, 0], [-3, 3, 1], [3, -3, -1], [-3, -3, 0],
+                      [7.3, 2.1, 0.5], [-4.2, 6.6, -1.0], [12.5, -20.25, 1.5]], np.float32)
     dup = np.vstack([edges, edges, edges])
     assert_views_agree(dup, np.arange(len(dup), dtype=np.float32), cfg, device)
 

@@ -171,8 +171,14 @@ class DevicePipeline:
         if precision == "fp32":
             return
         self.precision = precision
-        for _ in range(max(1, passes)):
-            reduced = self.embed(self.project(cloud))[0]
+        try:
+            for _ in range(max(1, passes)):
+                reduced = self.embed(self.project(cloud))[0]
+        except DeviceError as err:  # the reduced precision itself failed: fp32 still works
+            log.warning("mptf back end: %s failed on the warm-up cloud (%s): running fp32", precision, err)
+            self.precision = "fp32"
+            self.embed(self.project(cloud))  # a device broken by the failure shows here, as a DeviceError
+            return
         self.precision_error = float(np.linalg.norm(reduced.astype(np.float64) - reference))
         if not self.precision_error <= tolerance:
             log.warning("mptf back end: %s descriptor is %.4f from fp32 on the warm-up cloud (tolerance %g): "
