@@ -132,8 +132,7 @@ class PointUpload:
         staging[:n, :3] = xyz
         staging[:n, 3] = intensity
         points = self._pinned[:n].to(self.device, non_blocking=True)
-        self._copied = torch.cuda.Event()
-        self._copied.record()
+        self._copied = torch.cuda.current_stream(self.device).record_event()
         return points
 
 
