@@ -34,6 +34,10 @@ CUDA_TEST_FILES = ("test/test_projection_torch.py", "test/test_device_pipeline.p
 TARGETS_MS = {"projection_nuscenes": 0.5, "projection_kitti": 1.0, "network_paper": 4.0, "pipeline_median": 8.0}
 
 
+def torch_device_type(device: str) -> str:
+    return device.split(":")[0]
+
+
 class _Report:
     """The JSON document, rewritten atomically after every change."""
 
@@ -140,7 +144,7 @@ def _clouds(n: int) -> list[Any]:
     return clouds
 
 
-def run_precision_check(model_path: Path | None, places: int = 24, seed: int = 0) -> dict[str, Any]:
+def run_precision_check(model_path: Path | None, places: int = 24, seed: int = 0, device: str = "cuda") -> dict[str, Any]:
     """GPU descriptors against the CPU path (strict fp32), and bf16 / fp16 against strict fp32:
     the largest L2 distance, and whether the top-1 of rotated, jittered queries among the
     places stays the same (exact search in numpy)."""
@@ -161,7 +165,7 @@ def run_precision_check(model_path: Path | None, places: int = 24, seed: int = 0
     ref_top1 = np.argmin(((ref_q[:, None, :] - db[None]) ** 2).sum(-1), axis=1)
     out["cpu_recall_at_1"] = float(np.mean(ref_top1 == np.arange(len(clouds))))
     for precision in ("fp32", "bf16", "fp16"):
-        gpu = MptfBackend(path, device="cuda", precision=precision)
+        gpu = MptfBackend(path, device=device, device_pipeline=True, precision=precision)
         pipeline = gpu._device_path
         entry: dict[str, Any] = {"used": None if pipeline is None else pipeline.precision,
                                  "warmup_l2": None if pipeline is None else pipeline.precision_error}
@@ -190,45 +194,57 @@ def _capture() -> tuple[list[str], Callable[[str], None]]:
     return lines, echo
 
 
-def run_preprocess(repeats: int) -> dict[str, Any]:
+def run_preprocess(repeats: int, device: str = "cuda") -> dict[str, Any]:
     from mptf_ros.bench.preprocess import run_preprocess_bench
 
     lines, echo = _capture()
-    rows = run_preprocess_bench(SHARED_DATA, repeats, echo=echo, device="cuda")
+    rows = run_preprocess_bench(SHARED_DATA, repeats, echo=echo, device=device)
     return {"ok": True, "rows": rows, "table": lines}
 
 
-def run_model(repeats: int) -> dict[str, Any]:
-    from mptf_ros.model.bench import run_model_bench
+def run_model(repeats: int, configs: tuple[str, ...] = ("paper", "shipped"), device: str = "cuda") -> dict[str, Any]:
+    from mptf_ros.model.bench import _cuda_bench, run_model_bench
     from mptf_ros.projection import SensorConfig
 
     lines, echo = _capture()
-    results = run_model_bench(["paper", "shipped"], SensorConfig.nuscenes(), None, {}, repeats, [], None, echo=echo, device="cuda")
+    if device == "cuda":
+        results = run_model_bench(list(configs), SensorConfig.nuscenes(), None, {}, repeats, [], None, echo=echo, device="cuda")
+    else:  # the dry run: the same table on the CPU
+        import torch
+
+        from mptf_ros.model import ModelConfig, MPTFNet
+
+        sensor = SensorConfig.nuscenes()
+        models = {name: MPTFNet(getattr(ModelConfig, name)()).eval() for name in configs}
+        results = {"configs": {name: {"latency": {}} for name in configs}}
+        _cuda_bench(models, torch.rand(1, 2, sensor.height, sensor.width), torch.rand(1, 4, sensor.height, sensor.width),
+                    sensor, repeats, results, echo, device=device)
     return {"ok": True, "results": results, "table": lines}
 
 
-def run_pipeline(keyframes: int) -> dict[str, Any]:
+def run_pipeline(keyframes: int, network: str = "paper", device: str = "cuda") -> dict[str, Any]:
     missing = _missing("faiss")
     if missing:
         return {"ok": None, "skipped": f"{missing} (carry the faiss-cpu wheel in .whl/, see README 'GPU path')"}
     from mptf_ros.bench.pipeline import run_pipeline_bench
 
     lines, echo = _capture()
-    rows = run_pipeline_bench(keyframes, 2000, ["mptf"], None, "cuda", False, echo=echo, network="paper")
+    rows = run_pipeline_bench(keyframes, 2000, ["mptf"], None, device, False, echo=echo, network=network)
     return {"ok": True, "rows": rows, "table": lines}
 
 
-def _targets(data: dict[str, Any]) -> dict[str, Any]:
+def _targets(data: dict[str, Any], device: str = "cuda") -> dict[str, Any]:
     """Each GPU target of the issue with the figure that answers it (None: not measured)."""
     found: dict[str, float | None] = dict.fromkeys(TARGETS_MS)
     for row in (data.get("preprocess") or {}).get("rows", []):
-        if row["views"].startswith("torch cuda"):
+        if row["views"] == f"torch {device}":
             key = {"real nuscenes": "projection_nuscenes", "real kitti": "projection_kitti"}.get(row["cloud"])
             if key:
                 found[key] = row["from_host_ms"]
     paper = ((data.get("model") or {}).get("results") or {}).get("configs", {}).get("paper", {}).get("latency", {})
-    if "cuda_torchscript_fp32" in paper:
-        found["network_paper"] = paper["cuda_torchscript_fp32"]["wall_ms"]
+    key = f"{torch_device_type(device)}_torchscript_fp32"
+    if key in paper:
+        found["network_paper"] = paper[key]["wall_ms"]
     for row in (data.get("pipeline") or {}).get("rows", []):
         found["pipeline_median"] = row["median_ms"]
     return {k: {"target_ms": TARGETS_MS[k], "measured_ms": v, "met": None if v is None else v <= TARGETS_MS[k]}
@@ -240,6 +256,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="JSON file to write")
     parser.add_argument("--budget-s", type=float, default=270.0, help="wall-clock budget; later sections are skipped past it")
     parser.add_argument("--model", type=Path, default=None, help="model file of the precision check (default: the shipped one)")
+    parser.add_argument("--dry-run-on-cpu", action="store_true",
+                        help="develop the check without a GPU: every section on the CPU with tiny sizes, no test run")
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
     report = _Report(args.out)
@@ -250,7 +268,10 @@ def main(argv: list[str] | None = None) -> int:
         report.update(status="no torch", cuda=False, error=f"cannot import torch: {err}")
         return 0
     report.update(**env)
-    if not env["cuda"]:
+    dry = args.dry_run_on_cpu
+    if dry:
+        report.update(dry_run_on_cpu=True, note="a dry run on the CPU: these are no GPU figures")
+    elif not env["cuda"]:
         from mptf_ros.bench.timing import cuda_missing
 
         report.update(status="no CUDA", reason=cuda_missing("cuda"), seconds=round(time.perf_counter() - t0, 1),
@@ -258,13 +279,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"gpu_check: no CUDA on this machine; wrote {args.out}")
         return 0
 
+    device = "cpu" if dry else "cuda"
     sections: list[tuple[str, Callable[[], dict[str, Any]], float]] = [
-        ("tests", lambda: run_cuda_tests(timeout_s=max(30.0, args.budget_s * 0.4)), 0.0),
-        ("precision", lambda: run_precision_check(args.model), 30.0),
-        ("preprocess", lambda: run_preprocess(repeats=30), 30.0),
-        ("model", lambda: run_model(repeats=50), 40.0),
-        ("pipeline", lambda: run_pipeline(keyframes=100), 30.0),
+        ("precision", lambda: run_precision_check(args.model, places=3 if dry else 24, device=device), 30.0),
+        ("preprocess", lambda: run_preprocess(repeats=2 if dry else 30, device=device), 30.0),
+        ("model", lambda: run_model(repeats=2 if dry else 50, configs=("small",) if dry else ("paper", "shipped"), device=device), 40.0),
+        ("pipeline", lambda: run_pipeline(keyframes=3 if dry else 100, network="small" if dry else "paper", device=device), 30.0),
     ]
+    if not dry:
+        sections.insert(0, ("tests", lambda: run_cuda_tests(timeout_s=max(30.0, args.budget_s * 0.4)), 0.0))
     failed = []
     for name, section, needs_s in sections:
         left = args.budget_s - (time.perf_counter() - t0)
@@ -282,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
         if result.get("ok") is False:
             failed.append(name)
         report.update(**{name: result})
-    report.update(targets=_targets(report.data), failed_sections=failed, status="failed" if failed else "passed",
+    report.update(targets=_targets(report.data, device), failed_sections=failed, status="failed" if failed else "passed",
                   seconds=round(time.perf_counter() - t0, 1))
     print(f"gpu_check: {'failed: ' + ', '.join(failed) if failed else 'passed'}; wrote {args.out}")
     return 1 if failed else 0
