@@ -142,6 +142,7 @@ class MptfBackend:
         threshold = getattr(self.model, "distance_threshold", None)
         if isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold > 0:
             self.default_distance_threshold = float(threshold)
+        self._check_forward(path)
         self._device_path: Any = None
         if device_pipeline if device_pipeline is not None else torch.device(dev).type == "cuda":
             from mptf_ros.model.device import DeviceError, DevicePipeline
@@ -150,6 +151,21 @@ class MptfBackend:
                 self._device_path = DevicePipeline(self.model, self.signature_width, precision=precision)
             except DeviceError as err:
                 self._leave_device(err)
+
+    def _check_forward(self, path: Path) -> None:
+        """One forward pass on a fixed synthetic input at start: a file whose network gives
+        NaN (broken weights) is refused here instead of failing on every cloud."""
+        rng = np.random.default_rng(0)
+        h, w = self.sensor.height, self.sensor.width
+        riv = rng.random((2, h, w), dtype=np.float32)
+        bev = rng.random((4, h, w), dtype=np.float32)
+        try:
+            desc = np.asarray(self.model(riv, bev), dtype=np.float32).reshape(-1)
+        except RuntimeError as err:
+            raise BackendError(f"model {path} fails on a synthetic input: {err}") from err
+        if desc.shape != (self.dim,) or not np.isfinite(desc).all():
+            raise BackendError(f"model {path} gives a non-finite or misshapen descriptor {desc.shape} on a synthetic "
+                               "input (broken weights?): refusing it")
 
     def _leave_device(self, err: Exception) -> None:
         """After a device failure: one log line, then the CPU path (numpy views, CPU model) for
@@ -169,8 +185,7 @@ class MptfBackend:
                 return self._device_path.project(cloud)
             except DeviceError as err:
                 self._leave_device(err)
-        from mptf_ros.projection import input_views
-        from mptf_ros.verification import azimuth_signature
+        from mptf_ros.projection import azimuth_signature, input_views
 
         riv, bev = input_views(cloud.xyz, cloud.intensity, self.sensor, bev=self.model.config.bev)
         sig = azimuth_signature(cloud.xyz, self.sensor, width=self.signature_width)

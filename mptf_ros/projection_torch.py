@@ -307,7 +307,7 @@ def input_views_torch(xyz: Any, intensity: Any, cfg: SensorConfig, bev: str = "n
 
 
 def azimuth_signature_torch(xyz: Any, cfg: SensorConfig, width: int) -> torch.Tensor:
-    """``verification.azimuth_signature`` (statistic ``mean``) in torch: ``(width,) uint8`` on
+    """``projection.azimuth_signature`` (statistic ``mean``) in torch: ``(width,) uint8`` on
     the points' device, one byte per column, the column's mean horizontal range (255 =
     ``max_range``); points outside ``[min_range, max_range)`` ignored, empty columns 0."""
     if width <= 0:

@@ -16,6 +16,7 @@ from mptf_ros.pointcloud import cloud_from_msg, load_scan
 from mptf_ros.projection import (
     SensorConfig,
     azimuth_columns,
+    azimuth_signature,
     bev_cells,
     input_views,
     ndt_bev,
@@ -31,7 +32,6 @@ from mptf_ros.projection_torch import (
     range_image_torch,
     standard_bev_torch,
 )
-from mptf_ros.verification import azimuth_signature
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -128,16 +128,13 @@ def assert_views_agree(xyz: np.ndarray, intensity: np.ndarray, cfg: SensorConfig
     occupied[cell_np] = True
     for raw in (True, False):
         bev_t = ndt_bev_torch(xt, it, cfg, raw=raw).cpu().numpy().reshape(4, -1)
-        if len(xyz) and not keep_np.any():  # numpy's ndt_bev raises here (see the xfail test below)
-            assert not bev_t.any()
-            continue
         bev = ndt_bev(xyz, intensity, cfg, raw=raw).reshape(4, -1)
         np.testing.assert_array_equal(bev[0] > 0, occupied)  # a cell's density is > 0
         np.testing.assert_array_equal(bev_t[0][cell_ok] > 0, occupied[cell_ok])
         _close(bev[:, cell_ok], bev_t[:, cell_ok])
     std = standard_bev(xyz, intensity, cfg).reshape(4, -1)
     _close(std[:, cell_ok], standard_bev_torch(xt, it, cfg).cpu().numpy().reshape(4, -1)[:, cell_ok])
-    for kind in ("ndt", "standard") if keep_np.any() or not len(xyz) else ("standard",):
+    for kind in ("ndt", "standard"):
         (riv_v, bev_v), (riv_vt, bev_vt) = input_views(xyz, intensity, cfg, bev=kind), input_views_torch(xt, it, cfg, bev=kind)
         _close(riv_v[:, pixel_ok], riv_vt.cpu().numpy()[:, pixel_ok])
         _close(bev_v.reshape(4, -1)[:, cell_ok], bev_vt.cpu().numpy().reshape(4, -1)[:, cell_ok])
@@ -241,10 +238,3 @@ def test_float64_column_redo_of_every_point_equals_the_gathered_redo():
     assert torch.equal(a, b)
     np.testing.assert_array_equal(a.numpy(), azimuth_columns(np.c_[grid, np.zeros(len(grid))].astype(np.float32), 1056))
 
-
-@pytest.mark.xfail(strict=True, raises=TypeError, reason="projection.ndt_bev raises when no point lies in "
-                   "[min_range, max_range): np.bincount of no points returns int64 (to be fixed in projection.py)")
-def test_numpy_ndt_bev_of_a_cloud_with_no_point_in_range():
-    # A blocked sensor, or a driver that writes (0, 0, 0) for no return, gives such clouds.
-    bev = ndt_bev(np.zeros((50, 3), np.float32), np.ones(50, np.float32), SMALL)
-    assert not bev.any()
