@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -118,11 +119,16 @@ class PointUpload:
         self.device = torch.device(device)
         self._pinned: torch.Tensor | None = None
         self._copied: Any = None  # CUDA event: the last copy out of the buffer is done
+        self._lock = threading.Lock()  # one buffer: one cloud at a time goes through it
 
     def __call__(self, xyz: np.ndarray, intensity: np.ndarray) -> torch.Tensor:
-        n = len(xyz)
         if self.device.type != "cuda":
             return torch.from_numpy(np.concatenate([xyz, intensity[:, None]], axis=1).astype(np.float32, copy=False))
+        with self._lock:
+            return self._copy(xyz, intensity)
+
+    def _copy(self, xyz: np.ndarray, intensity: np.ndarray) -> torch.Tensor:
+        n = len(xyz)
         if self._copied is not None:
             self._copied.synchronize()  # the previous cloud has left the buffer
         if self._pinned is None or self._pinned.shape[0] < n:
