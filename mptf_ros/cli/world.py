@@ -12,7 +12,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     def simulate(
         out: Path = typer.Option(..., "--out", help="Output folder; gets session_<k>/ for every session."),
         town_seed: int = typer.Option(0, "--town-seed", help="Seed of the procedural town (same seed, same bytes)."),
-        sensor: str = typer.Option("nuscenes", "--sensor", help="Sensor preset: nuscenes (HDL-32E, 20 Hz) or kitti (HDL-64E, 10 Hz)."),
+        sensor: str = typer.Option("nuscenes", "--sensor", help="Sensor preset: nuscenes (HDL-32E, 20 Hz), kitti (HDL-64E, 10 Hz) or a datasheet LiDAR (vlp16, os1_64, pandar64, ...; README 'Sensor presets'), 10 Hz."),
         frames: int = typer.Option(300, "--frames", help="Frames per session."),
         sessions: int = typer.Option(1, "--sessions", help="Sessions (drives on different days with scene changes)."),
         fmt: str = typer.Option("kitti", "--format", help="Output format: kitti (velodyne/*.bin, poses.txt...) or rosbag (rosbag2 MCAP)."),
@@ -34,12 +34,13 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
         from ..projection import SensorConfig
         from ..world import OdomDrift, Town, WorldError, revisit_pairs, simulate_drive, write_kitti, write_rosbag
+        from ..world.sensor import WORLD_SENSORS
         from ..world.writers import clear_dir
 
         if fmt not in ("kitti", "rosbag"):
             raise typer.BadParameter(f"--format must be kitti or rosbag, got {fmt!r}")
-        if sensor not in ("nuscenes", "kitti"):
-            raise typer.BadParameter(f"--sensor must be nuscenes or kitti, got {sensor!r}")
+        if sensor not in WORLD_SENSORS:
+            raise typer.BadParameter(f"--sensor must be one of {', '.join(WORLD_SENSORS)}, got {sensor!r}")
         if sessions < 1 or frames < 1:
             raise typer.BadParameter("--sessions and --frames must be >= 1")
         cfg = SensorConfig.preset(sensor)

@@ -6,8 +6,11 @@ order), with a random start phase per revolution. Each return gets: range noise,
 beam dropout, loss of weak returns (dark or grazing surfaces far away), porous tree crowns
 (part of the beams go through), glass that mostly loses or passes the beam, and an intensity
 from the material's reflectivity, the incidence angle and the range, plus noise, in the
-preset's raw units (nuScenes 0..255 integers, KITTI reflectance 0..1 in steps of 0.01).
+preset's raw units (0..255 integers, or KITTI's reflectance 0..1 in steps of 0.01).
 The nuScenes car roof occludes the lowest beams as on the real vehicle (returns within 1 m).
+Besides the dataset cars (nuScenes, KITTI) every datasheet LiDAR of
+:mod:`mptf_ros.lidar_specs` can be simulated (``LidarModel.preset(name)``), roof-mounted on a
+car without self-occlusion.
 """
 
 from __future__ import annotations
@@ -18,17 +21,16 @@ from functools import lru_cache
 
 import numpy as np
 
+from ..lidar_specs import LIDAR_SPECS
 from .materials import DROPOUT, REFLECTIVITY, RETRO, Kind, Mat
 from .town import Scene, Town, WorldError
 
-__all__ = ["LidarModel", "Scan", "scan"]
+__all__ = ["LidarModel", "Scan", "scan", "WORLD_SENSORS"]
 
-
-def _kitti_elevations() -> tuple[float, ...]:
-    # HDL-64E: an upper block of 32 lasers 1/3 deg apart and a lower block 1/2 deg apart
-    upper = np.linspace(2.0, -8.33, 32)
-    lower = np.linspace(-8.83, -24.8, 32)
-    return tuple(float(v) for v in np.concatenate([upper, lower]))
+#: Presets the world can simulate: the two dataset cars and every datasheet LiDAR.
+WORLD_SENSORS: tuple[str, ...] = ("nuscenes", "kitti", *LIDAR_SPECS)
+# Mounting of the datasheet LiDARs: on a car roof, as the dataset cars carry theirs.
+_ROOF_HEIGHT = 1.8
 
 
 @dataclass(frozen=True)
@@ -63,7 +65,7 @@ class LidarModel:
         """Velodyne HDL-32E on the nuScenes car: 32 beams +10.67..-30.67 deg, 1084 steps at 20 Hz, 1.84 m."""
         return cls(
             name="nuscenes",
-            elevations_deg=tuple(float(v) for v in np.linspace(10.67, -30.67, 32)),
+            elevations_deg=LIDAR_SPECS["hdl32e"].elevations_deg,
             azimuth_steps=1084,
             mount_height=1.84,
             scan_rate_hz=20.0,
@@ -80,7 +82,7 @@ class LidarModel:
         """Velodyne HDL-64E on the KITTI car: 64 beams +2..-24.8 deg, 2000 steps at 10 Hz, 1.73 m."""
         return cls(
             name="kitti",
-            elevations_deg=_kitti_elevations(),
+            elevations_deg=LIDAR_SPECS["hdl64e"].elevations_deg,
             azimuth_steps=2000,
             mount_height=1.73,
             scan_rate_hz=10.0,
@@ -95,13 +97,34 @@ class LidarModel:
         )
 
     @classmethod
+    def from_spec(cls, name: str) -> LidarModel:
+        """A datasheet LiDAR of :data:`mptf_ros.lidar_specs.LIDAR_SPECS` on a car roof: its beams,
+        firings per revolution, rate and intensity units; weak returns fade with the square of
+        range as on the dataset cars, scaled by the datasheet's range."""
+        spec = LIDAR_SPECS[name]
+        return cls(
+            name=name,
+            elevations_deg=spec.elevations_deg,
+            azimuth_steps=spec.azimuth_steps,
+            mount_height=_ROOF_HEIGHT,
+            scan_rate_hz=spec.scan_rate_hz,
+            max_range=spec.max_range_m,
+            range_noise=0.02,
+            dropout=0.02,
+            weak_range=30.0 * spec.max_range_m / 100.0,  # the nuScenes HDL-32E: 100 m, weak at 30
+            intensity_max=spec.intensity_max,
+        )
+
+    @classmethod
     def preset(cls, name: str) -> LidarModel:
-        """The model of preset ``name`` (``nuscenes`` or ``kitti``)."""
+        """The model of preset ``name``, one of :data:`WORLD_SENSORS`."""
         if name == "nuscenes":
             return cls.nuscenes()
         if name == "kitti":
             return cls.kitti()
-        raise WorldError(f"no LiDAR model for sensor {name!r}; choose 'nuscenes' or 'kitti'")
+        if name in LIDAR_SPECS:
+            return cls.from_spec(name)
+        raise WorldError(f"no LiDAR model for sensor {name!r}; choose one of {', '.join(WORLD_SENSORS)}")
 
     def directions(self, phase: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Unit ray directions in the sensor frame (rays,), in firing order, their ring and column."""
@@ -359,9 +382,10 @@ KI_GAIN, KI_POW, KI_SPREAD, KI_OFF = 0.62, 0.3, 0.15, 0.08
 
 def _intensity(model: LidarModel, refl: np.ndarray, eff: np.ndarray, r: np.ndarray, retro: np.ndarray,
                rng: np.random.Generator) -> np.ndarray:
-    """Raw intensity from reflectivity, incidence and range, with noise, in the preset's units."""
+    """Raw intensity from reflectivity, incidence and range, with noise, in the preset's units:
+    0..255 integers, or KITTI's 0..1 reflectance (intensity_max 1)."""
     base = refl * (0.25 + 0.75 * eff) * (1.0 + 2.0 / (1.0 + 0.25 * r))
-    if model.name == "nuscenes":
+    if model.intensity_max > 1.0:
         v = NU_GAIN * base * rng.lognormal(0.0, NU_SPREAD, len(r)) + rng.normal(0.0, 1.0, len(r))
         v = np.where(retro & (refl > 0.9), rng.uniform(150, 255, len(r)), v)
         return np.clip(np.round(v), 0, 255)

@@ -66,7 +66,7 @@ def simulate_drive(town: Town, sensor: str = "nuscenes", frames: int = 100, sess
                    route: str = "loop", *, speed: float = 9.5, stride: int = 1, traffic: bool = True,
                    motion_distortion: bool = False, odom_drift: OdomDrift | tuple[float, float] | None = OdomDrift(),
                    progress: object | None = None) -> list[SimFrame]:
-    """Drive ``frames`` scans of ``sensor`` (``nuscenes`` 20 Hz or ``kitti`` 10 Hz) through ``town``.
+    """Drive ``frames`` scans of ``sensor`` (``nuscenes`` 20 Hz, ``kitti`` or a datasheet LiDAR 10 Hz) through ``town``.
 
     ``session`` picks the day (scene changes, direction and start of the route); ``seed`` the
     noise and speed variation (default: derived from the town seed and session), so the same

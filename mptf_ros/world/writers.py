@@ -4,8 +4,10 @@ KITTI: ``velodyne/NNNNNN.bin`` (float32 x, y, z, intensity in the preset's raw u
 ``poses.txt`` (LiDAR poses in the town frame, z up, 3x4 row major), ``times.txt`` (seconds
 since the first frame), ``calib.txt`` (``Tr`` identity, so the poses are already LiDAR poses),
 ``sensor.yaml`` (``preset`` and the ``SensorConfig`` fields).
-rosbag2: ``/points`` (PointCloud2, nuScenes layout x y z intensity ring as float32 for the
-nuscenes preset, Velodyne XYZIRT otherwise), ``/odom`` (nav_msgs/Odometry with drift) and
+rosbag2: ``/points`` (PointCloud2 in the layout of the preset's ROS driver: nuScenes x y z
+intensity ring as float32; Velodyne XYZIRT for kitti and the Velodyne presets; Hesai XYZIRT
+with a float64 timestamp; the ouster-ros ``original`` layout for the Ouster presets, organized
+beams x columns with NaN for no return), ``/odom`` (nav_msgs/Odometry with drift) and
 ``/ground_truth`` (exact), all stamped with the scan time.
 """
 
@@ -116,25 +118,74 @@ def _quat(R: np.ndarray) -> tuple[float, float, float, float]:
     return float(x), float(y), float(z), float(w)
 
 
-def _cloud_fields(cfg: SensorConfig, f: SimFrame) -> tuple[list[tuple[str, int, int]], int, np.ndarray]:
+_VELODYNE_DT = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "time"],
+                         "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f4"],
+                         "offsets": [0, 4, 8, 12, 16, 18], "itemsize": 22})
+_HESAI_DT = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "timestamp"],
+                      "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f8"],
+                      "offsets": [0, 4, 8, 12, 16, 18], "itemsize": 26})
+_OUSTER_DT = np.dtype({"names": ["x", "y", "z", "intensity", "t", "reflectivity", "ring", "ambient", "range"],
+                       "formats": ["<f4", "<f4", "<f4", "<f4", "<u4", "<u2", "<u2", "<u2", "<u4"],
+                       "offsets": [0, 4, 8, 16, 20, 24, 26, 28, 32], "itemsize": 48})
+_POINTFIELD_TYPES = {"f4": 7, "f8": 8, "u2": 4, "u4": 6}
+
+
+def _layout(cfg: SensorConfig) -> str:
+    from ..lidar_specs import LIDAR_SPECS
+
+    if cfg.name == "nuscenes":
+        return "nuscenes"
+    spec = LIDAR_SPECS.get(cfg.name)
+    return spec.layout if spec is not None else "velodyne"
+
+
+def _cloud_fields(cfg: SensorConfig, f: SimFrame) -> tuple[list[tuple[str, int, int]], int, np.ndarray, int, int]:
+    """(fields, point_step, data, height, width) of the preset's driver layout for one scan."""
     n = len(f.xyz)
     ring = f.ring if f.ring is not None else np.zeros(n, np.uint16)
-    if cfg.name == "nuscenes":
+    time = f.time if f.time is not None else np.zeros(n, np.float32)
+    layout = _layout(cfg)
+    height, width = 1, n
+    if layout == "nuscenes":
         dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<f4")])
         rec = np.empty(n, dt)
         rec["ring"] = ring
-        fields = [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7), ("ring", 16, 7)]
+    elif layout == "ouster":
+        # organized as ouster-ros publishes it: one row per beam (0 = top), one column per firing,
+        # NaN where a beam had no return; `intensity` is the signal (photon counts, falling with
+        # range), `reflectivity` the calibrated 0..255 value the scan carries
+        from .sensor import LidarModel
+
+        model = LidarModel.preset(cfg.name)
+        height, width = model.beams, model.azimuth_steps
+        col = np.rint(time.astype(np.float64) * model.azimuth_steps * model.scan_rate_hz).astype(np.int64)
+        rec = np.zeros(height * width, _OUSTER_DT)
+        rec["x"] = rec["y"] = rec["z"] = rec["intensity"] = np.nan
+        slot = ring.astype(np.int64) * width + col
+        r = np.linalg.norm(f.xyz.astype(np.float64), axis=1)
+        rec["t"][slot] = np.rint(time.astype(np.float64) * 1e9).astype(np.uint32)
+        rec["reflectivity"][slot] = np.clip(np.rint(f.intensity), 0, 255).astype(np.uint16)
+        rec["ring"] = np.repeat(np.arange(height, dtype=np.uint16), width)
+        rec["range"][slot] = np.rint(r * 1000.0).astype(np.uint32)
+        rec["x"][slot], rec["y"][slot], rec["z"][slot] = f.xyz[:, 0], f.xyz[:, 1], f.xyz[:, 2]
+        rec["intensity"][slot] = np.minimum(np.rint(f.intensity * (1.0 + 400.0 / np.maximum(r, 0.5) ** 2)), 65535.0)
+        return _fields_of(_OUSTER_DT), _OUSTER_DT.itemsize, np.frombuffer(rec.tobytes(), np.uint8), height, width
+    elif layout == "hesai":
+        rec = np.empty(n, _HESAI_DT)
+        rec["ring"] = ring  # Hesai numbers channels from the top beam, as the scan does
+        rec["timestamp"] = f.stamp_s + time.astype(np.float64)
     else:
-        dt = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "time"],
-                       "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f4"],
-                       "offsets": [0, 4, 8, 12, 16, 18], "itemsize": 22})
-        rec = np.empty(n, dt)
-        rec["ring"] = ring
-        rec["time"] = f.time if f.time is not None else 0.0
-        fields = [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7), ("ring", 16, 4), ("time", 18, 7)]
+        rec = np.empty(n, _VELODYNE_DT)
+        beams = max(cfg.height, int(ring.max()) + 1 if n else 0)
+        rec["ring"] = beams - 1 - ring.astype(np.int64)  # the Velodyne driver's ring 0 is the lowest beam
+        rec["time"] = time
     rec["x"], rec["y"], rec["z"] = f.xyz[:, 0], f.xyz[:, 1], f.xyz[:, 2]
     rec["intensity"] = f.intensity
-    return fields, dt.itemsize, np.frombuffer(rec.tobytes(), dtype=np.uint8)
+    return _fields_of(rec.dtype), rec.dtype.itemsize, np.frombuffer(rec.tobytes(), dtype=np.uint8), height, width
+
+
+def _fields_of(dt: np.dtype) -> list[tuple[str, int, int]]:
+    return [(name, int(dt.fields[name][1]), _POINTFIELD_TYPES[dt.fields[name][0].str[1:]]) for name in dt.names]
 
 
 def write_rosbag(out_dir: str | Path, frames: list[SimFrame], sensor_cfg: SensorConfig | str,
@@ -202,11 +253,11 @@ def write_rosbag(out_dir: str | Path, frames: list[SimFrame], sensor_cfg: Sensor
         c_odom = writer.add_connection(ODOM_TOPIC, "nav_msgs/msg/Odometry", typestore=ts)
         c_gt = writer.add_connection(GT_TOPIC, "nav_msgs/msg/Odometry", typestore=ts)
         for k, f in enumerate(frames):
-            fields, step, data = _cloud_fields(cfg, f)
+            fields, step, data, height, width = _cloud_fields(cfg, f)
             msg = PointCloud2(
-                header=header(f.stamp_ns, LIDAR_FRAME), height=1, width=len(f.xyz),
+                header=header(f.stamp_ns, LIDAR_FRAME), height=height, width=width,
                 fields=[PointField(name=nm, offset=off, datatype=dt, count=1) for nm, off, dt in fields],
-                is_bigendian=False, point_step=step, row_step=step * len(f.xyz), data=data, is_dense=True,
+                is_bigendian=False, point_step=step, row_step=step * width, data=data, is_dense=height == 1,
             )
             writer.write(c_pts, f.stamp_ns, ts.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2"))
             writer.write(c_odom, f.stamp_ns, ts.serialize_cdr(odom_msg(k, odom, "odom", 0.01), "nav_msgs/msg/Odometry"))
