@@ -7,16 +7,26 @@ preset's rows and field of view from them, the synthetic world's
 are in degrees, top beam first. Ouster units are calibrated one by one; their presets take
 the span of a published unit of that model (Ouster's own metadata files) with uniform spacing
 (the "uniform" beam configuration), so another unit of the model may differ by a few tenths
-of a degree.
+of a degree. ouster-ros publishes points in the ``os_sensor`` frame, whose origin lies 36 mm
+(OS0, OS1) or 74-78 mm (OS2) below the beams' origin (``lidar_to_sensor_transform``): seen from
+that origin a return looks higher by about that offset over its range, so the presets' field
+of view is raised by the offset seen at 15 m (a typical range), which puts the real OS0-32
+frame's returns into their own rows (100 %, 88 % without) and the OS2-128 frame's within one
+row of their own (92 %, 31 % without).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["LidarSpec", "LIDAR_SPECS", "uniform_beams"]
+__all__ = ["LidarSpec", "LIDAR_SPECS", "uniform_beams", "ROW_REFERENCE_RANGE_M"]
+
+#: Range (m) at which the beam origin's height above the published frame's origin is taken
+#: into the presets' field of view.
+ROW_REFERENCE_RANGE_M = 15.0
 
 
 def uniform_beams(top: float, bottom: float, beams: int) -> tuple[float, ...]:
@@ -36,7 +46,8 @@ class LidarSpec:
     """One LiDAR model. ``azimuth_steps``: firings per revolution at ``scan_rate_hz`` (the
     datasheet's horizontal resolution); ``intensity_max``: the top of the driver's default
     intensity units; ``layout``: the ROS driver's PointCloud2 layout family (``velodyne``,
-    ``ouster``, ``hesai``); ``max_range_m``: the datasheet's range."""
+    ``ouster``, ``hesai``); ``max_range_m``: the datasheet's range; ``origin_z_m``: height of the
+    beams' origin above the origin of the frame the driver publishes points in."""
 
     name: str
     title: str
@@ -47,6 +58,7 @@ class LidarSpec:
     intensity_max: float
     layout: str
     source: str
+    origin_z_m: float = 0.0
 
     @property
     def beams(self) -> int:
@@ -65,9 +77,11 @@ class LidarSpec:
         """(fov_up, fov_down) of a one-row-per-beam range image: the top and bottom beams
         widened by half the mean beam spacing, so evenly spaced beams each lie in the middle
         of their own row (not on a row edge, where a tenth of a degree of calibration moves
-        two beams into one row)."""
+        two beams into one row), raised by the beam origin's height seen at
+        :data:`ROW_REFERENCE_RANGE_M`."""
         half = (self.top - self.bottom) / (self.beams - 1) / 2.0
-        return round(self.top + half, 3), round(self.bottom - half, 3)
+        lift = math.degrees(math.atan2(self.origin_z_m, ROW_REFERENCE_RANGE_M))
+        return round(self.top + half + lift, 3), round(self.bottom - half + lift, 3)
 
 
 _VELODYNE = "velodyne"
@@ -100,8 +114,12 @@ _PANDAR64 = (14.882, 11.032, 8.059, 5.057, 3.04, 2.028, 1.86, 1.688, 1.522, 1.35
 def _ouster(name: str, title: str, top: float, bottom: float, beams: int, max_range: float, source: str) -> LidarSpec:
     # ouster-ros publishes 1024 columns at 10 Hz by default (lidar_mode 1024x10); the default
     # `intensity` field is the signal (photon counts, no fixed maximum), `reflectivity` the
-    # calibrated 8-bit reflectivity: intensity_max 255 is that of reflectivity.
-    return LidarSpec(name, title, uniform_beams(top, bottom, beams), 10.0, 1024, max_range, 255.0, _OUSTER, source)
+    # calibrated 8-bit reflectivity: intensity_max 255 is that of reflectivity. The beams'
+    # origin sits above os_sensor's by lidar_to_sensor_transform's z: 36.18 mm on OS0 and OS1,
+    # 78.296 mm on the OS2-128 unit (74.296 on the OS2-32 one; metadata files above).
+    origin_z = 0.078296 if name.startswith("os2_1") else 0.074296 if name.startswith("os2") else 0.03618
+    return LidarSpec(name, title, uniform_beams(top, bottom, beams), 10.0, 1024, max_range, 255.0, _OUSTER, source,
+                     origin_z)
 
 
 LIDAR_SPECS: dict[str, LidarSpec] = {

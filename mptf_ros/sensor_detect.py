@@ -181,8 +181,9 @@ def _intensity_class(intensity: np.ndarray) -> tuple[float | None, str]:
 
 
 def _cost(c: _Candidate, beams: int | None, beams_known: bool, top: float, bottom: float,
-          observed_beams: np.ndarray | None, imax: float | None) -> float:
-    """How badly preset ``c`` explains the evidence (about degrees of elevation misfit)."""
+          observed_beams: np.ndarray | None, imax: float | None, ring_beams: dict[int, float] | None = None) -> float:
+    """How badly preset ``c`` explains the evidence (about degrees of elevation misfit).
+    ``ring_beams``: median elevation per ring index; ``observed_beams``: histogram peaks."""
     cost = 0.0
     if beams is not None:
         if beams_known and beams != c.beams:
@@ -192,11 +193,27 @@ def _cost(c: _Candidate, beams: int | None, beams_known: bool, top: float, botto
     # returns above the top (below the bottom) beam cannot be, 0.7 deg left for the beam
     # origins' offsets; fewer than the preset's can (sky, ground close by, the own vehicle)
     cost += max(0.0, top - c.top - 0.7) + max(0.0, c.bottom - bottom - 0.7)
-    if observed_beams is not None and c.elevations is not None:
-        # observed beams against the preset's, both ways (a beam that sees nothing is missing)
-        d = np.abs(observed_beams[:, None] - np.asarray(c.elevations)[None, :])
-        cost += 0.5 * (float(np.median(d.min(axis=1))) + float(np.median(d.min(axis=0))))
-    else:
+    if ring_beams and c.elevations is not None:
+        # ring k is the k-th beam from the top (Ouster, Hesai) or from the bottom (Velodyne,
+        # nuScenes): whichever numbering fits better
+        exp = np.sort(np.asarray(c.elevations))[::-1]
+        k = np.array(sorted(ring_beams))
+        obs = np.array([ring_beams[i] for i in k])
+        k = np.minimum(k, len(exp) - 1)
+        cost += min(float(np.median(np.abs(obs - exp[k]))), float(np.median(np.abs(obs - exp[::-1][k]))))
+    elif observed_beams is not None and c.elevations is not None:
+        # the histogram's peaks one to one onto the preset's beams within the returns' span
+        # (beams beyond it may see nothing: sky, ground close by); unpaired ones cost 1 deg
+        from scipy.optimize import linear_sum_assignment
+
+        exp = np.asarray(c.elevations)
+        exp = exp[(exp <= top + 0.7) & (exp >= bottom - 0.7)]
+        if len(exp) == 0:
+            return np.inf
+        d = np.minimum(np.abs(observed_beams[:, None] - exp[None, :]), 1.0)
+        rows, cols = linear_sum_assignment(d)
+        cost += (float(d[rows, cols].sum()) + abs(len(exp) - len(observed_beams))) / max(len(exp), len(observed_beams))
+    if not ring_beams:
         cost += 0.15 * (max(0.0, c.top - top) + max(0.0, bottom - c.bottom))
     if imax is not None and imax != c.intensity_max:
         cost += 1.0
@@ -227,6 +244,7 @@ def detect_sensor(clouds: Cloud | Sequence[Cloud], rings: np.ndarray | Sequence[
     beams: int | None = None
     beams_known = False
     observed: np.ndarray | None = None
+    ring_beams: dict[int, float] | None = None
     ring_all = [r for r in rl if r is not None]
     if ring_all:
         ring = np.concatenate([np.asarray(r).astype(np.int64) for r in ring_all])
@@ -239,7 +257,8 @@ def detect_sensor(clouds: Cloud | Sequence[Cloud], rings: np.ndarray | Sequence[
         ring_far = np.concatenate([np.asarray(r).astype(np.int64)[_elevations(c.xyz)[1]] for r, c in zip(rl, cl)
                                    if r is not None])
         el_r = np.concatenate([_elevations(c.xyz)[0] for r, c in zip(rl, cl) if r is not None])
-        observed = np.array([np.median(el_r[ring_far == k]) for k in np.unique(ring_far) if (ring_far == k).sum() >= 5])
+        ring_beams = {int(k): float(np.median(el_r[ring_far == k])) for k in np.unique(ring_far)
+                      if (ring_far == k).sum() >= 5}
     elif layout is not None and layout.height > 1:
         beams = next((k for k in known if k >= layout.height), None)
         if beams is None:
@@ -254,7 +273,7 @@ def detect_sensor(clouds: Cloud | Sequence[Cloud], rings: np.ndarray | Sequence[
         else:
             how = "beams blurred in the elevation histogram"
     imax, ihow = _intensity_class(intensity)
-    costs = {c.name: _cost(c, beams, beams_known, top, bottom, observed, imax) for c in _candidates()}
+    costs = {c.name: _cost(c, beams, beams_known, top, bottom, observed, imax, ring_beams) for c in _candidates()}
     family = layout.family if layout is not None else None
     best = min(costs.values())
     evidence = f"{how}, elevations {top:+.1f}..{bottom:+.1f} deg, {ihow}"

@@ -88,6 +88,60 @@ def _training_sequences(dataset: str, roots: list[Path], dataset_args: dict[str,
     return pairs
 
 
+def _evaluate_route_drive(drive_path: Path, out: Path, config: Path | None, model: Path | None, descriptor: str | None,
+                          sensor: str | None, device: str, closures: Path | None, threads: int, progress: bool) -> None:
+    """``mptf evaluate --route-drive``: run (or read) the closures of one drive and grade them."""
+    from mptf_ros.config import load_config, render_yaml
+    from mptf_ros.evaluation.route_drive import (
+        evaluate_route_drive,
+        format_grade,
+        grade_closures,
+        open_route_drive,
+        read_closures_csv,
+        write_closures_csv,
+    )
+
+    if model is not None and descriptor is not None:
+        raise typer.BadParameter("give at most one of --model and --descriptor")
+    if threads > 0:
+        import torch
+
+        torch.set_num_threads(threads)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        cfg = load_config(config)
+        drive = open_route_drive(drive_path, cfg.intensity_field or None)
+        overrides: dict[str, Any] = {"sensor": sensor or drive.sensor or cfg.sensor}
+        if model is not None:
+            overrides.update(descriptor="mptf", model_path=str(model))
+        if descriptor is not None:
+            overrides["descriptor"] = descriptor
+        if device != "cpu" or config is None:
+            overrides["device"] = device
+        cfg = cfg.replace(**overrides)
+        if closures is not None:
+            poses, stamps = [], []
+            for cloud, _, gt in drive.frames():
+                poses.append(gt)
+                stamps.append(cloud.stamp_s)
+            import numpy as np
+
+            grade = grade_closures(np.stack(poses), np.asarray(stamps), read_closures_csv(closures))
+            result = {"system": str(closures), "drive": str(drive_path), **grade}
+        else:
+            run = evaluate_route_drive(drive, cfg, progress=progress)
+            write_closures_csv(out / "closures.csv", run.closures, run.stamps_s)
+            (out / "config.yaml").write_text(render_yaml(cfg, ros=False))
+            result = {"system": run.stats["descriptor"], "drive": str(drive_path), "recognizer": run.stats, **run.grade}
+    except ValueError as err:
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(2) from err
+    (out / "route_drive.json").write_text(json.dumps(result, indent=2, default=float) + "\n")
+    for line in format_grade(result, str(result["system"])):
+        typer.echo(line)
+    typer.echo(f"results in {out}")
+
+
 def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
     @app.command()
     def train(
@@ -318,9 +372,13 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
 
     @app.command()
     def evaluate(
-        dataset: str = typer.Option(..., "--dataset", help=f"Protocol: {', '.join(DATASET_NAMES)}."),
-        root: Path = typer.Option(..., "--root", help="Dataset root (synthetic: what `mptf simulate --format kitti` wrote)."),
-        out: Path = typer.Option(..., "--out", help="Results folder: metrics.json, config.json, queries.npz, plots."),
+        dataset: str | None = typer.Option(None, "--dataset", help=f"Protocol: {', '.join(DATASET_NAMES)} (not with --route-drive)."),
+        root: Path | None = typer.Option(None, "--root", help="Dataset root (synthetic: what `mptf simulate --format kitti` wrote)."),
+        out: Path = typer.Option(..., "--out", help="Results folder: metrics.json, config.json, queries.npz, plots (route drive: route_drive.json, closures.csv, config.yaml)."),
+        route_drive: Path | None = typer.Option(None, "--route-drive", help="The in-session loop-closure protocol on one drive with ground truth: a KITTI-format session folder or a bag with /ground_truth; every frame queries its past beyond 30 s through the recognizer, graded at 9 m and 5 m per heading."),
+        config: Path | None = typer.Option(None, "--config", help="With --route-drive: the recognizer's YAML config (as the node and mptf replay read it); --model/--descriptor/--sensor override it."),
+        sensor: str | None = typer.Option(None, "--sensor", help="With --route-drive: the sensor preset (default: the drive's sensor.yaml, else the config's)."),
+        closures: Path | None = typer.Option(None, "--closures", help="With --route-drive: grade another system's closures (CSV with query_frame, match_frame) instead of running the recognizer."),
         model: Path | None = typer.Option(None, "--model", help="Exported MPTF model file (TorchScript)."),
         descriptor: str | None = typer.Option(None, "--descriptor", help="Training-free descriptor instead of --model: scan_context."),
         yaw: float = typer.Option(0.0, "--yaw", help="Rotate every query scan by this many degrees about z first."),
@@ -344,7 +402,16 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
           mptf evaluate --dataset synthetic --root /tmp/town1001 --descriptor scan_context --out results/sc --yaw 180
 
           mptf evaluate --dataset kitti --root KITTI/sequences/.. --dataset-arg seq=00 --model kitti.pt --out results/k00
+
+          mptf evaluate --route-drive /tmp/rd/tour3101/session_0 --out results/tour3101
         """
+        if route_drive is not None:
+            if dataset is not None or root is not None:
+                raise typer.BadParameter("--route-drive takes no --dataset/--root (the drive is the dataset)")
+            _evaluate_route_drive(route_drive, out, config, model, descriptor, sensor, device, closures, threads, progress)
+            return
+        if dataset is None or root is None:
+            raise typer.BadParameter("give --dataset and --root (or --route-drive DRIVE)")
         from mptf_ros.datasets.base import DatasetError
         from mptf_ros.datasets.registry import load_dataset
         from mptf_ros.evaluation.evaluate import (

@@ -1,11 +1,11 @@
 """The in-session loop-closure protocol of one drive (``mptf evaluate --route-drive``).
 
-Every frame of a drive queries its own past more than ``min_gap_s`` (30 s) older, as a SLAM
-front end does. A system reports at most one closure per query frame: ``(query frame, match
+Every frame of a drive queries its own past at least ``min_gap_s`` (30 s) older, as a SLAM
+front end does (the recognizer's ``exclude_recent_s``). A system reports at most one closure per query frame: ``(query frame, match
 frame)``. With the ground-truth LiDAR poses:
 
 - a closure is *true at R* when the two positions lie within R metres (horizontal);
-- a frame *has a revisit at R* when an earlier frame more than ``min_gap_s`` older lies within
+- a frame *has a revisit at R* when an earlier frame at least ``min_gap_s`` older lies within
   R metres; recall at R = frames with a true closure / frames with a revisit;
 - precision at R = true closures / closures;
 - each revisit frame falls in a heading category by the heading difference to its nearest
@@ -76,7 +76,8 @@ def _check_drive(poses: np.ndarray, stamps_s: np.ndarray) -> tuple[np.ndarray, n
 
 def past_revisits(poses: np.ndarray, stamps_s: np.ndarray, radius: float, min_gap_s: float = MIN_GAP_S) -> np.ndarray:
     """For every frame, its nearest earlier frame (horizontal distance) within ``radius`` m that
-    is more than ``min_gap_s`` older, or -1: the frames that have a revisit."""
+    is at least ``min_gap_s`` older, or -1: the frames that have a revisit (the queries of
+    :func:`mptf_ros.world.revisit_pairs`)."""
     from scipy.spatial import cKDTree
 
     poses, stamps_s = _check_drive(poses, stamps_s)
@@ -88,7 +89,7 @@ def past_revisits(poses: np.ndarray, stamps_s: np.ndarray, radius: float, min_ga
     if len(pairs) == 0:
         return nearest
     i, j = np.maximum(pairs[:, 0], pairs[:, 1]), np.minimum(pairs[:, 0], pairs[:, 1])
-    ok = stamps_s[j] < stamps_s[i] - min_gap_s
+    ok = stamps_s[i] - stamps_s[j] >= min_gap_s
     i, j = i[ok], j[ok]
     d = np.linalg.norm(xy[i] - xy[j], axis=1)
     order = np.lexsort((d, i))
@@ -103,7 +104,7 @@ def grade_closures(poses: np.ndarray, stamps_s: np.ndarray, closures: np.ndarray
     """Grade one system's closures on one drive (module doc).
 
     ``closures``: (K, 2) frame indices ``(query, match)`` in the system's order; only the first
-    closure of a query frame counts, and closures whose match is not more than ``min_gap_s``
+    closure of a query frame counts, and closures whose match is less than ``min_gap_s``
     older than the query are left out (counted in ``closures_too_recent``): the protocol only
     asks for the past beyond the gap.
     """
@@ -114,7 +115,7 @@ def grade_closures(poses: np.ndarray, stamps_s: np.ndarray, closures: np.ndarray
         raise ValueError(f"closure frame indices must lie in 0..{n - 1}")
     _, first = np.unique(c[:, 0], return_index=True)
     c = c[np.sort(first)]
-    recent = stamps_s[c[:, 1]] >= stamps_s[c[:, 0]] - min_gap_s
+    recent = stamps_s[c[:, 0]] - stamps_s[c[:, 1]] < min_gap_s
     c = c[~recent]
     xy = poses[:, :2, 3]
     dist = np.linalg.norm(xy[c[:, 0]] - xy[c[:, 1]], axis=1)

@@ -37,7 +37,9 @@ _ROOF_HEIGHT = 1.8
 class LidarModel:
     """Geometry and noise of one spinning LiDAR. ``ego_box`` (xmin, xmax, ymin, ymax, ztop) in
     the sensor frame is the part of the own vehicle the lowest beams see, or None;
-    ``ego_returns`` whether the sensor reports those returns (nuScenes) or drops them (KITTI)."""
+    ``ego_returns`` whether the sensor reports those returns (nuScenes) or drops them (KITTI);
+    ``origin_z`` the height of the beams' origin above the sensor frame's (Ouster's os_sensor
+    frame lies below its beams)."""
 
     name: str
     elevations_deg: tuple[float, ...]
@@ -51,6 +53,7 @@ class LidarModel:
     intensity_max: float
     ego_box: tuple[float, float, float, float, float] | None = None
     ego_returns: bool = True
+    origin_z: float = 0.0
 
     @property
     def beams(self) -> int:
@@ -113,6 +116,7 @@ class LidarModel:
             dropout=0.02,
             weak_range=30.0 * spec.max_range_m / 100.0,  # the nuScenes HDL-32E: 100 m, weak at 30
             intensity_max=spec.intensity_max,
+            origin_z=spec.origin_z_m,
         )
 
     @classmethod
@@ -187,7 +191,7 @@ def scan(town: Town, scene: Scene, model: LidarModel, pose: np.ndarray, rng: np.
     a = -float(rng.random()) * (2.0 * math.pi / model.azimuth_steps)
     rz = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]], dtype=np.float32)
     d_s = d0 @ rz.T
-    rot, origin = pose[:3, :3], pose[:3, 3]
+    rot, origin = pose[:3, :3], pose[:3, 3] + pose[:3, 2] * model.origin_z
     if pose_end is None:
         d_w = d0 @ (rot @ rz.astype(np.float64)).T.astype(np.float32)
         orig = np.broadcast_to(origin, d0.shape)
@@ -277,6 +281,7 @@ def scan(town: Town, scene: Scene, model: LidarModel, pose: np.ndarray, rng: np.
     sel = hi[keep]
     r = rng_t[keep] + rng.normal(0.0, model.range_noise, len(sel))
     xyz = d_s[sel] * r[:, None]
+    xyz[:, 2] += model.origin_z
     inten = _intensity(model, refl[keep], eff[keep], r, retro[keep], rng)
     kinds = kind[keep]
     # the ego roof (returns within 1 m, dropped by the projections' min_range)
@@ -323,6 +328,7 @@ def _sweep_rays(model: LidarModel, d_s: np.ndarray, col: np.ndarray, pose: np.nd
     rotvec = Rotation.from_matrix(rel).as_rotvec()
     r_cols = pose[:3, :3] @ Rotation.from_rotvec(frac[:, None] * rotvec).as_matrix()  # (A, 3, 3)
     o_cols = pose[:3, 3] + frac[:, None] * (pose_end[:3, 3] - pose[:3, 3])
+    o_cols = o_cols + np.einsum("nij,j->ni", r_cols, np.array([0.0, 0.0, model.origin_z]))
     d_w = np.einsum("nij,nj->ni", r_cols[col], d_s.astype(np.float64)).astype(np.float32)
     return d_w, o_cols[col]
 
