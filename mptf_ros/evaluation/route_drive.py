@@ -76,8 +76,8 @@ def _check_drive(poses: np.ndarray, stamps_s: np.ndarray) -> tuple[np.ndarray, n
 
 def past_revisits(poses: np.ndarray, stamps_s: np.ndarray, radius: float, min_gap_s: float = MIN_GAP_S) -> np.ndarray:
     """For every frame, its nearest earlier frame (horizontal distance) within ``radius`` m that
-    is at least ``min_gap_s`` older, or -1: the frames that have a revisit (the queries of
-    :func:`mptf_ros.world.revisit_pairs`)."""
+    is at least ``min_gap_s`` older (the older one of equally near frames), or -1: the frames
+    that have a revisit (the queries of :func:`mptf_ros.world.revisit_pairs`)."""
     from scipy.spatial import cKDTree
 
     poses, stamps_s = _check_drive(poses, stamps_s)
@@ -92,7 +92,7 @@ def past_revisits(poses: np.ndarray, stamps_s: np.ndarray, radius: float, min_ga
     ok = stamps_s[i] - stamps_s[j] >= min_gap_s
     i, j = i[ok], j[ok]
     d = np.linalg.norm(xy[i] - xy[j], axis=1)
-    order = np.lexsort((d, i))
+    order = np.lexsort((j, d, i))  # equally near: the older frame
     i, j = i[order], j[order]
     first = np.r_[True, i[1:] != i[:-1]] if len(i) else np.zeros(0, bool)
     nearest[i[first]] = j[first]
