@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import csv
 import math
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -242,6 +243,7 @@ def evaluate_route_drive(drive: RouteDrive, cfg: Any, progress: bool = False, ra
     if cfg.mode != "mapping":
         raise ValueError("the route-drive protocol queries the drive's own past: mode must be mapping")
     rec = PlaceRecognizer.from_config(cfg)
+    started = time.perf_counter()
     frame_of: dict[int, int] = {}
     poses: list[np.ndarray] = []
     stamps: list[float] = []
@@ -266,7 +268,8 @@ def evaluate_route_drive(drive: RouteDrive, cfg: Any, progress: bool = False, ra
     stats = rec.stats.to_dict()
     stats.pop("last_ms", None)
     stats.update(descriptor=rec.backend.name, model_sha256=rec.backend.model_sha256,
-                 distance_threshold=rec.distance_threshold, sensor=rec.backend.sensor.name)
+                 distance_threshold=rec.distance_threshold, sensor=rec.backend.sensor.name,
+                 seconds=round(time.perf_counter() - started, 1))
     rec.close()
     return RouteDriveResult(p, s, c, grade_closures(p, s, c, radii, min_gap_s), stats)
 

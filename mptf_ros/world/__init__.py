@@ -4,7 +4,7 @@ revisits, and writers for KITTI folders and rosbag2 bags (SPEC 9)."""
 from __future__ import annotations
 
 from .materials import Kind, Mat
-from .sensor import LidarModel, Scan, scan
+from .sensor import WORLD_SENSORS, LidarModel, Scan, scan
 from .simulate import SimFrame, drive, simulate_drive
 from .town import Road, Scene, Town, WorldError
 from .trajectory import OdomDrift, drift_odometry, query_category, revisit_pairs
@@ -16,6 +16,7 @@ __all__ = [
     "Road",
     "WorldError",
     "LidarModel",
+    "WORLD_SENSORS",
     "Scan",
     "scan",
     "SimFrame",
