@@ -12,8 +12,8 @@
     lidar_to_base: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     # PointCloud2 field read as intensity (Ouster: reflectivity); empty: geometry only
     intensity_field: intensity
-    # sensor preset of the projections: nuscenes | kitti | nclt
-    sensor: nuscenes
+    # sensor preset (see README, Sensor presets); auto: detected from the first clouds (rings, elevations, intensity range), and with mptf the shipped model that fits it
+    sensor: auto
     # clouds with fewer points within the sensor's range are skipped and counted, never inserted
     min_points: 1000
     # metres; a cloud whose points (90th percentile of the horizontal range) do not reach this far is degenerate (a blocked or covered LiDAR): skipped and counted, never inserted

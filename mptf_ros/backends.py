@@ -29,7 +29,7 @@ from mptf_ros import scan_context as sc
 from mptf_ros.pointcloud import Cloud
 from mptf_ros.projection import SensorConfig
 
-__all__ = ["Backend", "MptfBackend", "ScanContextBackend", "make_backend", "BackendError"]
+__all__ = ["Backend", "MptfBackend", "ScanContextBackend", "make_backend", "resolve_sensor", "BackendError"]
 
 
 class BackendError(ValueError):
@@ -232,22 +232,90 @@ def _pick_device(device: str) -> str:
 
 def make_backend(config: Any) -> Backend:
     """The back end named by ``config.descriptor`` (a ``RecognizerConfig`` or any object with
-    ``descriptor``, ``sensor``, ``model_path``, ``device``). ``model_path`` empty = the shipped
-    model. Raises :class:`BackendError` with one clear line when it cannot be built."""
-    name = config.descriptor
-    sensor = SensorConfig.preset(config.sensor) if isinstance(config.sensor, str) else config.sensor
-    if name == "scan_context":
-        return ScanContextBackend(sensor)
-    if name == "mptf":
-        from mptf_ros.config import shipped_model_candidates, shipped_model_path
+    ``descriptor``, ``sensor``, ``model_path``, ``device``). Raises :class:`BackendError` with
+    one clear line when it cannot be built.
 
-        path = Path(config.model_path) if config.model_path else shipped_model_path()
-        if not config.model_path and not path.is_file():
-            looked = ", ".join(str(p) for p in shipped_model_candidates())
-            raise BackendError(
-                f"the shipped model {path.name} is not installed (looked in {looked}); "
-                "set model_path to a TorchScript model or use descriptor scan_context"
-            )
-        return MptfBackend(path, sensor=sensor, device=getattr(config, "device", "auto"),
-                           cpu_threads=int(getattr(config, "cpu_threads", 0)))
+    ``mptf``: ``model_path`` empty = the shipped model that fits ``sensor`` (the default one
+    for ``auto``); the projections use the model's own geometry, and a ``sensor`` preset
+    whose geometry does not fit it (rows, field of view: ``sensor_detect.check_model_fits``)
+    is refused. ``scan_context``: the preset's range limits (``auto``: the nuScenes preset's,
+    until :func:`resolve_sensor` has seen the clouds).
+    """
+    name = config.descriptor
+    wanted = None if config.sensor == "auto" else (
+        SensorConfig.preset(config.sensor) if isinstance(config.sensor, str) else config.sensor)
+    if name == "scan_context":
+        return ScanContextBackend(wanted or SensorConfig.nuscenes())
+    if name == "mptf":
+        path = Path(config.model_path) if config.model_path else _shipped_model_for(wanted)
+        if not path.is_file():
+            raise BackendError(f"model file {path} not found (set model_path, or use descriptor scan_context)")
+        backend = MptfBackend(path, sensor=None, device=getattr(config, "device", "auto"),
+                              cpu_threads=int(getattr(config, "cpu_threads", 0)))
+        if wanted is not None:
+            from mptf_ros.sensor_detect import check_model_fits
+
+            misfit = check_model_fits(backend.sensor, wanted)
+            if misfit:
+                raise BackendError(f"model {path} does not fit sensor {wanted.name}: {misfit}")
+        return backend
     raise BackendError(f"unknown descriptor {name!r}; choose mptf or scan_context")
+
+
+def _shipped_model_for(sensor: SensorConfig | None) -> Path:
+    """The shipped model whose geometry fits ``sensor`` (the default model when ``None``)."""
+    from mptf_ros.config import shipped_model_candidates, shipped_model_path, shipped_models
+    from mptf_ros.model.export import ModelFileError, read_model_sensor
+    from mptf_ros.sensor_detect import check_model_fits
+
+    models = shipped_models()
+    if not models:
+        looked = ", ".join(str(p) for p in shipped_model_candidates())
+        raise BackendError(f"the shipped model {shipped_model_path().name} is not installed (looked in {looked}); "
+                           "set model_path to a TorchScript model or use descriptor scan_context")
+    if sensor is None:
+        return models[0]
+    fitting = []
+    for path in models:
+        try:
+            if check_model_fits(read_model_sensor(path), sensor) is None:
+                fitting.append(path)
+        except ModelFileError:
+            continue
+    if not fitting:
+        names = ", ".join(f"{p.name} ({read_model_sensor(p).name})" for p in models)
+        raise BackendError(f"no shipped model fits sensor {sensor.name} (shipped: {names}): train one (mptf train) and "
+                           "set model_path, or use descriptor scan_context")
+    return fitting[0]
+
+
+def resolve_sensor(config: Any, msgs: Sequence[Any]) -> tuple[Any, str]:
+    """The config to run on a stream whose first PointCloud2 messages are ``msgs``, and one
+    line saying what was detected and chosen.
+
+    ``sensor: auto`` becomes the detected preset (``sensor_detect``; with ``scan_context`` the
+    nuScenes preset's ranges when nothing fits). An explicit preset is checked against the
+    clouds: clouds that do not fit it are refused, so a mismatched projection never runs
+    silently. Raises :class:`BackendError` with one line.
+    """
+    from mptf_ros.sensor_detect import check_model_fits, detect_from_msgs
+
+    if config.descriptor == "mptf" and config.model_path and not Path(config.model_path).is_file():
+        raise BackendError(f"model file {config.model_path} not found (set model_path, or use descriptor scan_context)")
+    try:
+        found = detect_from_msgs(list(msgs), config.intensity_field or None)
+    except ValueError as err:
+        found, note = None, f"the sensor could not be told from the first clouds ({err})"
+    else:
+        note = f"sensor detected: {found.reason}"
+    if config.sensor == "auto":
+        if found is not None:
+            return config.replace(sensor=found.preset), note
+        if config.descriptor == "scan_context":
+            return config.replace(sensor="nuscenes"), f"{note}; Scan Context with the nuscenes preset's ranges"
+        raise BackendError(f"sensor: auto: {note}")
+    if found is not None and config.descriptor == "mptf":
+        misfit = check_model_fits(SensorConfig.preset(config.sensor), found.sensor)
+        if misfit:
+            raise BackendError(f"the clouds do not fit sensor {config.sensor} ({found.reason}): {misfit}")
+    return config, note

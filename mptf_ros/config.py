@@ -27,6 +27,7 @@ __all__ = [
     "parameter_table",
     "shipped_model_path",
     "shipped_model_candidates",
+    "shipped_models",
     "SHIPPED_MODEL_NAME",
     "DESCRIPTORS",
     "MODES",
@@ -35,7 +36,10 @@ __all__ = [
 DESCRIPTORS = ("mptf", "scan_context")
 MODES = ("mapping", "localization")
 INDEXES = ("flat", "ivf", "hnsw")
-SENSORS = ("nuscenes", "kitti", "nclt")
+#: ``auto`` and the presets of ``projection.SENSOR_PRESETS`` (kept here as names: the schema
+#: imports nothing heavy; a test checks both lists agree).
+SENSORS = ("auto", "nuscenes", "kitti", "nclt", "vlp16", "vlp32c", "hdl32e", "hdl64e", "os0_32", "os0_64", "os0_128",
+           "os1_32", "os1_64", "os1_128", "os2_32", "os2_64", "os2_128", "pandar_xt32", "pandar64")
 OVERFLOW_POLICIES = ("drop", "publish_unverified")
 SHIPPED_MODEL_NAME = "mptf_synthetic.pt"
 # Verification defaults chosen on the synthetic drives (README, "Verification").
@@ -118,7 +122,9 @@ class RecognizerConfig:
         "LiDAR pose = odometry pose * this; candidate poses are given in the base frame", check="pose6",
     )
     intensity_field: str = _f("intensity", "PointCloud2 field read as intensity (Ouster: reflectivity); empty: geometry only")
-    sensor: str = _f("nuscenes", "sensor preset of the projections: nuscenes | kitti | nclt", choices=SENSORS)
+    sensor: str = _f("auto", "sensor preset (see README, Sensor presets); auto: detected from the first clouds "
+                     "(rings, elevations, intensity range), and with mptf the shipped model that fits it",
+                     choices=SENSORS)
     min_points: int = _f(1000, "clouds with fewer points within the sensor's range are skipped and counted, never inserted",
                          low=0, high=10_000_000)
     min_extent: float = _f(5.0, "metres; a cloud whose points (90th percentile of the horizontal range) do not reach this "
@@ -353,23 +359,27 @@ def parameter_table() -> str:
     return "\n".join(rows) + "\n"
 
 
-def shipped_model_candidates() -> list[Path]:
-    """Where the shipped model may live, in lookup order: the checkout's ``models/`` (a
-    ``pip install -e``), ``share/mptf_ros/models`` of a colcon install (via
-    ament_index_python when available), ``sys.prefix/share/mptf_ros/models`` (a plain pip
-    install with data files)."""
-    candidates = [Path(__file__).resolve().parents[1] / "models" / SHIPPED_MODEL_NAME]
+def _model_folders() -> list[Path]:
+    """Where shipped models may live, in lookup order: the checkout's ``models/`` (a ``pip
+    install -e``), ``share/mptf_ros/models`` of a colcon install (via ament_index_python when
+    available), ``sys.prefix/share/mptf_ros/models`` (a plain pip install with data files)."""
+    folders = [Path(__file__).resolve().parents[1] / "models"]
     try:
         from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 
         try:
-            candidates.append(Path(get_package_share_directory("mptf_ros")) / "models" / SHIPPED_MODEL_NAME)
+            folders.append(Path(get_package_share_directory("mptf_ros")) / "models")
         except (PackageNotFoundError, LookupError, OSError, ValueError):
             pass  # not installed by colcon, or AMENT_PREFIX_PATH unset
     except ImportError:
         pass
-    candidates.append(Path(sys.prefix) / "share" / "mptf_ros" / "models" / SHIPPED_MODEL_NAME)
-    return list(dict.fromkeys(candidates))
+    folders.append(Path(sys.prefix) / "share" / "mptf_ros" / "models")
+    return list(dict.fromkeys(folders))
+
+
+def shipped_model_candidates() -> list[Path]:
+    """Where the default shipped model (:data:`SHIPPED_MODEL_NAME`) may live, in lookup order."""
+    return [folder / SHIPPED_MODEL_NAME for folder in _model_folders()]
 
 
 def shipped_model_path() -> Path:
@@ -380,6 +390,16 @@ def shipped_model_path() -> Path:
         if path.is_file():
             return path
     return next((p for p in candidates if p.parent.is_dir()), candidates[0])
+
+
+def shipped_models() -> list[Path]:
+    """Every shipped model file (``*.pt`` of the first models folder that has any), the
+    default one first."""
+    for folder in _model_folders():
+        found = sorted(folder.glob("*.pt"), key=lambda p: (p.name != SHIPPED_MODEL_NAME, p.name))
+        if found:
+            return found
+    return []
 
 
 def _yaml_value(value: Any) -> str:

@@ -124,6 +124,23 @@ class BagClouds:
                     continue
                 wanted[conn.topic].add(_stamp_ns(msg.header) * 1e-9, pose)
 
+    def first_messages(self, n: int = 3) -> list[Any]:
+        """The first ``n`` PointCloud2 messages of the topic, deserialised (for sensor detection;
+        malformed ones are left out)."""
+        out: list[Any] = []
+        with self._reader_cls([self.path]) as reader:
+            conns = [c for c in reader.connections if c.topic == self.topic]
+            for conn, _, raw in reader.messages(connections=conns):
+                msg = reader.deserialize(raw, conn.msgtype)
+                try:
+                    cloud_from_msg(msg, self.intensity_field)
+                except ValueError:
+                    continue
+                out.append(msg)
+                if len(out) == n:
+                    break
+        return out
+
     def __iter__(self) -> Iterator[tuple[Cloud, np.ndarray | None, np.ndarray | None]]:
         """``(cloud, odometry LiDAR pose or None, ground-truth LiDAR pose or None)``; malformed
         clouds are counted in ``bad`` and skipped."""
@@ -211,6 +228,13 @@ def replay(
         raise ReplayError(f"--rate must be a positive number, got {rate}")
     source = BagClouds(bag, topic, odom_topic or cfg.odom_topic or None, gt_topic, cfg.intensity_field or None,
                        cfg.odom_tolerance_s, cfg.lidar_to_base)
+    detection = None
+    if recognizer is None:
+        from mptf_ros.backends import resolve_sensor
+
+        cfg, detection = resolve_sensor(cfg, source.first_messages())  # sensor: auto -> the preset found
+        if log is not None:
+            log(detection)
     rec = recognizer or PlaceRecognizer.from_config(cfg, log)
     collect = _Collector(np.linalg.inv(source.lidar_to_base))
     iterator: Any = source
@@ -235,7 +259,9 @@ def replay(
         "odom_topic": source.odom_topic,
         "ground_truth_topic": source.gt_topic,
         "descriptor": rec.backend.name,
-        "sensor": rec.backend.sensor.name,
+        "sensor": cfg.sensor,
+        "projection_geometry": rec.backend.sensor.name,
+        "sensor_detection": detection,
         "model_sha256": rec.backend.model_sha256,
         "distance_threshold": rec.distance_threshold,
         "rate": rate,

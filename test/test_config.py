@@ -80,3 +80,10 @@ def test_the_readme_parameter_table_is_the_schema() -> None:
 
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert parameter_table() in readme, "README parameter table out of date: paste mptf_ros.config.parameter_table()"
+
+
+def test_the_schema_knows_every_sensor_preset() -> None:
+    from mptf_ros.config import SENSORS
+    from mptf_ros.projection import SENSOR_PRESETS
+
+    assert SENSORS == ("auto", *SENSOR_PRESETS)

@@ -142,7 +142,10 @@ def test_results_folder(drive, replayed) -> None:  # noqa: ANN001
     assert ev["poses_from"] == "ground_truth"
     assert ev["precision"] >= 0.9 and ev["recall"] >= 0.5 and ev["keyframes_with_revisit"] >= len(clouds) // 3
     assert (out / "trajectory.png").stat().st_size > 10_000
-    assert load_config(out / "config.yaml") == CFG
+    # SPEC 13: the preset actually used (the box world fits no sensor: Scan Context takes the
+    # nuScenes preset's ranges, and says so)
+    assert summary["sensor"] == "nuscenes" and "could not be told" in summary["sensor_detection"]
+    assert load_config(out / "config.yaml") == CFG.replace(sensor="nuscenes")
 
 
 @pytest.mark.parametrize("kind", ["sqlite3", "ros1"])
@@ -267,7 +270,8 @@ def test_replay_skips_and_counts_clouds_it_cannot_process(drive, tmp_path: Path)
     bag = write_bag(tmp_path / "zeros", [*clouds[:3], zeros, *clouds[4:12]], poses[:12])
     model = tmp_path / "tiny.pt"
     export_torchscript(MPTFNet(ModelConfig.small()).eval(), model, SensorConfig.nuscenes())
-    cfg = RecognizerConfig(descriptor="mptf", model_path=str(model), device="cpu", verification={"icp": False})
+    cfg = RecognizerConfig(descriptor="mptf", model_path=str(model), device="cpu", sensor="nuscenes",
+                           verification={"icp": False})
     result = replay(bag, cfg, tmp_path / "out", progress=False)
     assert result.summary["skipped_sparse"] == 1 and result.summary["keyframes"] == 11
     assert (tmp_path / "out" / "candidates.csv").exists()

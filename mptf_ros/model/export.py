@@ -32,6 +32,7 @@ __all__ = [
     "LoadedModel",
     "export_torchscript",
     "load_model",
+    "read_model_sensor",
     "save_checkpoint",
     "load_checkpoint",
     "model_from_checkpoint",
@@ -203,6 +204,21 @@ def _device(device: str | torch.device) -> torch.device:
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {device!r} requested but CUDA is not available")
     return dev
+
+
+def read_model_sensor(path: str | Path) -> SensorConfig:
+    """The ``SensorConfig`` a model file was made for, read from its metadata without torch
+    (a TorchScript file is a zip archive with ``<name>/extra/mptf_meta.json``)."""
+    import zipfile
+
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as archive:
+            name = next(n for n in archive.namelist() if n.endswith("/extra/" + META_NAME))
+            meta = json.loads(archive.read(name))
+        return SensorConfig.from_dict(meta["sensor"])
+    except (OSError, zipfile.BadZipFile, StopIteration, ValueError, KeyError, TypeError) as err:
+        raise ModelFileError(f"{path} is not a readable MPTF model file: {err!r}") from err
 
 
 def load_model(
