@@ -29,7 +29,8 @@ from mptf_ros import scan_context as sc
 from mptf_ros.pointcloud import Cloud
 from mptf_ros.projection import SensorConfig
 
-__all__ = ["Backend", "MptfBackend", "ScanContextBackend", "make_backend", "resolve_sensor", "BackendError"]
+__all__ = ["Backend", "MptfBackend", "ScanContextBackend", "make_backend", "resolve_sensor", "backend_differs",
+           "BackendError"]
 
 
 class BackendError(ValueError):
@@ -287,6 +288,19 @@ def _shipped_model_for(sensor: SensorConfig | None) -> Path:
         raise BackendError(f"no shipped model fits sensor {sensor.name} (shipped: {names}): train one (mptf train) and "
                            "set model_path, or use descriptor scan_context")
     return fitting[0]
+
+
+def backend_differs(backend: Backend, config: Any) -> bool:
+    """Whether ``make_backend(config)`` would build something else than ``backend`` (another
+    model file, other range limits): after :func:`resolve_sensor`, a rebuild is needed only then."""
+    if backend.name != config.descriptor:
+        return True
+    wanted = None if config.sensor == "auto" else SensorConfig.preset(config.sensor)
+    if isinstance(backend, MptfBackend):
+        path = Path(config.model_path) if config.model_path else _shipped_model_for(wanted)
+        return path.resolve() != backend.model_path.resolve()
+    ranges = (wanted or SensorConfig.nuscenes()).min_range, (wanted or SensorConfig.nuscenes()).max_range
+    return ranges != (backend.sensor.min_range, backend.sensor.max_range)
 
 
 def resolve_sensor(config: Any, msgs: Sequence[Any]) -> tuple[Any, str]:

@@ -46,7 +46,7 @@ SHIPPED_MODEL_NAME = "mptf_synthetic.pt"
 COARSE_ITERATIONS = 20
 COARSE_MIN_FITNESS = 0.5
 FINE_ITERATIONS = 10
-MIN_CONSTRAINT = 1.0
+MIN_CONSTRAINT = 8.0
 #: ROS graph names: tokens of letters, digits and underscores (not starting with a digit),
 #: joined by single slashes; ``~`` for private names.
 _TOPIC_RE = re.compile(r"^(~/|/)?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")

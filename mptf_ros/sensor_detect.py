@@ -33,7 +33,7 @@ from mptf_ros.pointcloud import POINTFIELD_DTYPES, Cloud
 from mptf_ros.projection import SENSOR_PRESETS, SensorConfig
 
 __all__ = ["Detection", "CloudLayout", "RING_FIELDS", "ring_values", "detect_sensor", "detect_from_msgs",
-           "check_model_fits"]
+           "check_model_fits", "preload"]
 
 #: Field names drivers give the beam index (Velodyne, Ouster, Hesai, RoboSense, nuScenes: ring).
 RING_FIELDS = ("ring", "channel", "laser_id")
@@ -141,6 +141,13 @@ def _candidates() -> list[_Candidate]:
         else:  # nclt
             out.append(_Candidate(name, cfg.height, _NCLT_SPAN[0], _NCLT_SPAN[1], None, cfg.intensity_max, family))
     return out
+
+
+def preload() -> None:
+    """Import what detection needs (scipy's peak finding and assignment take seconds to
+    import): the node calls this at start, so its first cloud is not delayed."""
+    import scipy.optimize  # noqa: F401
+    import scipy.signal  # noqa: F401
 
 
 def _elevations(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -239,7 +239,7 @@ def test_node_end_to_end(ros_env: dict[str, str], tmp_path: Path, drive) -> None
             peer.publish(later, pose)
             time.sleep(0.1)
         wait_for(lambda: peer.count("cands") > before and peer.diag_value("clouds") == 6, 60,
-                 "the restarted node's candidates", proc)
+                 "the restarted node's candidates", proc, peer.diag_state)
         new = decode(peer.got["cands"][before])[0]
         assert int(new.query_id) >= keyframes and frame_of[round(new.match_stamp, 3)] % lap < 12
         assert math.isnan(new.fitness)  # map clouds are not kept across restarts: no GICP for them
@@ -429,3 +429,42 @@ def test_live_node_keeps_up_with_the_shipped_model(ros_env: dict[str, str], tmp_
     assert offline["recall"] > 0.3 and offline["precision"] == 1.0
     assert live["dropped_share"] < 0.05, live
     assert ev["precision"] == 1.0 and ev["recall"] >= offline["recall"] - 0.1, (live, offline)
+
+
+def test_the_first_cloud_settles_the_sensor(ros_env: dict[str, str]) -> None:
+    """sensor: auto detects the preset from the first cloud and says so; an explicit preset
+    the clouds do not fit stops the node with one line instead of projecting them wrongly."""
+    from conftest import real_scan_path
+    from mptf_ros.pointcloud import load_scan
+    from mptf_ros.ros.conversions import cloud_to_msg
+
+    kitti = load_scan(real_scan_path("kitti"), "kitti")
+    msg = cloud_to_msg(kitti.xyz, kitti.intensity, 1_000_000_000)
+
+    def until(cond: Callable[[], bool], proc: subprocess.Popen) -> None:
+        """Publish the cloud again every second until ``cond`` (best effort: one may be lost)."""
+        deadline = time.monotonic() + 60
+        while not cond() and proc.poll() is None and time.monotonic() < deadline:
+            peer.clouds.publish(msg)
+            for _ in range(50):
+                if cond() or proc.poll() is not None:
+                    break
+                time.sleep(0.02)
+
+    peer = Peer()
+    proc = start_node(ros_env, descriptor="scan_context")
+    try:
+        wait_for(lambda: peer.clouds.get_subscription_count() > 0, 60, "the node's subscription", proc)
+        until(lambda: peer.diag_value("clouds") >= 1, proc)
+        out = stop_node(proc)
+        assert proc.returncode == 0 and "sensor detected" in out and "-> kitti" in out, out
+        proc = start_node(ros_env, descriptor="mptf", sensor="nuscenes", cpu_threads=1)
+        wait_for(lambda: peer.clouds.get_subscription_count() > 0, 60, "the node's subscription", proc)
+        until(lambda: False, proc)  # until the node exits
+        out, _ = proc.communicate(timeout=60)
+        assert proc.returncode == 1, out
+        assert "place_recognizer: the clouds do not fit sensor nuscenes" in out and "-> kitti" in out, out
+    finally:
+        if proc.poll() is None:
+            stop_node(proc)
+        peer.close()

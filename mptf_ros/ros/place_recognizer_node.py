@@ -28,12 +28,14 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
+from mptf_ros.backends import BackendError, backend_differs, resolve_sensor
 from mptf_ros.config import RecognizerConfig, config_from_dict, flatten, parameter_help
 from mptf_ros.live import LivePipeline
 from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.pointcloud import Cloud, cloud_from_msg
 from mptf_ros.poses import PoseBuffer, pose_from_xyzrpy
 from mptf_ros.recognizer import Keyframe, PlaceRecognizer
+from mptf_ros import sensor_detect
 from mptf_ros.ros import conversions as conv
 
 __all__ = ["PlaceRecognizerNode", "main", "OUTPUT_QOS"]
@@ -58,6 +60,7 @@ class PlaceRecognizerNode(Node):
         self.cfg = self._read_parameters()
         self._warn_unknown_parameters()
         self.recognizer = PlaceRecognizer.from_config(self.cfg, log=self.get_logger().info)
+        sensor_detect.preload()  # the first cloud's sensor check must not wait for imports
         self.lidar_to_base = pose_from_xyzrpy(self.cfg.lidar_to_base)
         self.counters = {"odom_refused": 0, "no_pose": 0, "published": 0, "saves": 0, "save_failures": 0}
         self._odom_lock = threading.Lock()
@@ -71,6 +74,8 @@ class PlaceRecognizerNode(Node):
         self._problem_seen: dict[str, float] = {}
         self._stopping = threading.Event()
         self._inserted = 0
+        self._sensor_settled = False
+        self._fatal: str | None = None
 
         self.pub = self.create_publisher(Float64MultiArray, "/mptf/loop_candidates", OUTPUT_QOS)
         self.pub_lio = (self.create_publisher(Float64MultiArray, "lio_loop/loop_closure_detection", OUTPUT_QOS)
@@ -130,8 +135,31 @@ class PlaceRecognizerNode(Node):
     def _load(self, msg: PointCloud2) -> tuple[Cloud, np.ndarray | None, None]:
         """Decode a cloud and find its pose (the pipeline's describe thread)."""
         cloud = cloud_from_msg(msg, self.cfg.intensity_field or None)
+        if not self._sensor_settled:
+            self._settle_sensor(msg)
         pose = self._pose_for(cloud.stamp_s) if self.cfg.odom_topic else None
         return cloud, pose, None
+
+    def _settle_sensor(self, msg: PointCloud2) -> None:
+        """On the first cloud: detect the sensor (``sensor: auto``) or check the configured
+        preset against it, and rebuild the recognizer when the detected preset asks for
+        another model or range limits. Clouds that fit neither stop the node with one line."""
+        self._sensor_settled = True
+        try:
+            cfg, note = resolve_sensor(self.cfg, [msg])
+        except BackendError as err:
+            self._fatal = str(err)
+            self.get_logger().error(self._fatal)
+            rclpy.try_shutdown()  # spin returns; main exits with status 1
+            raise
+        self.get_logger().info(note)
+        if backend_differs(self.recognizer.backend, cfg):
+            rebuilt = PlaceRecognizer.from_config(cfg, log=self.get_logger().info)
+            old, self.recognizer, self.pipeline.recognizer = self.recognizer, rebuilt, rebuilt
+            old.close()
+            self.get_logger().info(f"sensor {cfg.sensor}: {rebuilt.backend.name} back end with the "
+                                   f"{rebuilt.backend.sensor.name} projection geometry")
+        self.cfg = cfg
 
     def _on_odom(self, msg: Odometry) -> None:
         try:
@@ -311,6 +339,9 @@ def main(args: list[str] | None = None) -> None:
         saved = node.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
+    if node._fatal is not None:
+        print(f"place_recognizer: {node._fatal}", file=sys.stderr, flush=True)
+        raise SystemExit(1)
     if not saved:
         raise SystemExit(1)
 
