@@ -8,16 +8,19 @@ STAMP := $(VENV)/.installed
 NETNS := unshare -rn sh -c
 ROS_ENV := ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST FASTRTPS_DEFAULT_PROFILES_FILE=$(CURDIR)/config/fastdds_large_clouds.xml
 PYTEST_ARGS ?=
+# The real ros2 command line and launch, for the CLI tests (SPEC: ../shared/ros2cli/README.md).
+ROS2CLI := ../shared/ros2cli
 
 .PHONY: install test demo bench clean
 
 install: $(STAMP)
 
-$(STAMP): requirements.txt requirements-dev.txt setup.py setup.cfg package.xml
+$(STAMP): requirements.txt requirements-dev.txt requirements-ros2cli.txt setup.py setup.cfg package.xml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -r requirements-dev.txt
 	$(BIN)/pip install --quiet --no-deps -e .
+	if [ -d $(ROS2CLI) ]; then $(BIN)/pip install --quiet --no-deps $(ROS2CLI)/*.whl && $(BIN)/pip install --quiet -r requirements-ros2cli.txt; fi
 	touch $(STAMP)
 
 test: install

@@ -25,6 +25,7 @@ __all__ = [
     "render_yaml",
     "parameter_help",
     "parameter_table",
+    "launch_overrides",
     "shipped_model_path",
     "shipped_model_candidates",
     "shipped_models",
@@ -331,6 +332,33 @@ def parameter_help() -> dict[str, str]:
                 out[f"verification.{g.name}"] = g.metadata["help"]
         else:
             out[f.name] = f.metadata["help"]
+    return out
+
+
+def launch_overrides(defaults: RecognizerConfig, given: Any) -> dict[str, Any]:
+    """The parameters a launch file forwards: those of ``defaults`` (flattened names) found in
+    ``given`` (``context.launch_configurations``: the strings given on the command line),
+    typed like their defaults. Parameters not given are left to the params file."""
+    import yaml
+
+    out: dict[str, Any] = {}
+    for name, default in flatten(defaults).items():
+        if name not in given:
+            continue
+        text = str(given[name])
+        if isinstance(default, str):
+            out[name] = text
+            continue
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError as err:
+            raise ValueError(f"launch argument {name}:={text} is not a value: {err}") from err
+        if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if isinstance(default, list) and isinstance(value, list):
+            value = [float(v) if isinstance(v, int) and not isinstance(v, bool) else v for v in value]
+        out[name] = value
+    config_from_dict({**flatten(defaults), **out})  # refused here with the schema's one line
     return out
 
 

@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from mptf_ros.poses import pose_from_xyzquat, quat_from_matrix
+
 __all__ = ["FIELDS", "LABEL", "ROWS_LABEL", "LoopCandidate", "to_rows", "from_rows", "encode", "decode"]
 
 #: The 14 columns of a candidate row, in order (contract).
@@ -76,48 +78,20 @@ class LoopCandidate:
         """T_match_query as a 4x4 matrix, None when the pose was not estimated."""
         if not self.has_pose:
             return None
-        x, y, z, w = self.qx, self.qy, self.qz, self.qw
-        n = math.sqrt(x * x + y * y + z * z + w * w)
-        if n == 0:
+        try:
+            return pose_from_xyzquat(self.x, self.y, self.z, self.qx, self.qy, self.qz, self.qw)
+        except ValueError:  # a quaternion without a direction
             return None
-        x, y, z, w = x / n, y / n, z / n, w / n
-        t = np.eye(4)
-        t[:3, :3] = [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-        t[:3, 3] = (self.x, self.y, self.z)
-        return t
 
     def with_transform(self, t: np.ndarray) -> LoopCandidate:
         """A copy with (x..qw) set from a 4x4 rigid transform T_match_query."""
         t = np.asarray(t, dtype=np.float64)
         if t.shape != (4, 4):
             raise ValueError(f"transform must be 4x4, got {t.shape}")
-        qx, qy, qz, qw = _quaternion(t[:3, :3])
+        qx, qy, qz, qw = quat_from_matrix(t[:3, :3])
         values = dict(zip(FIELDS, astuple(self)))
         values.update(x=float(t[0, 3]), y=float(t[1, 3]), z=float(t[2, 3]), qx=qx, qy=qy, qz=qz, qw=qw)
         return LoopCandidate(**values)
-
-
-def _quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
-    """(qx, qy, qz, qw) of a rotation matrix, qw >= 0 (Shepperd's method)."""
-    tr = r[0, 0] + r[1, 1] + r[2, 2]
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = ((r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, 0.25 * s)
-    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
-        q = (0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s, (r[2, 1] - r[1, 2]) / s)
-    elif r[1, 1] > r[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
-        q = ((r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s, (r[0, 2] - r[2, 0]) / s)
-    else:
-        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
-        q = ((r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s, (r[1, 0] - r[0, 1]) / s)
-    sign = -1.0 if q[3] < 0 else 1.0
-    return tuple(float(sign * v) for v in q)  # type: ignore[return-value]
 
 
 def to_rows(cands: Iterable[LoopCandidate]) -> np.ndarray:

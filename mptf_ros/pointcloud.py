@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from mptf_ros.poses import stamp_ns
+
 __all__ = ["Cloud", "cloud_from_msg", "load_scan", "POINTFIELD_DTYPES", "SCAN_FORMATS"]
 
 log = logging.getLogger(__name__)
@@ -123,8 +125,7 @@ def cloud_from_msg(msg: Any, intensity_field: str | None = "intensity") -> Cloud
     if not finite.all():
         xyz, intensity = xyz[finite], intensity[finite]
     header = msg.header
-    stamp_ns = int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
-    return Cloud(xyz=np.ascontiguousarray(xyz), intensity=intensity, stamp_ns=stamp_ns, frame_id=str(header.frame_id))
+    return Cloud(xyz=np.ascontiguousarray(xyz), intensity=intensity, stamp_ns=stamp_ns(header), frame_id=str(header.frame_id))
 
 
 def _warn_missing_intensity(field: str, available: list[str]) -> None:

@@ -1,15 +1,18 @@
-"""Small pose helpers shared by the node and replay: 4x4 matrices, quaternions, and odometry
-matched to clouds by stamp. No ROS import: odometry arrives as stamps and matrices."""
+"""The one home of the pose helpers: 4x4 matrices, quaternions, message stamps and poses,
+interpolation, and odometry matched to clouds by stamp. No ROS import: messages (rclpy or
+rosbags) are read through their attributes only."""
 
 from __future__ import annotations
 
 import bisect
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
-__all__ = ["PoseBuffer", "pose_from_xyzrpy", "pose_from_xyzquat", "quat_from_matrix", "invert"]
+__all__ = ["PoseBuffer", "pose_from_xyzrpy", "pose_from_xyzquat", "rotation_from_quat", "quat_from_matrix", "invert",
+           "stamp_ns", "pose_of_msg", "interpolate_pose", "interpolate_poses"]
 
 
 def pose_from_xyzrpy(values: Sequence[float]) -> np.ndarray:
@@ -28,19 +31,25 @@ def pose_from_xyzrpy(values: Sequence[float]) -> np.ndarray:
     return T
 
 
-def pose_from_xyzquat(x: float, y: float, z: float, qx: float, qy: float, qz: float, qw: float) -> np.ndarray:
-    """4x4 from a position and a (normalised here) quaternion."""
+def rotation_from_quat(qx: float, qy: float, qz: float, qw: float) -> np.ndarray:
+    """3x3 rotation of a quaternion (normalised here); ``ValueError`` when it has no direction
+    (zeros, NaN, inf)."""
     q = np.array([qx, qy, qz, qw], dtype=np.float64)
     n = np.linalg.norm(q)
-    if not np.isfinite(n) or n == 0:
+    if not np.isfinite(n) or n < 1e-12:
         raise ValueError(f"quaternion {q.tolist()} has no direction")
     qx, qy, qz, qw = q / n
-    T = np.eye(4)
-    T[:3, :3] = [
+    return np.array([
         [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
         [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
         [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)],
-    ]
+    ])
+
+
+def pose_from_xyzquat(x: float, y: float, z: float, qx: float, qy: float, qz: float, qw: float) -> np.ndarray:
+    """4x4 from a position and a (normalised here) quaternion."""
+    T = np.eye(4)
+    T[:3, :3] = rotation_from_quat(qx, qy, qz, qw)
     T[:3, 3] = [x, y, z]
     return T
 
@@ -75,6 +84,58 @@ def invert(T: np.ndarray) -> np.ndarray:
     out[:3, :3] = R.T
     out[:3, 3] = -R.T @ np.asarray(T)[:3, 3]
     return out
+
+
+def stamp_ns(header: Any) -> int:
+    """Nanoseconds of a ``std_msgs/Header``'s stamp (rclpy or rosbags)."""
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def pose_of_msg(msg: Any) -> np.ndarray:
+    """4x4 pose of a ``nav_msgs/Odometry`` (``pose.pose``) or ``geometry_msgs/PoseStamped``
+    (``pose``); ``ValueError`` for a quaternion without a direction."""
+    p = msg.pose.pose if hasattr(msg.pose, "pose") else msg.pose
+    return pose_from_xyzquat(p.position.x, p.position.y, p.position.z,
+                             p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w)
+
+
+def interpolate_pose(t: float, t0: float, T0: np.ndarray, t1: float, T1: np.ndarray) -> np.ndarray:
+    """Pose at ``t`` between ``(t0, T0)`` and ``(t1, T1)``: linear translation, slerp rotation;
+    ``t`` outside ``[t0, t1]`` gives the nearer end."""
+    from scipy.spatial.transform import Rotation
+
+    if t1 <= t0:
+        return T0.copy()
+    a = min(max((t - t0) / (t1 - t0), 0.0), 1.0)
+    delta = Rotation.from_matrix(T0[:3, :3].T @ T1[:3, :3]).as_rotvec()
+    out = np.eye(4)
+    out[:3, :3] = T0[:3, :3] @ Rotation.from_rotvec(a * delta).as_matrix()
+    out[:3, 3] = (1.0 - a) * T0[:3, 3] + a * T1[:3, 3]
+    return out
+
+
+def interpolate_poses(times: np.ndarray, poses: np.ndarray, at: np.ndarray, max_gap: float) -> tuple[np.ndarray, np.ndarray]:
+    """Poses at the stamps ``at`` from samples ``(times, poses)`` (vectorised
+    :func:`interpolate_pose`); returns (poses (M, 4, 4), valid (len(at),) bool). A stamp is
+    valid inside the sampled span when its two bracketing samples are at most ``max_gap`` apart."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    times = np.asarray(times, dtype=np.float64)
+    at = np.asarray(at, dtype=np.float64)
+    if len(times) < 2 or np.any(np.diff(times) <= 0):
+        raise ValueError("interpolate_poses needs at least two strictly increasing sample times")
+    inside = (at >= times[0]) & (at <= times[-1])
+    hi = np.clip(np.searchsorted(times, at, side="right"), 1, len(times) - 1)
+    lo = hi - 1
+    valid = inside & ((times[hi] - times[lo]) <= max_gap)
+    sel = at[valid]
+    out = np.tile(np.eye(4), (len(sel), 1, 1))
+    if len(sel):
+        slerp = Slerp(times, Rotation.from_matrix(poses[:, :3, :3]))
+        out[:, :3, :3] = slerp(sel).as_matrix()
+        for k in range(3):
+            out[:, k, 3] = np.interp(sel, times, poses[:, k, 3])
+    return out, valid
 
 
 class PoseBuffer:

@@ -28,30 +28,20 @@ from typing import Any
 import numpy as np
 
 from mptf_ros.config import RecognizerConfig, render_yaml
+from mptf_ros.datasets.rosbag import POINTCLOUD2, pick_topic
 from mptf_ros.loop_candidates import FIELDS, LoopCandidate
 from mptf_ros.pointcloud import Cloud, cloud_from_msg
-from mptf_ros.poses import PoseBuffer, pose_from_xyzquat, pose_from_xyzrpy
+from mptf_ros.poses import PoseBuffer, pose_from_xyzrpy, pose_of_msg, stamp_ns
 from mptf_ros.recognizer import Keyframe, PlaceRecognizer
 
 __all__ = ["ReplayError", "BagClouds", "ReplayResult", "replay", "evaluate", "write_results", "CANDIDATES_TOPIC"]
 
-POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 ODOMETRY_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped")
 CANDIDATES_TOPIC = "/mptf/loop_candidates"
 
 
 class ReplayError(ValueError):
     """The bag cannot be replayed as asked (missing file, no or ambiguous cloud topic, ...)."""
-
-
-def _stamp_ns(header: Any) -> int:
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
-
-
-def _pose_of(msg: Any) -> np.ndarray:
-    p = msg.pose.pose if hasattr(msg.pose, "pose") else msg.pose
-    return pose_from_xyzquat(p.position.x, p.position.y, p.position.z,
-                             p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w)
 
 
 class BagClouds:
@@ -79,15 +69,12 @@ class BagClouds:
                     counts[c.topic] = counts.get(c.topic, 0) + int(c.msgcount)
         except (AnyReaderError, OSError, ValueError) as err:
             raise ReplayError(f"cannot read bag {self.path}: {err}") from err
-        clouds = sorted(t for t, m in topics.items() if m == POINTCLOUD2)
+        try:
+            topic = pick_topic(topics, POINTCLOUD2, topic, self.path)  # the dataset reader's rule
+        except ValueError as err:
+            raise ReplayError(f"{err} (--topic)") from err
         if topic is None:
-            if not clouds:
-                raise ReplayError(f"bag {self.path} has no {POINTCLOUD2} topic (topics: {sorted(topics)})")
-            if len(clouds) > 1:
-                raise ReplayError(f"bag {self.path} has several PointCloud2 topics, pick one with --topic: {', '.join(clouds)}")
-            topic = clouds[0]
-        elif topics.get(topic) != POINTCLOUD2:
-            raise ReplayError(f"topic {topic} is not a PointCloud2 topic of {self.path} (PointCloud2 topics: {clouds})")
+            raise ReplayError(f"bag {self.path} has no {POINTCLOUD2} topic (topics: {sorted(topics)})")
         for name, t in (("odometry", odom_topic), ("ground truth", gt_topic)):
             if t and topics.get(t) not in ODOMETRY_TYPES:
                 raise ReplayError(f"{name} topic {t} is not an Odometry/PoseStamped topic of {self.path} (topics: {sorted(topics)})")
@@ -116,13 +103,13 @@ class BagClouds:
             for conn, _, raw in reader.messages(connections=conns):
                 msg = reader.deserialize(raw, conn.msgtype)
                 try:
-                    pose = _pose_of(msg) @ self.lidar_to_base
+                    pose = pose_of_msg(msg) @ self.lidar_to_base
                 except ValueError:  # a quaternion without a direction (zeros, NaN)
                     pose = None
                 if pose is None or not np.all(np.isfinite(pose)):
                     self.refused_poses += 1  # like the node: refused, counted, never a keyframe pose
                     continue
-                wanted[conn.topic].add(_stamp_ns(msg.header) * 1e-9, pose)
+                wanted[conn.topic].add(stamp_ns(msg.header) * 1e-9, pose)
 
     def first_messages(self, n: int = 3) -> list[Any]:
         """The first ``n`` PointCloud2 messages of the topic, deserialised (for sensor detection;

@@ -160,7 +160,7 @@ def test_topics_are_listed_and_malformed_clouds_skipped(drive, tmp_path: Path) -
     bag = write_bag(tmp_path / "two", clouds[:8], None, second_cloud_topic=True, malformed_every=4)
     with pytest.raises(ReplayError, match="/points, /points_front"):
         replay(bag, CFG, progress=False)
-    with pytest.raises(ReplayError, match="not a PointCloud2"):
+    with pytest.raises(ReplayError, match="no topic '/nope'"):
         replay(bag, CFG, topic="/nope", progress=False)
     result = replay(bag, CFG, tmp_path / "out", topic="/points", progress=False)
     assert result.summary["malformed_clouds"] == 2 and result.summary["clouds"] == 6

@@ -32,6 +32,7 @@ import numpy as np
 from mptf_ros.datasets.base import DatasetError, EvalSplit, Sequence
 from mptf_ros.datasets.protocols import session_split
 from mptf_ros.datasets.scanfiles import ScanFiles
+from mptf_ros.poses import interpolate_poses
 from mptf_ros.projection import SensorConfig
 
 __all__ = [
@@ -81,32 +82,6 @@ def nclt_body_poses(xyzrpy: np.ndarray) -> np.ndarray:
     t[:, :3, :3] = Rotation.from_euler("ZYX", xyzrpy[:, [5, 4, 3]]).as_matrix()
     t[:, :3, 3] = xyzrpy[:, :3]
     return NED_TO_ZUP[None] @ t @ NED_TO_ZUP[None]
-
-
-def interpolate_poses(
-    times: np.ndarray, poses: np.ndarray, at: np.ndarray, max_gap: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Poses at ``at`` (linear translation, slerp rotation) from samples ``(times, poses)``;
-    returns (poses (M, 4, 4), valid (len(at),) bool). A stamp is valid inside the sampled span
-    when its two bracketing samples are at most ``max_gap`` apart."""
-    from scipy.spatial.transform import Rotation, Slerp
-
-    times = np.asarray(times, dtype=np.float64)
-    at = np.asarray(at, dtype=np.float64)
-    if len(times) < 2 or np.any(np.diff(times) <= 0):
-        raise ValueError("interpolate_poses needs at least two strictly increasing sample times")
-    inside = (at >= times[0]) & (at <= times[-1])
-    hi = np.clip(np.searchsorted(times, at, side="right"), 1, len(times) - 1)
-    lo = hi - 1
-    valid = inside & ((times[hi] - times[lo]) <= max_gap)
-    sel = at[valid]
-    out = np.tile(np.eye(4), (len(sel), 1, 1))
-    if len(sel):
-        slerp = Slerp(times, Rotation.from_matrix(poses[:, :3, :3]))
-        out[:, :3, :3] = slerp(sel).as_matrix()
-        for k in range(3):
-            out[:, k, 3] = np.interp(sel, times, poses[:, k, 3])
-    return out, valid
 
 
 def _session_folder(root: Path, session: str | None) -> Path:

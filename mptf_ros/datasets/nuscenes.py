@@ -39,6 +39,7 @@ import numpy as np
 from mptf_ros.datasets.base import DatasetError, EvalSplit, Sequence
 from mptf_ros.datasets.protocols import greedy_spacing, planar, within_radius
 from mptf_ros.datasets.scanfiles import ScanFiles
+from mptf_ros.poses import rotation_from_quat
 from mptf_ros.projection import SensorConfig
 
 __all__ = [
@@ -69,14 +70,8 @@ _TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "s
 
 def quaternion_matrix(q_wxyz: Any) -> np.ndarray:
     """3x3 rotation of a nuScenes quaternion ``[w, x, y, z]`` (normalised first)."""
-    w, x, y, z = np.asarray(q_wxyz, dtype=np.float64) / np.linalg.norm(q_wxyz)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    w, x, y, z = (float(v) for v in q_wxyz)
+    return rotation_from_quat(x, y, z, w)
 
 
 def _transform(record: dict) -> np.ndarray:

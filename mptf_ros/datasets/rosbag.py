@@ -28,6 +28,7 @@ import numpy as np
 
 from mptf_ros.datasets.base import DatasetError, Sequence
 from mptf_ros.pointcloud import Cloud, cloud_from_msg
+from mptf_ros.poses import pose_from_xyzquat, pose_from_xyzrpy, stamp_ns
 from mptf_ros.projection import SensorConfig
 
 __all__ = [
@@ -74,31 +75,24 @@ def find_bags(root: str | Path) -> list[Path]:
 
 def pose_matrix(position: Any, orientation: Any) -> np.ndarray:
     """4x4 of a geometry_msgs Point and Quaternion (x, y, z, w)."""
-    from scipy.spatial.transform import Rotation
-
-    t = np.eye(4)
-    q = np.array([orientation.x, orientation.y, orientation.z, orientation.w], dtype=np.float64)
-    if not np.isfinite(q).all() or np.linalg.norm(q) < 1e-9:
-        raise ValueError(f"invalid odometry quaternion {q.tolist()}")
-    t[:3, :3] = Rotation.from_quat(q / np.linalg.norm(q)).as_matrix()
-    t[:3, 3] = [position.x, position.y, position.z]
-    return t
+    q = (orientation.x, orientation.y, orientation.z, orientation.w)
+    if not np.isfinite(q).all():
+        raise ValueError(f"invalid odometry quaternion {list(q)}")
+    try:
+        return pose_from_xyzquat(position.x, position.y, position.z, *q)
+    except ValueError as err:
+        raise ValueError(f"invalid odometry quaternion {list(q)}") from err
 
 
 def mounting_matrix(lidar_to_base: Any) -> np.ndarray:
     """4x4 sensor mounting from None (identity), (x, y, z, roll, pitch, yaw) or a 4x4."""
-    from scipy.spatial.transform import Rotation
-
     if lidar_to_base is None:
         return np.eye(4)
     arr = np.asarray(lidar_to_base, dtype=np.float64)
     if arr.shape == (4, 4):
         return arr
     if arr.shape == (6,):
-        t = np.eye(4)
-        t[:3, :3] = Rotation.from_euler("xyz", arr[3:]).as_matrix()
-        t[:3, 3] = arr[:3]
-        return t
+        return pose_from_xyzrpy(arr)
     raise ValueError(f"lidar_to_base must be (x, y, z, roll, pitch, yaw) or 4x4, got shape {arr.shape}")
 
 
@@ -113,7 +107,7 @@ def pick_topic(topics: dict[str, str], msgtype: str, wanted: str | None, path: P
             raise ValueError(f"{path}: topic {wanted!r} is {topics[wanted]}, not {msgtype}")
         return wanted
     if len(of_type) > 1:
-        raise ValueError(f"{path}: several {msgtype} topics {of_type}; name the one to read")
+        raise ValueError(f"{path}: several {msgtype} topics {of_type}; name the one to read: {', '.join(of_type)}")
     return of_type[0] if of_type else None
 
 
@@ -135,8 +129,7 @@ def match_stamps(query_ns: np.ndarray, ref_ns: np.ndarray, max_gap_ns: int) -> t
 
 
 def _stamp_ns(msg: Any, fallback: int) -> int:
-    stamp = msg.header.stamp
-    ns = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    ns = stamp_ns(msg.header)
     return ns if ns > 0 else int(fallback)
 
 

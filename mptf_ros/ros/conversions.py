@@ -15,7 +15,8 @@ from std_msgs.msg import ColorRGBA, Float64MultiArray, Header, MultiArrayDimensi
 from visualization_msgs.msg import Marker, MarkerArray
 
 from mptf_ros.loop_candidates import LoopCandidate, encode
-from mptf_ros.poses import pose_from_xyzquat
+from mptf_ros.poses import pose_of_msg as pose_of_odometry  # noqa: F401 - re-exported
+from mptf_ros.poses import stamp_ns  # noqa: F401 - re-exported
 
 __all__ = [
     "stamp_ns",
@@ -27,10 +28,6 @@ __all__ = [
     "markers_msg",
     "diagnostics_msg",
 ]
-
-
-def stamp_ns(header: Header) -> int:
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
 def time_msg(ns: int) -> Time:
@@ -52,12 +49,6 @@ def cloud_to_msg(xyz: np.ndarray, intensity: np.ndarray | None, stamp: int, fram
     msg.is_bigendian, msg.point_step, msg.row_step, msg.is_dense = False, 16, 16 * n, True
     msg.data = buf.tobytes()
     return msg
-
-
-def pose_of_odometry(msg: Odometry) -> np.ndarray:
-    """The 4x4 pose of an Odometry message (child frame in the header frame)."""
-    p, q = msg.pose.pose.position, msg.pose.pose.orientation
-    return pose_from_xyzquat(p.x, p.y, p.z, q.x, q.y, q.z, q.w)
 
 
 def candidates_msg(cands: Sequence[LoopCandidate]) -> Float64MultiArray:

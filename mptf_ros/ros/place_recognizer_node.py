@@ -33,7 +33,7 @@ from mptf_ros.config import RecognizerConfig, config_from_dict, flatten, paramet
 from mptf_ros.live import LivePipeline
 from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.pointcloud import Cloud, cloud_from_msg
-from mptf_ros.poses import PoseBuffer, pose_from_xyzrpy
+from mptf_ros.poses import PoseBuffer, pose_from_xyzrpy, pose_of_msg, stamp_ns
 from mptf_ros.recognizer import Keyframe, PlaceRecognizer
 from mptf_ros import sensor_detect
 from mptf_ros.ros import conversions as conv
@@ -163,18 +163,18 @@ class PlaceRecognizerNode(Node):
 
     def _on_odom(self, msg: Odometry) -> None:
         try:
-            pose = conv.pose_of_odometry(msg) @ self.lidar_to_base
+            pose = pose_of_msg(msg) @ self.lidar_to_base
         except ValueError as err:  # a quaternion without a direction
             pose, reason = None, str(err)
         else:
             reason = "pose contains NaN or inf"
         if pose is None or not np.all(np.isfinite(pose)):
             self.counters["odom_refused"] += 1
-            self._warn(f"refusing an odometry message at {conv.stamp_ns(msg.header) * 1e-9:.3f} s: {reason}")
+            self._warn(f"refusing an odometry message at {stamp_ns(msg.header) * 1e-9:.3f} s: {reason}")
             return
         self._odom_frame = msg.header.frame_id or self._odom_frame
         with self._odom_lock:
-            self._poses.add(conv.stamp_ns(msg.header) * 1e-9, pose)
+            self._poses.add(stamp_ns(msg.header) * 1e-9, pose)
 
     def _pose_for(self, stamp: float) -> np.ndarray | None:
         """The odometry pose at ``stamp``, waiting briefly for odometry that lags the cloud."""

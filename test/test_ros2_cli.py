@@ -1,0 +1,150 @@
+"""The design card's own commands with the real ros2 CLI: colcon build, ros2 run, ros2 launch
+with a params file (checked with ros2 param get), ros2 topic echo of the loop candidates.
+
+Needs the ros2cli and launch wheels of ../shared/ros2cli (``make install`` puts them in the
+venv when that folder exists); skipped without them. Runs in the loopback-only namespace like
+every ROS test, with ``--no-daemon`` wherever the verb has it.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from test_node import Peer, wait_for
+from test_recognizer import drive_clouds
+
+REPO = Path(__file__).resolve().parents[1]
+ROS2 = Path(sys.executable).parent / "ros2"
+IGNORED = shutil.ignore_patterns(".venv", ".git", "build", "install", "log", "demo_out", "__pycache__", "*.egg-info")
+
+pytestmark = [pytest.mark.timeout(600),
+              pytest.mark.skipif(not ROS2.exists(), reason="the ros2 CLI is not installed (../shared/ros2cli absent)")]
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    """A colcon workspace with mptf_ros built; the environment of its sourced setup.bash."""
+    ws = tmp_path_factory.mktemp("ws")
+    shutil.copytree(REPO, ws / "src" / "mptf_ros", ignore=IGNORED)
+    bindir = Path(sys.executable).parent
+    env = dict(os.environ, PATH=f"{bindir}:{os.environ.get('PATH', '')}")
+    subprocess.run([sys.executable, "-m", "colcon", "build", "--base-paths", "src"], cwd=ws, env=env, check=True,
+                   capture_output=True, text=True, timeout=300)
+    out = subprocess.run(["bash", "-c", f"source {ws}/install/setup.bash && env -0"], env=env, check=True,
+                         capture_output=True, text=True, timeout=60).stdout
+    return dict(line.split("=", 1) for line in out.split("\0") if "=" in line)
+
+
+def _env(workspace: dict[str, str], ros_env: dict[str, str]) -> dict[str, str]:
+    keys = ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR", "FASTRTPS_DEFAULT_PROFILES_FILE", "ROS_DOMAIN_ID",
+            "PYTHONUNBUFFERED", "MPTF_CACHE_DIR")
+    return {**workspace, **{k: ros_env[k] for k in keys if k in ros_env}}
+
+
+def ros2(env: dict[str, str], *args: str, timeout: float = 60) -> str:
+    out = subprocess.run([str(ROS2), *args], env=env, capture_output=True, text=True, timeout=timeout)
+    assert out.returncode == 0, f"ros2 {' '.join(args)}: {out.stdout}{out.stderr}"
+    return out.stdout
+
+
+def param(env: dict[str, str], name: str) -> str:
+    """``ros2 param get /place_recognizer NAME``, retried while the node comes up."""
+    deadline = time.monotonic() + 60
+    while True:
+        out = subprocess.run([str(ROS2), "param", "get", "--no-daemon", "--spin-time", "2", "--hide-type",
+                              "/place_recognizer", name], env=env, capture_output=True, text=True, timeout=60)
+        if out.returncode == 0 and out.stdout.strip():
+            return out.stdout.strip()
+        if time.monotonic() > deadline:
+            raise AssertionError(f"ros2 param get {name}: {out.stdout}{out.stderr}")
+        time.sleep(0.5)
+
+
+def stop(proc: subprocess.Popen) -> str:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        out, _ = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return out
+
+
+def test_ros2_pkg_and_run_with_parameters(workspace: dict[str, str], ros_env: dict[str, str]) -> None:
+    env = _env(workspace, ros_env)
+    executables = ros2(env, "pkg", "executables", "mptf_ros").split()
+    assert {"place_recognizer", "pose_graph", "mptf"} <= set(executables)
+    proc = subprocess.Popen([str(ROS2), "run", "mptf_ros", "place_recognizer", "--ros-args", "-p", "descriptor:=scan_context",
+                             "-p", "top_k:=3", "-p", "verification.icp:=false"], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        assert param(env, "top_k") == "3" and param(env, "descriptor") == "scan_context"
+        assert param(env, "verification.icp") == "False"
+    finally:
+        out = stop(proc)
+    assert proc.returncode == 0, out
+
+
+def test_ros2_launch_honours_the_params_file(workspace: dict[str, str], ros_env: dict[str, str], tmp_path: Path) -> None:
+    """The launch file used to re-declare eight defaults and pass them after the params file,
+    so a file saying sensor: kitti, descriptor: scan_context ran with nuscenes and mptf."""
+    env = _env(workspace, ros_env)
+    params = tmp_path / "my.yaml"
+    params.write_text("/**:\n  ros__parameters:\n    sensor: kitti\n    descriptor: scan_context\n    top_k: 3\n"
+                      "    exclude_recent_s: 12.5\n")
+    proc = subprocess.Popen([str(ROS2), "launch", "mptf_ros", "place_recognizer.launch.py", f"params_file:={params}",
+                             "top_k:=4"], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    try:
+        assert param(env, "sensor") == "kitti"
+        assert param(env, "descriptor") == "scan_context"
+        assert param(env, "exclude_recent_s") == "12.5"
+        assert param(env, "top_k") == "4"  # given on the command line: overrides the file
+        assert param(env, "cloud_topic") == "/points"  # neither: the node's default
+    finally:
+        os.killpg(proc.pid, signal.SIGINT)
+        out = stop(proc)
+    assert "process has finished cleanly" in out or proc.returncode == 0, out
+
+
+def test_ros2_topic_echo_shows_the_loop_candidates(workspace: dict[str, str], ros_env: dict[str, str]) -> None:
+    env = _env(workspace, ros_env)
+    node = subprocess.Popen([str(ROS2), "run", "mptf_ros", "place_recognizer", "--ros-args", "-p", "descriptor:=scan_context",
+                             "-p", "exclude_recent_s:=20.0", "-p", "exclude_recent_frames:=10"], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    echo = subprocess.Popen([str(ROS2), "topic", "echo", "--no-daemon", "--once", "/mptf/loop_candidates",
+                             "std_msgs/msg/Float64MultiArray", "--qos-reliability", "reliable"], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    peer = Peer()
+    try:
+        wait_for(lambda: peer.clouds.get_subscription_count() > 0
+                 and peer.node.count_subscribers("/mptf/loop_candidates") >= 2, 60, "the node and ros2 topic echo", node)
+        clouds, _ = drive_clouds(laps=2, side=30.0)
+        for cloud in clouds:
+            if echo.poll() is not None:
+                break
+            peer.publish(cloud)
+            time.sleep(0.1)
+        out, _ = echo.communicate(timeout=60)
+        assert echo.returncode == 0, out
+        import yaml
+
+        msg = yaml.safe_load(out.split("---")[0])
+        dims = msg["layout"]["dim"]
+        assert dims[0]["label"] == "candidates" and dims[1]["label"].startswith("query_stamp,match_stamp,query_id,match_id")
+        assert len(msg["data"]) == 14 * dims[0]["size"] > 0 and np.isfinite(msg["data"][:5]).all(), out
+    finally:
+        if echo.poll() is None:
+            echo.kill()
+        stop(node)
+        peer.close()
