@@ -468,3 +468,22 @@ def render_yaml(cfg: RecognizerConfig | None = None, ros: bool = True) -> str:
             lines.append(f"{indent}# {f.metadata['help']}{tag}")
             lines.append(f"{indent}{f.name}: {_yaml_value(value)}")
     return "\n".join(lines) + "\n"
+
+
+def write_generated_files(repo: Path | None = None) -> list[Path]:
+    """Write what is generated from this schema: ``config/place_recognizer.yaml`` and the
+    README's parameter table (``python -m mptf_ros.config`` after changing a setting)."""
+    repo = repo or Path(__file__).resolve().parents[1]
+    yaml_path = repo / "config" / "place_recognizer.yaml"
+    yaml_path.write_text(render_yaml())
+    readme = repo / "README.md"
+    text = readme.read_text()
+    start = text.index("| parameter | type | default | accepted | meaning |")
+    end = text.index("\n\n", start)
+    readme.write_text(text[:start] + parameter_table().rstrip("\n") + text[end:])
+    return [yaml_path, readme]
+
+
+if __name__ == "__main__":
+    for written in write_generated_files():
+        print(f"wrote {written}")

@@ -79,7 +79,7 @@ def test_the_readme_parameter_table_is_the_schema() -> None:
     from mptf_ros.config import parameter_table
 
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    assert parameter_table() in readme, "README parameter table out of date: paste mptf_ros.config.parameter_table()"
+    assert parameter_table() in readme, "README parameter table out of date: run python -m mptf_ros.config"
 
 
 def test_the_schema_knows_every_sensor_preset() -> None:
