@@ -8,6 +8,10 @@ benchmarks never care which one runs:
   ``describe(cloud)`` is both.
 - ``rerank(descriptor, signature, matches)`` scores the database matches exactly and gives each
   a yaw: ``[(match, distance, yaw)]`` best first.
+- ``describe_many(clouds)`` and ``distances(query, database, allowed)``: the same
+  descriptors and the same ranking for a whole evaluation split (``mptf evaluate``), so what is
+  measured is what the node runs; ``exhaustive=True`` is Scan Context's paper protocol (every
+  database entry compared exactly, no ring-key prefilter).
 
 ``mptf``: the TorchScript MPTF-Net (CUDA when present, else CPU); distance = the L2 distance
 between unit descriptors found by FAISS; yaw from the azimuth signatures
@@ -20,8 +24,9 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any, Protocol, Sequence
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -53,6 +58,17 @@ class Backend(Protocol):
     def search_k(self, top_k: int) -> int: ...
 
     def rerank(self, descriptor: np.ndarray, signature: np.ndarray, matches: Sequence[Any]) -> list[tuple[Any, float, float]]: ...
+
+    def describe_many(self, clouds: Iterable[Cloud]) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def distances(self, query: tuple[np.ndarray, np.ndarray], database: tuple[np.ndarray, np.ndarray],
+                  allowed: np.ndarray | None = None, exhaustive: bool = False, fetch: int = 25) -> np.ndarray: ...
+
+
+def _stack(pairs: list[tuple[np.ndarray, np.ndarray]], dim: int) -> tuple[np.ndarray, np.ndarray]:
+    if not pairs:
+        return np.zeros((0, dim), np.float32), np.zeros((0, 0), np.uint8)
+    return np.stack([d for d, _ in pairs]).astype(np.float32), np.stack([s for _, s in pairs])
 
 
 class ScanContextBackend:
@@ -93,15 +109,41 @@ class ScanContextBackend:
         """Ring-key neighbours fetched from FAISS before the exact comparison."""
         return max(int(top_k), self.num_candidates)
 
+    def describe_many(self, clouds: Iterable[Cloud]) -> tuple[np.ndarray, np.ndarray]:
+        """``(ring keys (N, rings), quantised grids (N, rings * sectors))`` of many clouds."""
+        return _stack([self.describe(c) for c in clouds], self.dim)
+
+    def distances(self, query: tuple[np.ndarray, np.ndarray], database: tuple[np.ndarray, np.ndarray],
+                  allowed: np.ndarray | None = None, exhaustive: bool = False, fetch: int = 25) -> np.ndarray:
+        """``(Q, D)`` Scan Context distances as the node ranks them: the ``search_k(fetch)``
+        nearest ring keys among the ``allowed`` entries, then the exact best-shift distance on
+        the stored grids; the others inf. ``exhaustive``: the exact distance against every
+        allowed entry (the paper's protocol)."""
+        q_grid = np.stack([sc.dequantize(s, self.config) for s in query[1]])
+        db_grid = np.stack([sc.dequantize(s, self.config) for s in database[1]])
+        ok = np.ones((len(q_grid), len(db_grid)), dtype=bool) if allowed is None else np.asarray(allowed, dtype=bool)
+        if exhaustive:
+            d, _ = sc.sc_distance_matrix(q_grid, db_grid)
+            return np.where(ok, d, np.inf)
+        keys = np.sqrt(np.maximum(_sq_l2(query[0], database[0]), 0.0))
+        keys[~ok] = np.inf
+        n = min(self.search_k(fetch), len(db_grid))
+        out = np.full(keys.shape, np.inf)
+        for i in range(len(q_grid)):
+            cand = np.argpartition(keys[i], n - 1)[:n] if n < len(db_grid) else np.arange(len(db_grid))
+            cand = cand[np.isfinite(keys[i, cand])]
+            if len(cand):
+                out[i, cand] = sc.sc_distance_matrix(q_grid[i:i + 1], db_grid[cand])[0][0]
+        return out
+
     def rerank(self, descriptor: np.ndarray, signature: np.ndarray, matches: Sequence[Any]) -> list[tuple[Any, float, float]]:
         query = sc.dequantize(signature, self.config)
         usable = [m for m in matches if m.signature is not None]
         if not usable:
             return []
         grids = np.stack([sc.dequantize(m.signature, self.config) for m in usable])
-        d = sc.sc_distances_many(query, grids)  # (n, shifts): one vectorised pass
-        best = np.argmin(d, axis=1)
-        out = [(m, float(d[i, k]), sc.shift_to_yaw(int(k), self.config.num_sectors)) for i, (m, k) in enumerate(zip(usable, best))]
+        d, best = sc.sc_distance_matrix(query[None], grids)  # one vectorised pass
+        out = [(m, float(d[0, i]), sc.shift_to_yaw(int(best[0, i]), self.config.num_sectors)) for i, m in enumerate(usable)]
         out.sort(key=lambda t: t[1])
         return out
 
@@ -212,6 +254,42 @@ class MptfBackend:
     def search_k(self, top_k: int) -> int:
         return int(top_k)
 
+    def describe_many(self, clouds: Iterable[Cloud], batch: int = 16) -> tuple[np.ndarray, np.ndarray]:
+        """``(descriptors (N, 256), signatures (N, signature_width))``: the views of each cloud
+        as :meth:`project` makes them, the network run on batches of ``batch``."""
+        descs: list[np.ndarray] = []
+        sigs: list[np.ndarray] = []
+        views: list[tuple[np.ndarray, np.ndarray]] = []
+
+        def flush() -> None:
+            if views:
+                out = np.asarray(self.model(np.stack([r for r, _ in views]), np.stack([b for _, b in views])), np.float32)
+                descs.extend(out.reshape(len(views), -1))
+                views.clear()
+
+        for cloud in clouds:
+            inputs = self.project(cloud)
+            if not isinstance(inputs, tuple):  # the device pipeline: one cloud at a time
+                flush()
+                d, s = self.embed(inputs)
+                descs.append(d)
+                sigs.append(s)
+                continue
+            riv, bev, sig = inputs
+            views.append((riv, bev))
+            sigs.append(sig)
+            if len(views) == batch:
+                flush()
+        flush()
+        return _stack(list(zip(descs, sigs)), self.dim)
+
+    def distances(self, query: tuple[np.ndarray, np.ndarray], database: tuple[np.ndarray, np.ndarray],
+                  allowed: np.ndarray | None = None, exhaustive: bool = False, fetch: int = 25) -> np.ndarray:
+        """``(Q, D)`` L2 distances between the descriptors, as the database's exact search
+        gives them (inf where not ``allowed``); ``exhaustive`` changes nothing here."""
+        d = np.sqrt(np.maximum(_sq_l2(query[0], database[0]), 0.0))
+        return d if allowed is None else np.where(allowed, d, np.inf)
+
     def rerank(self, descriptor: np.ndarray, signature: np.ndarray, matches: Sequence[Any]) -> list[tuple[Any, float, float]]:
         from mptf_ros.verification import yaw_from_signatures
 
@@ -221,6 +299,12 @@ class MptfBackend:
             out.append((m, float(m.distance), yaw))
         out.sort(key=lambda t: t[1])
         return out
+
+
+def _sq_l2(q: np.ndarray, db: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    db = np.asarray(db, dtype=np.float64)
+    return (q * q).sum(1)[:, None] + (db * db).sum(1)[None, :] - 2.0 * q @ db.T
 
 
 def _pick_device(device: str) -> str:

@@ -30,7 +30,7 @@ __all__ = [
     "sector_key",
     "sc_distance",
     "sc_distances",
-    "sc_distances_many",
+    "sc_distance_matrix",
     "shift_to_yaw",
     "quantize",
     "dequantize",
@@ -131,23 +131,32 @@ def sc_distances(sc_query: np.ndarray, sc_match: np.ndarray) -> np.ndarray:
     return 1.0 - np.where(count > 0, total / np.maximum(count, 1), 0.0)
 
 
-def sc_distances_many(sc_query: np.ndarray, sc_matches: np.ndarray) -> np.ndarray:
-    """:func:`sc_distances` of one query against ``n`` descriptors ``(n, R, S)`` at once: ``(n, S)``."""
-    q = np.asarray(sc_query, dtype=np.float64)
-    m = np.asarray(sc_matches, dtype=np.float64)
-    if m.ndim != 3 or m.shape[1:] != q.shape:
-        raise ValueError(f"need matches of shape (n, {q.shape[0]}, {q.shape[1]}), got {m.shape}")
-    s = q.shape[1]
-    qn, mn = np.linalg.norm(q, axis=0), np.linalg.norm(m, axis=1)  # (S,), (n, S)
-    qv, mv = qn > 0, mn > 0
-    qu = q / np.where(qv, qn, 1.0)
-    mu = m / np.where(mv, mn, 1.0)[:, None, :]
-    cos = np.matmul(qu.T[None], mu)  # (n, S query columns, S match columns)
-    idx = (np.arange(s)[None, :] + np.arange(s)[:, None]) % s
-    cols = np.arange(s)[None, :]
-    total = cos[:, idx, cols].sum(axis=2)  # (n, S shifts)
-    count = (qv[idx][None] & mv[:, None, :]).sum(axis=2)
-    return 1.0 - np.where(count > 0, total / np.maximum(count, 1), 0.0)
+def sc_distance_matrix(queries: np.ndarray, database: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`sc_distances` minimised over the shifts for every (query, database) pair, as one
+    matrix product per shift: ``(distance (Q, D), best shift (Q, D))``. The one vectorised form
+    (the node's rerank and the evaluation both use it); :func:`sc_distances` is its oracle."""
+    q = np.asarray(queries, dtype=np.float64)
+    db = np.asarray(database, dtype=np.float64)
+    if q.ndim != 3 or db.ndim != 3 or q.shape[1:] != db.shape[1:]:
+        raise ValueError(f"Scan Contexts must be (N, rings, sectors) alike, got {q.shape} and {db.shape}")
+    _, r, s = q.shape
+    qn_norm = np.linalg.norm(q, axis=1)  # (Q, S)
+    dn_norm = np.linalg.norm(db, axis=1)
+    qn = q / np.where(qn_norm > 0, qn_norm, 1.0)[:, None, :]
+    dn = (db / np.where(dn_norm > 0, dn_norm, 1.0)[:, None, :]).reshape(len(db), r * s)
+    qnz = (qn_norm > 0).astype(np.float64)
+    dnz = (dn_norm > 0).astype(np.float64)
+    best = np.full((len(q), len(db)), np.inf)
+    shift = np.zeros((len(q), len(db)), dtype=np.int64)
+    for k in range(s):
+        qk = np.roll(qn, -k, axis=2).reshape(len(q), r * s)  # qk[:, :, j] = q[:, :, (j + k) % S]
+        sim = qk @ dn.T
+        count = np.roll(qnz, -k, axis=1) @ dnz.T
+        dist = np.where(count > 0, 1.0 - sim / np.maximum(count, 1.0), 1.0)
+        better = dist < best
+        best[better] = dist[better]
+        shift[better] = k
+    return best, shift
 
 
 def sc_distance(sc_query: np.ndarray, sc_match: np.ndarray) -> tuple[float, int]:

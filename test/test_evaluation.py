@@ -10,12 +10,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mptf_ros.backends import ScanContextBackend
 from mptf_ros.datasets.base import Sequence
 from mptf_ros.datasets.protocols import causal_split
 from mptf_ros.datasets.synthetic import read_synthetic, synthetic_splits
-from mptf_ros.evaluation.evaluate import ScanContextDescriptor, evaluate_split, report, sc_distance_matrix
+from mptf_ros.evaluation.evaluate import BackendDescriptor, evaluate_split, report
 from mptf_ros.evaluation.protocols import CATEGORIES, allowed_database, ground_truth, query_categories, rank_database
 from mptf_ros.projection import SensorConfig
+from mptf_ros.scan_context import sc_distance_matrix
 
 NARROW = dataclasses.replace(SensorConfig.nuscenes(), name="narrow", width=128)
 REQUIRED = ("recall@1", "recall@5", "recall@10", "recall@20", "max_f1", "auc", "queries")
@@ -58,7 +60,7 @@ def test_sc_distance_matrix_matches_the_pairwise_loop(rng: np.random.Generator) 
     q = rng.random((4, 20, 60)) * (rng.random((4, 1, 60)) < 0.7)  # some empty sectors
     db = rng.random((5, 20, 60)) * (rng.random((5, 1, 60)) < 0.7)
     db[2] = np.roll(q[1], 17, axis=1)  # a rotated copy: distance 0
-    got = sc_distance_matrix(q, db)
+    got, _ = sc_distance_matrix(q, db)
     for i in range(4):
         for j in range(5):
             assert got[i, j] == pytest.approx(sc_distance(q[i], db[j])[0], abs=1e-9)
@@ -119,7 +121,7 @@ def test_causal_protocol_database_is_older_than_the_gap() -> None:
 
 def test_scan_context_evaluation_on_the_tiny_town(town_root: Path) -> None:
     splits = synthetic_splits(town_root)
-    results = [evaluate_split(s, ScanContextDescriptor(), k=20, categories=True) for s in splits]
+    results = [evaluate_split(s, BackendDescriptor(ScanContextBackend()), k=20, categories=True) for s in splits]
     for s, r in zip(splits, results):
         gt = ground_truth(s)
         for k in range(len(r.q_idx)):
@@ -170,3 +172,39 @@ def test_mptf_evaluate_writes_the_results_folder(town_root: Path, tmp_path: Path
     # Neither or both of --model / --descriptor is refused.
     res = runner.invoke(app, ["evaluate", "--dataset", "synthetic", "--root", str(town_root), "--out", str(tmp_path / "x")])
     assert res.exit_code != 0
+
+
+@pytest.mark.parametrize("exhaustive", [False, True])
+def test_the_evaluation_ranks_what_the_node_queries(town_root: Path, exhaustive: bool) -> None:
+    """One path from cloud to ranking: the evaluation's top-1 of every query is the match the
+    node's recognizer (``top_k`` 20, as the evaluation ranks 20) returns for it against a map
+    of the database frames (Scan Context: the ring-key prefilter and the quantised grids);
+    ``exhaustive`` (the paper's protocol) drops the prefilter and agrees with it wherever the
+    prefilter kept the best frame."""
+    from mptf_ros.config import RecognizerConfig
+    from mptf_ros.pointcloud import Cloud
+    from mptf_ros.recognizer import PlaceRecognizer
+
+    split = synthetic_splits(town_root)[0]
+    backend = ScanContextBackend(SensorConfig.nuscenes())
+    result = evaluate_split(split, BackendDescriptor(backend, exhaustive=exhaustive), k=20)
+    cfg = RecognizerConfig(descriptor="scan_context", sensor="nuscenes", top_k=20, distance_threshold=2.5,
+                           exclude_recent_s=0.0, exclude_recent_frames=0, verification={"icp": False})
+    mapper = PlaceRecognizer.from_config(cfg)
+    db_idx = np.asarray(split.db_idx)
+    for i in db_idx:
+        c = split.database[int(i)]
+        assert mapper.describe(Cloud(c.xyz, c.intensity, c.stamp_ns)) is not None
+    node = PlaceRecognizer(backend, mapper.database, mode="localization", top_k=20, distance_threshold=2.5)
+    agree = 0
+    for k, i in enumerate(split.q_idx):
+        c = split.queries[int(i)]
+        kf = node.describe(Cloud(c.xyz, c.intensity, c.stamp_ns))
+        match = int(db_idx[kf.matches[0][0].keyframe_id])
+        if exhaustive:
+            agree += match == result.top_idx[k, 0]
+        else:
+            assert match == result.top_idx[k, 0], k
+            assert kf.matches[0][1] == pytest.approx(result.top_dist[k, 0], abs=1e-9)
+    if exhaustive:
+        assert agree >= 0.8 * len(split.q_idx)

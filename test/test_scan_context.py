@@ -112,8 +112,11 @@ def test_empty_scans_are_maximally_far() -> None:
 def test_batched_distances_equal_the_single_ones(rng: np.random.Generator) -> None:
     q = sc.scan_context(street(rng))
     ms = np.stack([sc.scan_context(street(rng)), np.roll(q, 9, axis=1), np.zeros_like(q)])
-    many = sc.sc_distances_many(q, ms)
+    dist, shift = sc.sc_distance_matrix(q[None], ms)
     for i in range(3):
-        np.testing.assert_allclose(many[i], sc.sc_distances(q, ms[i]), atol=1e-12)
-    with pytest.raises(ValueError, match="shape"):
-        sc.sc_distances_many(q, q)
+        single = sc.sc_distances(q, ms[i])
+        np.testing.assert_allclose(dist[0, i], single.min(), atol=1e-12)
+        assert single[shift[0, i]] == pytest.approx(single.min(), abs=1e-12)
+    assert shift[0, 1] == (-9) % 60  # the rolled copy: its shift
+    with pytest.raises(ValueError, match="alike"):
+        sc.sc_distance_matrix(q, q)

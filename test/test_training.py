@@ -14,14 +14,13 @@ torch = pytest.importorskip("torch")
 
 from mptf_ros.datasets.synthetic import read_synthetic  # noqa: E402
 from mptf_ros.model import ModelConfig, MPTFNet, load_checkpoint  # noqa: E402
-from mptf_ros.projection import SensorConfig  # noqa: E402
+from mptf_ros.projection import SensorConfig, input_views  # noqa: E402
 from mptf_ros.training import (  # noqa: E402
     FramePool,
     InputCache,
     MiningConfig,
     TrainConfig,
     Trainer,
-    project_inputs,
     range_overlap,
 )
 from mptf_ros.training.losses import triplet_margin_loss  # noqa: E402
@@ -69,7 +68,7 @@ def test_cache_holds_the_projections_and_is_reused(tiny_root: Path, tiny_cache: 
     assert tiny_cache.bev.shape == (len(seq), 4, NARROW.height, NARROW.width)
     for i in (0, len(seq) - 1):
         c = seq[i]
-        riv, bev = project_inputs(c.xyz, c.intensity, seq.sensor)
+        riv, bev = input_views(c.xyz, c.intensity, seq.sensor)
         np.testing.assert_allclose(tiny_cache.riv[i].astype(np.float32), riv, atol=1e-3)
         np.testing.assert_allclose(tiny_cache.bev[i].astype(np.float32), bev, atol=1e-3)
     np.testing.assert_allclose(tiny_cache.poses, seq.poses)

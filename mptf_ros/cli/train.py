@@ -385,6 +385,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
         yaw_sweep: str | None = typer.Option(None, "--yaw-sweep", help="Also Recall@1 at these query yaws, e.g. '0,45,90,180' (the rotation study plot)."),
         device: str = typer.Option("cpu", "--device", help="Device of the model: cpu or cuda."),
         batch: int = typer.Option(16, "--batch", help="Scans per forward pass."),
+        exhaustive: bool = typer.Option(False, "--exhaustive", help="Scan Context: compare every database frame exactly (the paper's protocol) instead of the node's ring-key prefilter."),
         top_k: int = typer.Option(25, "--top-k", help="Candidates retrieved per query (Recall@N for N up to this)."),
         descriptor_cache: Path | None = typer.Option(None, "--descriptor-cache", help="Folder caching descriptors across runs (the database is described once for several --yaw)."),
         dataset_arg: list[str] | None = typer.Option(None, "--dataset-arg", help="key=value passed to the dataset loader (e.g. seq=00, gap_frames=100); repeatable."),
@@ -414,15 +415,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
             raise typer.BadParameter("give --dataset and --root (or --route-drive DRIVE)")
         from mptf_ros.datasets.base import DatasetError
         from mptf_ros.datasets.registry import load_dataset
-        from mptf_ros.evaluation.evaluate import (
-            DescriptorStore,
-            MptfDescriptor,
-            ScanContextDescriptor,
-            evaluate_split,
-            report,
-            write_results,
-        )
-        from mptf_ros.model import ModelFileError
+        from types import SimpleNamespace
+
+        from mptf_ros.backends import BackendError, make_backend
+        from mptf_ros.evaluation.evaluate import BackendDescriptor, DescriptorStore, evaluate_split, report, write_results
 
         if dataset not in DATASET_NAMES:
             raise typer.BadParameter(f"--dataset must be one of {DATASET_NAMES}, got {dataset!r}")
@@ -450,11 +446,13 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
             typer.echo(f"error: {root}: the {dataset} protocol gave no split with queries", err=True)
             raise typer.Exit(2)
         sensor = splits[0].queries.sensor
-        try:
-            desc = ScanContextDescriptor() if descriptor else MptfDescriptor(model, device=device, batch=batch, sensor=sensor)
-        except ModelFileError as err:
+        try:  # the back end the node runs, with the dataset's sensor
+            backend = make_backend(SimpleNamespace(descriptor=descriptor or "mptf", model_path=str(model or ""),
+                                                   device=device, sensor=sensor, cpu_threads=threads))
+        except BackendError as err:
             typer.echo(f"error: {err}", err=True)
             raise typer.Exit(2) from err
+        desc = BackendDescriptor(backend, exhaustive=exhaustive, batch=batch)
         store = DescriptorStore(descriptor_cache)
         synthetic = dataset == "synthetic"
         drop = all(s.causal_gap_frames is None for s in splits)
@@ -475,8 +473,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
             "dataset_args": _parse_kv(dataset_arg),
             "descriptor": desc.name,
             "model": str(model) if model else None,
-            "model_sha256": getattr(getattr(desc, "model", None), "sha256", None),
-            "model_config": desc.model.config.to_dict() if model else None,
+            "model_sha256": backend.model_sha256 or None,
+            "model_config": backend.model.config.to_dict() if model else None,
+            "ranking": "exhaustive" if exhaustive and backend.name == "scan_context" else "as the node queries",
             "sensor": sensor.to_dict(),
             "yaw_deg": yaw,
             "yaw_sweep": sweep,

@@ -17,16 +17,16 @@ from typing import Any
 
 import numpy as np
 
+from mptf_ros.backends import Backend
 from mptf_ros.datasets.base import EvalSplit, Sequence
 from mptf_ros.evaluation import metrics as M
 from mptf_ros.evaluation.protocols import CATEGORIES, allowed_database, ground_truth, query_categories, rank_database
+from mptf_ros.pointcloud import Cloud
 from mptf_ros.projection import rotate_z
 
 __all__ = [
-    "Descriptor",
-    "MptfDescriptor",
-    "ScanContextDescriptor",
-    "sc_distance_matrix",
+    "BackendDescriptor",
+    "DescriptorStore",
     "QueryResults",
     "evaluate_split",
     "evaluate_splits",
@@ -38,20 +38,6 @@ __all__ = [
 TOP_K = 25
 
 
-class Descriptor:
-    """A place descriptor: ``describe(seq, idx, yaw_deg) -> array`` and ``distances(q, db) ->
-    (Q, D)`` (smaller is more similar). ``key`` names it for the descriptor cache."""
-
-    name = "descriptor"
-    key = "descriptor"
-
-    def describe(self, seq: Sequence, idx: np.ndarray, yaw_deg: float = 0.0, progress: bool = False) -> np.ndarray:
-        raise NotImplementedError
-
-    def distances(self, q: np.ndarray, db: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
-
-
 def _frames(seq: Sequence, idx: np.ndarray, progress: bool, desc: str):
     it = np.asarray(idx, dtype=np.int64)
     if progress:
@@ -61,134 +47,71 @@ def _frames(seq: Sequence, idx: np.ndarray, progress: bool, desc: str):
     return it
 
 
-def _cloud(seq: Sequence, i: int, yaw_deg: float) -> tuple[np.ndarray, np.ndarray]:
+def _cloud(seq: Sequence, i: int, yaw_deg: float) -> Cloud:
     c = seq[int(i)]
     xyz = c.xyz if yaw_deg == 0 else rotate_z(c.xyz, math.radians(yaw_deg))
-    return xyz, c.intensity
+    return Cloud(xyz, c.intensity, c.stamp_ns, c.frame_id)
 
 
-class MptfDescriptor(Descriptor):
-    """Descriptors of an exported MPTF model file (``load_model``), L2 distances."""
+class BackendDescriptor:
+    """A split described and ranked by a :mod:`mptf_ros.backends` back end: the node's own
+    ``describe`` and the ranking of its database query (``Backend.distances``), so the
+    figures are those of what runs. ``exhaustive``: Scan Context's paper protocol instead (the
+    exact distance against every database frame). ``key`` names it for the descriptor cache."""
 
-    name = "mptf"
-
-    def __init__(self, model_path: Path, device: str = "cpu", batch: int = 16, sensor: Any = None) -> None:
-        from mptf_ros.model import load_model
-
-        self.model = load_model(model_path, device, sensor=sensor)
-        self.sensor = self.model.sensor
+    def __init__(self, backend: Backend, exhaustive: bool = False, batch: int = 16) -> None:
+        self.backend = backend
+        self.exhaustive = bool(exhaustive)
         self.batch = int(batch)
-        self.key = f"mptf-{self.model.sha256[:16]}"
-        self.path = Path(model_path)
+        self.name = backend.name
+        identity = backend.model_sha256 or repr(getattr(backend, "config", ""))
+        self.key = f"{backend.name}-{hashlib.sha1(identity.encode()).hexdigest()[:16]}"
 
-    def describe(self, seq: Sequence, idx: np.ndarray, yaw_deg: float = 0.0, progress: bool = False) -> np.ndarray:
-        from mptf_ros.training.cache import project_inputs
+    def describe(self, seq: Sequence, idx: np.ndarray, yaw_deg: float = 0.0, progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """``(descriptors, signatures)`` of the frames ``idx`` (rotated by ``yaw_deg`` first)."""
+        if self.backend.name == "mptf":
+            s = self.backend.sensor
+            if (seq.sensor.height, seq.sensor.width) != (s.height, s.width):
+                raise ValueError(f"{seq.name}: sensor {seq.sensor.name} ({seq.sensor.height}x{seq.sensor.width}) "
+                                 f"does not match the model's {s.name} ({s.height}x{s.width})")
+        clouds = (_cloud(seq, i, yaw_deg) for i in _frames(seq, idx, progress, f"describe {seq.name}"))
+        if self.backend.name == "mptf":
+            return self.backend.describe_many(clouds, batch=self.batch)  # type: ignore[call-arg]
+        return self.backend.describe_many(clouds)
 
-        s = self.sensor
-        if (seq.sensor.height, seq.sensor.width) != (s.height, s.width):
-            raise ValueError(f"{seq.name}: sensor {seq.sensor.name} ({seq.sensor.height}x{seq.sensor.width}) "
-                             f"does not match the model's {s.name} ({s.height}x{s.width})")
-        out = np.zeros((len(idx), self.model.descriptor_dim), dtype=np.float32)
-        riv = np.zeros((self.batch, 2, s.height, s.width), dtype=np.float32)
-        bev = np.zeros((self.batch, 4, s.height, s.width), dtype=np.float32)
-        fill = 0
-        start = 0
-        for i in _frames(seq, idx, progress, f"describe {seq.name}"):
-            xyz, it = _cloud(seq, i, yaw_deg)
-            riv[fill], bev[fill] = project_inputs(xyz, it, s, self.model.config.bev)
-            fill += 1
-            if fill == self.batch:
-                out[start:start + fill] = self.model(riv, bev)
-                start += fill
-                fill = 0
-        if fill:
-            out[start:start + fill] = self.model(riv[:fill], bev[:fill])
-        return out
-
-    def distances(self, q: np.ndarray, db: np.ndarray) -> np.ndarray:
-        q = q.astype(np.float64)
-        db = db.astype(np.float64)
-        sq = (q * q).sum(1)[:, None] + (db * db).sum(1)[None, :] - 2.0 * q @ db.T
-        return np.sqrt(np.maximum(sq, 0.0))
-
-
-def sc_distance_matrix(q: np.ndarray, db: np.ndarray) -> np.ndarray:
-    """Exact Scan Context distance of every query against every database descriptor, (Q, D):
-    ``min_k 1 - mean cos`` over the column pairs non-empty in both, as
-    :func:`mptf_ros.scan_context.sc_distances` (its loop is the test oracle), vectorised as one
-    matrix product per column shift."""
-    q = np.asarray(q, dtype=np.float64)
-    db = np.asarray(db, dtype=np.float64)
-    if q.ndim != 3 or db.ndim != 3 or q.shape[1:] != db.shape[1:]:
-        raise ValueError(f"Scan Contexts must be (N, rings, sectors) alike, got {q.shape} and {db.shape}")
-    _, r, s = q.shape
-    qn_norm = np.linalg.norm(q, axis=1)  # (Q, S)
-    dn_norm = np.linalg.norm(db, axis=1)
-    qn = q / np.where(qn_norm > 0, qn_norm, 1.0)[:, None, :]
-    dn = (db / np.where(dn_norm > 0, dn_norm, 1.0)[:, None, :]).reshape(len(db), r * s)
-    qnz = (qn_norm > 0).astype(np.float64)
-    dnz = (dn_norm > 0).astype(np.float64)
-    best = np.full((len(q), len(db)), np.inf)
-    for k in range(s):
-        qk = np.roll(qn, -k, axis=2).reshape(len(q), r * s)  # qk[:, :, j] = q[:, :, (j + k) % S]
-        sim = qk @ dn.T
-        count = np.roll(qnz, -k, axis=1) @ dnz.T
-        dist = np.where(count > 0, 1.0 - sim / np.maximum(count, 1.0), 1.0)
-        np.minimum(best, dist, out=best)
-    return best
-
-
-class ScanContextDescriptor(Descriptor):
-    """The training-free baseline: Scan Context (20 x 60, 80 m), exact distance on all pairs."""
-
-    name = "scan_context"
-
-    def __init__(self, cfg: Any = None) -> None:
-        from mptf_ros.scan_context import ScanContextConfig
-
-        self.cfg = cfg or ScanContextConfig()
-        blob = json.dumps({k: getattr(self.cfg, k) for k in ("num_rings", "num_sectors", "max_range", "lidar_height")})
-        self.key = "sc-" + hashlib.sha1(blob.encode()).hexdigest()[:12]
-
-    def describe(self, seq: Sequence, idx: np.ndarray, yaw_deg: float = 0.0, progress: bool = False) -> np.ndarray:
-        from mptf_ros.scan_context import scan_context
-
-        out = np.zeros((len(idx), self.cfg.num_rings, self.cfg.num_sectors), dtype=np.float32)
-        for k, i in enumerate(_frames(seq, idx, progress, f"scan context {seq.name}")):
-            xyz, _ = _cloud(seq, i, yaw_deg)
-            out[k] = scan_context(xyz, self.cfg)
-        return out
-
-    def distances(self, q: np.ndarray, db: np.ndarray) -> np.ndarray:
-        return sc_distance_matrix(q, db)
+    def distances(self, q: tuple[np.ndarray, np.ndarray], db: tuple[np.ndarray, np.ndarray],
+                  allowed: np.ndarray | None = None, fetch: int = 25) -> np.ndarray:
+        return self.backend.distances(q, db, allowed, exhaustive=self.exhaustive, fetch=fetch)
 
 
 class DescriptorStore:
-    """Descriptors cached on disk per (descriptor, sequence, frames, yaw), so the database of a
+    """Descriptors cached on disk per (back end, sequence, frames, yaw), so the database of a
     split is described once across ``--yaw`` runs. ``folder=None`` caches in memory only."""
 
     def __init__(self, folder: Path | None = None) -> None:
         self.folder = Path(folder) if folder else None
-        self._mem: dict[str, np.ndarray] = {}
+        self._mem: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
-    def get(self, descriptor: Descriptor, seq: Sequence, idx: np.ndarray, yaw_deg: float, progress: bool) -> np.ndarray:
+    def get(self, descriptor: BackendDescriptor, seq: Sequence, idx: np.ndarray, yaw_deg: float,
+            progress: bool) -> tuple[np.ndarray, np.ndarray]:
         idx = np.asarray(idx, dtype=np.int64)
         src = str(seq.meta.get("folder", seq.meta.get("root", seq.name)))
         h = hashlib.sha1(f"{descriptor.key}|{src}|{seq.name}|{yaw_deg:.6f}|".encode() + idx.tobytes()).hexdigest()[:20]
         if h in self._mem:
             return self._mem[h]
-        path = self.folder / f"{h}.npy" if self.folder else None
+        path = self.folder / f"{h}.npz" if self.folder else None
         if path is not None and path.exists():
-            arr = np.load(path)
+            with np.load(path) as f:
+                pair = (f["descriptors"], f["signatures"])
         else:
-            arr = descriptor.describe(seq, idx, yaw_deg, progress)
+            pair = descriptor.describe(seq, idx, yaw_deg, progress)
             if path is not None:
                 path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(".tmp.npy")
-                np.save(tmp, arr)
+                tmp = path.with_suffix(".tmp.npz")
+                np.savez(tmp, descriptors=pair[0], signatures=pair[1])
                 tmp.replace(path)
-        self._mem[h] = arr
-        return arr
+        self._mem[h] = pair
+        return pair
 
 
 @dataclass
@@ -211,7 +134,7 @@ class QueryResults:
 
 def evaluate_split(
     split: EvalSplit,
-    descriptor: Descriptor,
+    descriptor: BackendDescriptor,
     yaw_deg: float = 0.0,
     k: int = TOP_K,
     store: DescriptorStore | None = None,
@@ -232,8 +155,9 @@ def evaluate_split(
     dists = np.full((len(q_idx), k), np.inf)
     for start in range(0, len(q_idx), 1024):
         sl = slice(start, start + 1024)
-        d = descriptor.distances(q_desc[sl], db_desc)
-        cols[sl], dists[sl] = rank_database(d, k, None if allowed is None else allowed[sl])
+        ok = None if allowed is None else allowed[sl]
+        d = descriptor.distances((q_desc[0][sl], q_desc[1][sl]), db_desc, ok, fetch=k)
+        cols[sl], dists[sl] = rank_database(d, k, ok)
     top_idx = np.where(cols >= 0, db_idx[np.maximum(cols, 0)], -1)
     hits = np.zeros(top_idx.shape, dtype=bool)
     for qk, pos in enumerate(gt.positives):
@@ -253,7 +177,7 @@ def evaluate_split(
     )
 
 
-def evaluate_splits(splits: list[EvalSplit], descriptor: Descriptor, **kw: Any) -> list[QueryResults]:
+def evaluate_splits(splits: list[EvalSplit], descriptor: BackendDescriptor, **kw: Any) -> list[QueryResults]:
     return [evaluate_split(s, descriptor, **kw) for s in splits]
 
 

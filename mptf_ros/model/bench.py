@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..projection import SensorConfig, ndt_bev, range_image, rotate_z, standard_bev
+from ..projection import SensorConfig, input_views, rotate_z
 from .config import ModelConfig
 from .export import export_torchscript, load_model
 from .network import MPTFNet
@@ -61,9 +61,8 @@ def count_macs(model: MPTFNet, rows: int, width: int) -> int:
 
 
 def project(xyz: np.ndarray, intensity: np.ndarray, sensor: SensorConfig, bev: str = "ndt") -> tuple[np.ndarray, np.ndarray]:
-    """The network's two inputs for one cloud."""
-    b = ndt_bev(xyz, intensity, sensor) if bev == "ndt" else standard_bev(xyz, intensity, sensor)
-    return range_image(xyz, intensity, sensor), b
+    """The network's two inputs for one cloud (``projection.input_views``, as the back end)."""
+    return input_views(xyz, intensity, sensor, bev=bev)
 
 
 def calibrate_batchnorm(model: MPTFNet, riv: torch.Tensor, bev: torch.Tensor) -> MPTFNet:

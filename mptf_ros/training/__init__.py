@@ -5,14 +5,13 @@
 
 from __future__ import annotations
 
-from mptf_ros.training.cache import CacheError, InputCache, project_inputs
+from mptf_ros.training.cache import CacheError, InputCache
 from mptf_ros.training.mining import Batch, FramePool, MiningConfig, overlap_positive_lists, range_overlap
 from mptf_ros.training.trainer import TrainConfig, Trainer, TrainingError, build_pool
 
 __all__ = [
     "InputCache",
     "CacheError",
-    "project_inputs",
     "MiningConfig",
     "FramePool",
     "Batch",

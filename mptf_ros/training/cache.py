@@ -17,23 +17,17 @@ from pathlib import Path
 import numpy as np
 
 from mptf_ros.datasets.base import Sequence
-from mptf_ros.projection import SensorConfig, ndt_bev, range_image, standard_bev
+from mptf_ros.projection import SensorConfig, input_views
 
-__all__ = ["InputCache", "CacheError", "project_inputs", "CACHE_VERSION"]
+__all__ = ["InputCache", "CacheError", "CACHE_VERSION", "BEV_KINDS"]
 
 CACHE_VERSION = 1
-BEV_FUNCS = {"ndt": ndt_bev, "standard": standard_bev}
+#: The BEV kinds a cache holds (``projection.input_views``, the views the node's back end makes).
+BEV_KINDS = ("ndt", "standard")
 
 
 class CacheError(RuntimeError):
     """A cache folder is missing, incomplete or does not match what was asked for."""
-
-
-def project_inputs(xyz: np.ndarray, intensity: np.ndarray, sensor: SensorConfig, bev: str = "ndt") -> tuple[np.ndarray, np.ndarray]:
-    """Both network inputs of one scan: ``(2, H, W)`` range image and ``(4, H, W)`` BEV."""
-    if bev not in BEV_FUNCS:
-        raise ValueError(f"unknown BEV kind {bev!r}; choose one of {sorted(BEV_FUNCS)}")
-    return range_image(xyz, intensity, sensor), BEV_FUNCS[bev](xyz, intensity, sensor)
 
 
 def _key(seq: Sequence, bev: str) -> str:
@@ -101,8 +95,8 @@ class InputCache:
         progress: bool = True,
     ) -> InputCache:
         """Project every frame of ``seq`` into ``folder`` and open the result."""
-        if bev not in BEV_FUNCS:
-            raise ValueError(f"unknown BEV kind {bev!r}; choose one of {sorted(BEV_FUNCS)}")
+        if bev not in BEV_KINDS:
+            raise ValueError(f"unknown BEV kind {bev!r}; choose one of {sorted(BEV_KINDS)}")
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         s = seq.sensor
@@ -116,7 +110,7 @@ class InputCache:
             frames = tqdm(frames, desc=f"cache {seq.name}", unit="scan", leave=False)
         for i in frames:
             cloud = seq[i]
-            r, b = project_inputs(cloud.xyz, cloud.intensity, s, bev)
+            r, b = input_views(cloud.xyz, cloud.intensity, s, bev=bev)
             riv[i] = r
             bevs[i] = b
         riv.flush()
