@@ -18,13 +18,16 @@ from __future__ import annotations
 import fcntl
 import os
 import shutil
+import threading
 import time
 from collections import OrderedDict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-__all__ = ["KeyframeCloudStore", "CloudStoreError", "default_cache_root", "reclaim_stale_folders"]
+__all__ = ["KeyframeCloudStore", "CloudStoreError", "MapClouds", "map_clouds_folder", "default_cache_root",
+           "reclaim_stale_folders"]
 
 LOCK_NAME = ".lock"
 #: A folder without its lock file is still being created by a starting process, unless older.
@@ -91,13 +94,18 @@ class KeyframeCloudStore:
         self._on_disk: OrderedDict[int, Path] = OrderedDict()
         self._folder: Path | None = None
         self._lock_file: object | None = None
+        #: the clouds of a map loaded from disk (read on demand), see :class:`MapClouds`
+        self.archive: MapClouds | None = None
+        # the node saves the map (describe or service thread) while its verify thread adds
+        self._mutex = threading.RLock()
         reclaim_stale_folders(self.cache_root)  # at start: what crashed runs left behind
 
     def __len__(self) -> int:
-        return len(self._memory) + len(self._on_disk)
+        return len(self._memory) + len(self._on_disk) + (len(self.archive) if self.archive is not None else 0)
 
     def __contains__(self, keyframe_id: object) -> bool:
-        return keyframe_id in self._memory or keyframe_id in self._on_disk
+        return (keyframe_id in self._memory or keyframe_id in self._on_disk
+                or (self.archive is not None and keyframe_id in self.archive))
 
     @property
     def in_memory(self) -> int:
@@ -115,18 +123,34 @@ class KeyframeCloudStore:
     def add(self, keyframe_id: int, points: np.ndarray) -> None:
         """Store the cloud of ``keyframe_id`` (replacing an older one)."""
         key = int(keyframe_id)
-        self._forget(key)
-        self._memory[key] = np.ascontiguousarray(points, dtype=np.float32)
-        self._spill()
+        with self._mutex:
+            self._forget(key)
+            self._memory[key] = np.ascontiguousarray(points, dtype=np.float32)
+            self._spill()
 
     def get(self, keyframe_id: int) -> np.ndarray:
-        """The cloud of ``keyframe_id`` (read back from disk if spilled); ``KeyError`` if absent."""
-        key = int(keyframe_id)
+        """The cloud of ``keyframe_id`` (read back from disk if spilled, or from a loaded map's
+        clouds); ``KeyError`` if absent."""
+        with self._mutex:
+            return self._get(int(keyframe_id))
+
+    def save_map(self, database_path: str | os.PathLike[str], voxel_size: float) -> Path:
+        """Write every stored cloud beside the map file (:class:`MapClouds`): the ones a later
+        localisation checks its candidates against."""
+        with self._mutex:
+            keys = [*self._memory, *self._on_disk]
+            if self.archive is not None:
+                keys += [k for k in self.archive.entries if k not in self._memory and k not in self._on_disk]
+            return MapClouds.save(database_path, keys, self._get, voxel_size)
+
+    def _get(self, key: int) -> np.ndarray:
         if key in self._memory:
             self._memory.move_to_end(key)
             return self._memory[key]
         path = self._on_disk.get(key)
         if path is None:
+            if self.archive is not None and key in self.archive:
+                return self.archive.get(key)
             raise KeyError(key)
         try:
             pts = np.load(path)
@@ -192,3 +216,116 @@ class KeyframeCloudStore:
                 raise CloudStoreError(f"cannot make a keyframe spill folder under {self.cache_root}: {err}") from err
             self._folder, self._lock_file = folder, lock
         return self._folder
+
+
+# --------------------------------------------------------------------------- map clouds
+
+MAP_CLOUDS_FORMAT = "mptf_ros.MapClouds"
+MAP_CLOUDS_VERSION = 1
+MANIFEST = "manifest.json"
+
+
+def map_clouds_folder(database_path: str | os.PathLike[str]) -> Path:
+    """Where a map's keyframe clouds live: ``<database_path>.clouds/`` beside the map file (a
+    symbolic link to the map is followed, so the clouds stay with its target)."""
+    path = Path(os.path.realpath(database_path))
+    return path.with_name(path.name + ".clouds")
+
+
+class MapClouds:
+    """The downsampled keyframe clouds of a saved map, so matches into it can be verified on
+    another day: one ``keyframe_<id>.npy`` per keyframe in :func:`map_clouds_folder` and a
+    ``manifest.json`` (format, version, voxel size, and the sha256 and point count of every
+    file), written atomically. A file whose bytes do not match the manifest is never used
+    (its keyframe cannot be verified) and a folder of another format version is refused.
+    """
+
+    def __init__(self, folder: Path, voxel_size: float, entries: dict[int, dict[str, object]]) -> None:
+        self.folder, self.voxel_size, self.entries = folder, float(voxel_size), entries
+
+    def __contains__(self, keyframe_id: object) -> bool:
+        return keyframe_id in self.entries
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    @classmethod
+    def open(cls, database_path: str | os.PathLike[str]) -> MapClouds | None:
+        """The clouds saved with the map at ``database_path``, or None when it has none."""
+        import json
+
+        folder = map_clouds_folder(database_path)
+        manifest = folder / MANIFEST
+        if not manifest.is_file():
+            return None
+        try:
+            head = json.loads(manifest.read_text())
+        except (OSError, ValueError) as err:
+            raise CloudStoreError(f"{manifest} is not readable: {err}") from err
+        if not isinstance(head, dict) or head.get("format") != MAP_CLOUDS_FORMAT:
+            raise CloudStoreError(f"{manifest} is not an mptf_ros map clouds manifest")
+        if head.get("format_version") != MAP_CLOUDS_VERSION:
+            raise CloudStoreError(f"{manifest} has format version {head.get('format_version')!r}; this mptf_ros reads "
+                                  f"version {MAP_CLOUDS_VERSION}")
+        entries = {int(k): v for k, v in dict(head.get("clouds", {})).items()}
+        return cls(folder, float(head.get("voxel_size", 0.0)), entries)
+
+    def get(self, keyframe_id: int) -> np.ndarray:
+        """The cloud of a map keyframe; ``KeyError`` if absent, ``CloudStoreError`` if its file
+        does not match the manifest."""
+        import hashlib
+
+        entry = self.entries[int(keyframe_id)]
+        path = self.folder / f"keyframe_{int(keyframe_id)}.npy"
+        try:
+            data = path.read_bytes()
+        except OSError as err:
+            raise CloudStoreError(f"map cloud of keyframe {keyframe_id} unreadable: {err}") from err
+        if hashlib.sha256(data).hexdigest() != entry.get("sha256"):
+            raise CloudStoreError(f"map cloud of keyframe {keyframe_id} ({path}) does not match its checksum")
+        import io
+
+        pts = np.load(io.BytesIO(data))
+        if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) != int(entry.get("points", -1)):
+            raise CloudStoreError(f"map cloud of keyframe {keyframe_id} has shape {pts.shape}, not its manifest's")
+        return pts.astype(np.float32, copy=False)
+
+    @staticmethod
+    def save(database_path: str | os.PathLike[str], keys: list[int], load: Any, voxel_size: float) -> Path:
+        """Write the clouds of a map saved at ``database_path``: of the keyframe ``keys``, the
+        ones not yet in the folder are read with ``load(key)`` and written, then the manifest
+        lists exactly ``keys`` (atomically). Returns the folder."""
+        import hashlib
+        import io
+        import json
+
+        folder = map_clouds_folder(database_path)
+        folder.mkdir(parents=True, exist_ok=True)
+        old = MapClouds.open(database_path)
+        known = dict(old.entries) if old is not None else {}
+        entries: dict[int, dict[str, object]] = {}
+        for key in keys:
+            key = int(key)
+            if key in known and (folder / f"keyframe_{key}.npy").is_file():
+                entries[key] = known[key]
+                continue
+            try:
+                pts = load(key)
+            except CloudStoreError:
+                continue  # a corrupt cloud of a loaded map: that keyframe stays unverifiable
+            buf = io.BytesIO()
+            np.save(buf, np.ascontiguousarray(pts, dtype=np.float32))
+            data = buf.getvalue()
+            tmp = folder / f".keyframe_{key}.npy.tmp-{os.getpid()}"
+            tmp.write_bytes(data)
+            os.replace(tmp, folder / f"keyframe_{key}.npy")
+            entries[key] = {"sha256": hashlib.sha256(data).hexdigest(), "points": int(len(pts))}
+        head = {"format": MAP_CLOUDS_FORMAT, "format_version": MAP_CLOUDS_VERSION, "voxel_size": float(voxel_size),
+                "clouds": {str(k): v for k, v in sorted(entries.items())}}
+        tmp = folder / f".{MANIFEST}.tmp-{os.getpid()}"
+        with open(tmp, "w") as fh:
+            fh.write(json.dumps(head))
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, folder / MANIFEST)
+        return folder

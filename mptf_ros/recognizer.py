@@ -33,6 +33,7 @@ from mptf_ros.gate import DEGENERATE, SPARSE, CloudGate, GateResult
 from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.pointcloud import Cloud
 from mptf_ros.poses import invert, pose_from_xyzrpy, quat_from_matrix
+from mptf_ros.verification import VerificationError
 
 __all__ = ["PlaceRecognizer", "RecognizerStats", "RecognizerError", "Keyframe", "KeyframePolicy"]
 
@@ -174,9 +175,12 @@ class PlaceRecognizer:
         database = open_database(cfg, backend, log)
         verifier = None
         if cfg.verification.icp:
+            from mptf_ros.cloud_store import MapClouds
             from mptf_ros.verification import Verifier
 
             verifier = Verifier.from_config(cfg.verification, backend.sensor)
+            if cfg.database_path and len(database):
+                verifier.store.archive = MapClouds.open(cfg.database_path)  # a saved map's clouds: verifiable
         gate = CloudGate(cfg.min_points, cfg.min_extent, cfg.min_occupied_cells,
                          backend.sensor.min_range, backend.sensor.max_range)
         return cls(
@@ -263,7 +267,12 @@ class PlaceRecognizer:
         for match, distance, yaw in keyframe.matches:
             T, fitness = None, NAN
             if query is not None and match.keyframe_id in self.verifier:
-                result = self.verifier.check(query, match.keyframe_id, yaw if math.isfinite(yaw) else 0.0)
+                try:
+                    result = self.verifier.check(query, match.keyframe_id, yaw if math.isfinite(yaw) else 0.0)
+                except VerificationError:  # its stored cloud is unreadable or corrupt: cannot be checked
+                    self.stats.unverified += 1
+                    out.append(self._candidate(keyframe, match, distance, yaw, None, NAN))
+                    continue
                 if not result.accepted:
                     self.stats.rejected_by_verification += 1
                     self.stats.rejected_degenerate_registration += result.reason == "degenerate"
@@ -311,8 +320,12 @@ class PlaceRecognizer:
         )
 
     def save_database(self, path: str | Path) -> Path:
-        """Write the database atomically to ``path`` (through a symbolic link to its target)."""
+        """Write the database atomically to ``path`` (through a symbolic link to its target)
+        and, with verification, the keyframe clouds beside it (``<path>.clouds/``), so a later
+        localisation in this map can verify its candidates."""
         self.database.save(path)
+        if self.verifier is not None:
+            self.verifier.store.save_map(path, self.verifier.voxel_size)
         return Path(path)
 
     def close(self) -> None:

@@ -167,11 +167,14 @@ class _Collector:
         self.critical_ms: list[float] = []
         self.verify_ms: list[float] = []
         self.base_from_lidar = base_from_lidar
+        self.gt_poses: dict[int, np.ndarray] = {}  # keyframe id -> ground-truth LiDAR pose
 
     def __call__(self, keyframe: Keyframe, cands: list[LoopCandidate], verified: bool, poses: Any) -> None:
         odom, gt = poses
         where = gt if gt is not None else odom
         self.result.keyframes.append((keyframe.id, keyframe.stamp_s, None if where is None else where[:3, 3].copy()))
+        if gt is not None:
+            self.gt_poses[keyframe.id] = gt
         ms = keyframe.ms
         self.critical_ms.append(sum(v for k, v in ms.items() if k != "verify"))
         if "verify" in ms:
@@ -198,6 +201,7 @@ def replay(
     recognizer: PlaceRecognizer | None = None,
     rate: float | None = None,
     log: Callable[[str], Any] | None = None,
+    map_bag: str | Path | None = None,
 ) -> ReplayResult:
     """Replay ``bag`` through a recognizer built from ``cfg`` and write the results folder
     (when ``out_dir`` is given). Odometry poses feed the keyframe policy; ground truth (or the
@@ -209,7 +213,8 @@ def replay(
     thread with a bounded queue), so the dropped clouds and the candidate latency are what the
     node would see live. A cloud that cannot be processed is skipped and counted
     (``failed_clouds``); in mapping mode with ``database_path`` set the map is saved
-    atomically at the end.
+    atomically at the end. ``map_bag``: in localization mode, the bag the map was made from;
+    its ground truth grades the matches (precision, recall, pose errors).
     """
     if rate is not None and not (math.isfinite(rate) and rate > 0):
         raise ReplayError(f"--rate must be a positive number, got {rate}")
@@ -272,8 +277,12 @@ def replay(
     if rec.mode == "mapping":
         summary["evaluation"] = evaluate(result.keyframes, result.candidates, radius, cfg.exclude_recent_s,
                                          cfg.exclude_recent_frames, "ground_truth" if source.gt_topic else "odometry")
+    elif map_bag is not None and collect.gt_poses:
+        summary["evaluation"] = evaluate_localization(collect.gt_poses, result.keyframes, rec.database,
+                                                      BagClouds(map_bag, gt_topic=gt_topic), result.candidates,
+                                                      radius, base_from_lidar=collect.base_from_lidar)
     else:
-        summary["evaluation"] = None  # matches are in another session's map
+        summary["evaluation"] = None  # matches are in another session's map: give map_bag
     if cfg.database_path and rec.mode == "mapping":
         rec.save_database(cfg.database_path)  # atomic; a failure raises: a map is never lost silently
         summary["database_saved"] = str(cfg.database_path)
@@ -400,6 +409,56 @@ def evaluate(keyframes: list[tuple[int, float, np.ndarray | None]], candidates: 
     }
 
 
+def evaluate_localization(query_gt: dict[int, np.ndarray], keyframes: list[tuple[int, float, np.ndarray | None]],
+                          database: Any, map_source: BagClouds, candidates: list[LoopCandidate], radius: float = 9.0,
+                          base_from_lidar: np.ndarray | None = None) -> dict[str, Any] | None:
+    """Top-1 precision and recall of a localisation run against a map, and the error of the
+    verified poses, from the ground truth of both sessions (the map's by the stamps of its
+    keyframes). A query *has a revisit* when a map keyframe lies within ``radius``."""
+    if map_source.gt_topic is None:
+        return None
+    map_ids = [int(k) for k in database.keyframe_ids]
+    map_gt = {k: map_source.gt.lookup(float(database.stamp(k))) for k in map_ids}
+    map_gt = {k: p for k, p in map_gt.items() if p is not None}
+    if not map_gt:
+        return None
+    map_xyz = np.stack([p[:3, 3] for p in map_gt.values()])
+    revisits = sum(bool((np.linalg.norm(map_xyz - query_gt[k][:3, 3], axis=1) <= radius).any()) for k in query_gt)
+    top1: dict[int, LoopCandidate] = {}
+    for c in candidates:
+        top1.setdefault(int(c.query_id), c)
+    lidar_from_base = np.linalg.inv(base_from_lidar) if base_from_lidar is not None else np.eye(4)
+    tp = fp = 0
+    t_err: list[float] = []
+    r_err: list[float] = []
+    for q, c in top1.items():
+        m = int(c.match_id)
+        if q not in query_gt or m not in map_gt:
+            continue
+        ok = float(np.linalg.norm(query_gt[q][:3, 3] - map_gt[m][:3, 3])) <= radius
+        tp += ok
+        fp += not ok
+        T = c.transform()
+        if T is not None and ok:
+            T_lidar = base_from_lidar @ T @ lidar_from_base if base_from_lidar is not None else T
+            E = np.linalg.inv(np.linalg.inv(map_gt[m]) @ query_gt[q]) @ T_lidar
+            t_err.append(float(np.linalg.norm(E[:3, 3])))
+            r_err.append(float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))))
+    return {
+        "poses_from": "ground_truth of both bags",
+        "radius_m": radius,
+        "queries_with_revisit": revisits,
+        "true_positives": tp,
+        "false_positives": fp,
+        "precision": tp / (tp + fp) if tp + fp else None,
+        "recall": tp / revisits if revisits else None,
+        "true_with_pose": len(t_err),
+        "translation_error_median_m": float(np.median(t_err)) if t_err else None,
+        "translation_error_p95_m": float(np.percentile(t_err, 95)) if t_err else None,
+        "rotation_error_median_deg": float(np.median(r_err)) if r_err else None,
+    }
+
+
 def write_results(out: Path, result: ReplayResult, cfg: RecognizerConfig) -> Path:
     """candidates.csv, summary.json, config.yaml and (with positions) trajectory.png."""
     out.mkdir(parents=True, exist_ok=True)
@@ -522,9 +581,14 @@ def print_summary(summary: dict[str, Any], echo: Callable[[str], Any] = print) -
     ev = summary.get("evaluation")
     if ev:
         fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
+        revisits = ev.get("keyframes_with_revisit", ev.get("queries_with_revisit"))
         echo(f"against {ev['poses_from']} (true within {ev['radius_m']:g} m): top-1 precision {fmt(ev['precision'])}, "
              f"recall {fmt(ev['recall'])} ({ev['true_positives']} true, {ev['false_positives']} false, "
-             f"{ev['keyframes_with_revisit']} keyframes with a revisit)")
+             f"{revisits} keyframes with a revisit)")
+        if ev.get("translation_error_median_m") is not None:
+            echo(f"verified poses of the true matches ({ev['true_with_pose']}): translation error "
+                 f"{ev['translation_error_median_m']:.2f} m median, {ev['translation_error_p95_m']:.2f} m p95; rotation "
+                 f"{ev['rotation_error_median_deg']:.2f} deg median")
     elif ev is None and summary.get("ground_truth_topic") is None and summary.get("odom_topic") is None:
         echo("no poses in the bag (give --odom-topic or --gt-topic): precision and recall not computed")
     if summary.get("database_saved"):

@@ -45,6 +45,8 @@ def replay_cmd(
     sensor: Optional[str] = typer.Option(None, "--sensor", help="sensor preset: nuscenes | kitti | nclt"),
     output_bag: bool = typer.Option(False, "--output-bag", help="also write OUT/candidates_bag with /mptf/loop_candidates"),
     radius: float = typer.Option(9.0, "--radius", help="metres: a top-1 match this close to the query is a true loop"),
+    map_bag: Optional[Path] = typer.Option(None, "--map-bag", help="localization mode: the bag the map was made from; "
+                                           "its ground truth grades the matches (precision, recall, pose error)"),
     rate: Optional[float] = typer.Option(None, "--rate", help="hand the clouds over at this multiple of the bag's pace "
                                          "through the node's live pipeline (drops, latency); default: every cloud in turn"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
@@ -66,7 +68,7 @@ def replay_cmd(
     try:
         cfg = _config(config, descriptor, model, sensor)
         result = replay(bag, cfg, out, topic, odom_topic, gt_topic, output_bag, radius, progress, rate=rate,
-                        log=typer.echo)
+                        log=typer.echo, map_bag=map_bag)
     except (BackendError, ReplayError, ValueError, OSError) as err:
         typer.echo(f"error: {err}", err=True)
         raise typer.Exit(2) from err
