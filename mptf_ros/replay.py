@@ -29,6 +29,7 @@ import numpy as np
 
 from mptf_ros.config import RecognizerConfig, render_yaml
 from mptf_ros.datasets.rosbag import POINTCLOUD2, pick_topic
+from mptf_ros.evaluation.loops import evaluate, evaluate_localization, plot_trajectory
 from mptf_ros.loop_candidates import FIELDS, LoopCandidate
 from mptf_ros.pointcloud import Cloud, cloud_from_msg
 from mptf_ros.poses import PoseBuffer, pose_from_xyzrpy, pose_of_msg, stamp_ns
@@ -359,106 +360,6 @@ def write_optimized_trajectory(out: Path, odometry: list[tuple[float, np.ndarray
     return optimise_trajectory(odometry, candidates).write_tum(out / "optimized_trajectory.tum")
 
 
-def evaluate(keyframes: list[tuple[int, float, np.ndarray | None]], candidates: list[LoopCandidate],
-             radius: float = 9.0, exclude_recent_s: float = 30.0, exclude_recent_frames: int = 50,
-             source: str = "ground_truth") -> dict[str, Any] | None:
-    """Top-1 precision and recall of one mapping run (``None`` without positions).
-
-    A keyframe *has a revisit* when an earlier keyframe outside the exclusion windows lies
-    within ``radius`` metres; its top-1 candidate is true when the match lies within
-    ``radius``. precision = true top-1 / keyframes with candidates; recall = true top-1 /
-    keyframes with a revisit.
-    """
-    if not keyframes or any(p is None for _, _, p in keyframes):
-        return None
-    ids = np.array([k for k, _, _ in keyframes])
-    stamps = np.array([s for _, s, _ in keyframes])
-    xyz = np.stack([p for _, _, p in keyframes])
-    row = {int(k): i for i, k in enumerate(ids)}
-    revisits = 0
-    for i in range(len(ids)):
-        allowed = (stamps[: max(0, i - exclude_recent_frames)] <= stamps[i] - exclude_recent_s)
-        if allowed.any() and (np.linalg.norm(xyz[: len(allowed)][allowed] - xyz[i], axis=1) <= radius).any():
-            revisits += 1
-    top1: dict[int, LoopCandidate] = {}
-    for c in candidates:
-        top1.setdefault(int(c.query_id), c)
-    tp = fp = 0
-    errors = []
-    for q, c in top1.items():
-        if q not in row or int(c.match_id) not in row:
-            continue
-        d = float(np.linalg.norm(xyz[row[q]] - xyz[row[int(c.match_id)]]))
-        errors.append(d)
-        tp += d <= radius
-        fp += d > radius
-    all_true = sum(
-        float(np.linalg.norm(xyz[row[int(c.query_id)]] - xyz[row[int(c.match_id)]])) <= radius
-        for c in candidates if int(c.query_id) in row and int(c.match_id) in row
-    )
-    return {
-        "poses_from": source,
-        "radius_m": radius,
-        "keyframes_with_revisit": revisits,
-        "true_positives": tp,
-        "false_positives": fp,
-        "precision": tp / (tp + fp) if tp + fp else None,
-        "recall": tp / revisits if revisits else None,
-        "all_candidates_precision": all_true / len(candidates) if candidates else None,
-        "top1_position_error_median_m": float(np.median(errors)) if errors else None,
-    }
-
-
-def evaluate_localization(query_gt: dict[int, np.ndarray], keyframes: list[tuple[int, float, np.ndarray | None]],
-                          database: Any, map_source: BagClouds, candidates: list[LoopCandidate], radius: float = 9.0,
-                          base_from_lidar: np.ndarray | None = None) -> dict[str, Any] | None:
-    """Top-1 precision and recall of a localisation run against a map, and the error of the
-    verified poses, from the ground truth of both sessions (the map's by the stamps of its
-    keyframes). A query *has a revisit* when a map keyframe lies within ``radius``."""
-    if map_source.gt_topic is None:
-        return None
-    map_ids = [int(k) for k in database.keyframe_ids]
-    map_gt = {k: map_source.gt.lookup(float(database.stamp(k))) for k in map_ids}
-    map_gt = {k: p for k, p in map_gt.items() if p is not None}
-    if not map_gt:
-        return None
-    map_xyz = np.stack([p[:3, 3] for p in map_gt.values()])
-    revisits = sum(bool((np.linalg.norm(map_xyz - query_gt[k][:3, 3], axis=1) <= radius).any()) for k in query_gt)
-    top1: dict[int, LoopCandidate] = {}
-    for c in candidates:
-        top1.setdefault(int(c.query_id), c)
-    lidar_from_base = np.linalg.inv(base_from_lidar) if base_from_lidar is not None else np.eye(4)
-    tp = fp = 0
-    t_err: list[float] = []
-    r_err: list[float] = []
-    for q, c in top1.items():
-        m = int(c.match_id)
-        if q not in query_gt or m not in map_gt:
-            continue
-        ok = float(np.linalg.norm(query_gt[q][:3, 3] - map_gt[m][:3, 3])) <= radius
-        tp += ok
-        fp += not ok
-        T = c.transform()
-        if T is not None and ok:
-            T_lidar = base_from_lidar @ T @ lidar_from_base if base_from_lidar is not None else T
-            E = np.linalg.inv(np.linalg.inv(map_gt[m]) @ query_gt[q]) @ T_lidar
-            t_err.append(float(np.linalg.norm(E[:3, 3])))
-            r_err.append(float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))))
-    return {
-        "poses_from": "ground_truth of both bags",
-        "radius_m": radius,
-        "queries_with_revisit": revisits,
-        "true_positives": tp,
-        "false_positives": fp,
-        "precision": tp / (tp + fp) if tp + fp else None,
-        "recall": tp / revisits if revisits else None,
-        "true_with_pose": len(t_err),
-        "translation_error_median_m": float(np.median(t_err)) if t_err else None,
-        "translation_error_p95_m": float(np.percentile(t_err, 95)) if t_err else None,
-        "rotation_error_median_deg": float(np.median(r_err)) if r_err else None,
-    }
-
-
 def write_results(out: Path, result: ReplayResult, cfg: RecognizerConfig) -> Path:
     """candidates.csv, summary.json, config.yaml and (with positions) trajectory.png."""
     out.mkdir(parents=True, exist_ok=True)
@@ -481,45 +382,6 @@ def _csv_value(v: float) -> str:
     if float(v).is_integer() and abs(v) < 2**53:
         return str(int(v))
     return repr(float(v))
-
-
-def plot_trajectory(path: Path, result: ReplayResult, radius: float = 9.0) -> None:
-    """The keyframe trajectory (x, y) with one line per top-1 loop closure."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    xyz = np.stack([p for _, _, p in result.keyframes])
-    row = {int(k): i for i, (k, _, _) in enumerate(result.keyframes)}
-    fig, ax = plt.subplots(figsize=(7, 7), dpi=110)
-    ax.plot(xyz[:, 0], xyz[:, 1], "-", color="0.55", lw=1.0, label="trajectory")
-    seen: set[int] = set()
-    n_true = n_false = 0
-    dots: dict[bool, list[np.ndarray]] = {True: [], False: []}
-    for c in result.candidates:
-        q, m = int(c.query_id), int(c.match_id)
-        if q in seen or q not in row or m not in row:
-            continue
-        seen.add(q)
-        a, b = xyz[row[q]], xyz[row[m]]
-        ok = float(np.linalg.norm(a - b)) <= radius
-        n_true += ok
-        n_false += not ok
-        dots[ok].append(a)
-        ax.plot([a[0], b[0]], [a[1], b[1]], "-", color="tab:green" if ok else "tab:red", lw=1.2, alpha=0.8)
-    for ok, colour in ((True, "tab:green"), (False, "tab:red")):
-        pts = np.array(dots[ok]).reshape(-1, 3)
-        label = f"{'true' if ok else 'false'} loop closures ({n_true if ok else n_false}): query keyframe, line to its match"
-        ax.scatter(pts[:, 0], pts[:, 1], s=14, color=colour, zorder=3, label=label)
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_title(f"{result.summary.get('descriptor', '')}: top-1 loop closures")
-    ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
 
 
 def write_candidates_bag(path: Path, frames: list[tuple[int, list[LoopCandidate]]]) -> None:

@@ -5,7 +5,6 @@ Run with ``make test`` (or ``unshare -rn sh -c 'ip link set lo up && ... pytest 
 
 from __future__ import annotations
 
-import math
 import signal
 import subprocess
 import sys
@@ -242,7 +241,9 @@ def test_node_end_to_end(ros_env: dict[str, str], tmp_path: Path, drive) -> None
                  "the restarted node's candidates", proc, peer.diag_state)
         new = decode(peer.got["cands"][before])[0]
         assert int(new.query_id) >= keyframes and frame_of[round(new.match_stamp, 3)] % lap < 12
-        assert math.isnan(new.fitness)  # map clouds are not kept across restarts: no GICP for them
+        # the map's keyframe clouds were saved beside it: its matches are verified after a restart
+        assert new.has_pose and 0.3 <= new.fitness <= 1.0
+        assert (tmp_path / "map.mptfdb.clouds" / "manifest.json").is_file()
         reply = peer.call_save()
         assert reply.success and f"saved {keyframes + 6} keyframes" in reply.message
         ids = sorted(DescriptorDatabase.load(db_path).keyframe_ids.tolist())

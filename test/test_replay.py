@@ -333,3 +333,29 @@ def test_replay_at_a_rate_goes_through_the_live_pipeline(drive, direct, mcap_bag
         same_rows(result.candidates, direct)
     with pytest.raises(ReplayError, match="--rate must be a positive number"):
         replay(mcap_bag, CFG, progress=False, rate=0.0)
+
+
+def test_localisation_in_a_saved_map_is_verified_and_graded(drive, tmp_path: Path) -> None:  # noqa: ANN001
+    """Day 1 maps with verification on: the keyframe clouds are saved beside the map. Day 2
+    localises: candidates into the loaded map carry a GICP pose (they used to go out with NaN),
+    and --map-bag grades them against both days' ground truth."""
+    clouds, poses = drive
+    lap = len(clouds) // 2
+    day1 = write_bag(tmp_path / "day1", clouds[:lap], poses[:lap])
+    path = tmp_path / "town.mptfdb"
+    cfg = CFG.replace(database_path=str(path), verification={"icp": True})
+    replay(day1, cfg, progress=False)
+    assert (tmp_path / "town.mptfdb.clouds" / "manifest.json").is_file()
+    later = [Cloud(c.xyz, c.intensity, stamp_ns=c.stamp_ns + 86_400_000_000_000) for c in clouds[lap:]]
+    day2 = write_bag(tmp_path / "day2", later, poses[lap:])
+    result = replay(day2, cfg.replace(mode="localization"), tmp_path / "o2", progress=False, map_bag=day1)
+    ev = result.summary["evaluation"]
+    assert ev["precision"] == 1.0 and ev["recall"] >= 0.8, ev
+    assert ev["true_with_pose"] >= 0.8 * ev["true_positives"] and ev["translation_error_median_m"] < 0.3, ev
+    assert all(c.has_pose for c in result.candidates[:5])
+    # a damaged cloud file is never used: that keyframe's candidates go out unverified
+    victim = int(result.candidates[0].match_id)
+    (tmp_path / "town.mptfdb.clouds" / f"keyframe_{victim}.npy").write_bytes(b"broken")
+    again = replay(day2, cfg.replace(mode="localization"), progress=False, map_bag=day1)
+    hit = [c for c in again.candidates if int(c.match_id) == victim]
+    assert hit and not any(c.has_pose for c in hit) and again.summary["unverified"] >= len(hit)

@@ -69,13 +69,20 @@ def param(env: dict[str, str], name: str) -> str:
         time.sleep(0.5)
 
 
+def start(env: dict[str, str], *args: str) -> subprocess.Popen:
+    """A ``ros2`` command in a process group of its own (``ros2 run`` and ``ros2 launch`` start
+    the node as a child: :func:`stop` signals the whole group)."""
+    return subprocess.Popen([str(ROS2), *args], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+
+
 def stop(proc: subprocess.Popen) -> str:
     if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
+        os.killpg(proc.pid, signal.SIGINT)
     try:
         out, _ = proc.communicate(timeout=60)
     except subprocess.TimeoutExpired:
-        proc.kill()
+        os.killpg(proc.pid, signal.SIGKILL)
         out, _ = proc.communicate()
     return out
 
@@ -84,9 +91,8 @@ def test_ros2_pkg_and_run_with_parameters(workspace: dict[str, str], ros_env: di
     env = _env(workspace, ros_env)
     executables = ros2(env, "pkg", "executables", "mptf_ros").split()
     assert {"place_recognizer", "pose_graph", "mptf"} <= set(executables)
-    proc = subprocess.Popen([str(ROS2), "run", "mptf_ros", "place_recognizer", "--ros-args", "-p", "descriptor:=scan_context",
-                             "-p", "top_k:=3", "-p", "verification.icp:=false"], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    proc = start(env, "run", "mptf_ros", "place_recognizer", "--ros-args", "-p", "descriptor:=scan_context",
+                 "-p", "top_k:=3", "-p", "verification.icp:=false")
     try:
         assert param(env, "top_k") == "3" and param(env, "descriptor") == "scan_context"
         assert param(env, "verification.icp") == "False"
@@ -102,9 +108,7 @@ def test_ros2_launch_honours_the_params_file(workspace: dict[str, str], ros_env:
     params = tmp_path / "my.yaml"
     params.write_text("/**:\n  ros__parameters:\n    sensor: kitti\n    descriptor: scan_context\n    top_k: 3\n"
                       "    exclude_recent_s: 12.5\n")
-    proc = subprocess.Popen([str(ROS2), "launch", "mptf_ros", "place_recognizer.launch.py", f"params_file:={params}",
-                             "top_k:=4"], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
+    proc = start(env, "launch", "mptf_ros", "place_recognizer.launch.py", f"params_file:={params}", "top_k:=4")
     try:
         assert param(env, "sensor") == "kitti"
         assert param(env, "descriptor") == "scan_context"
@@ -112,16 +116,14 @@ def test_ros2_launch_honours_the_params_file(workspace: dict[str, str], ros_env:
         assert param(env, "top_k") == "4"  # given on the command line: overrides the file
         assert param(env, "cloud_topic") == "/points"  # neither: the node's default
     finally:
-        os.killpg(proc.pid, signal.SIGINT)
         out = stop(proc)
     assert "process has finished cleanly" in out or proc.returncode == 0, out
 
 
 def test_ros2_topic_echo_shows_the_loop_candidates(workspace: dict[str, str], ros_env: dict[str, str]) -> None:
     env = _env(workspace, ros_env)
-    node = subprocess.Popen([str(ROS2), "run", "mptf_ros", "place_recognizer", "--ros-args", "-p", "descriptor:=scan_context",
-                             "-p", "exclude_recent_s:=20.0", "-p", "exclude_recent_frames:=10"], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    node = start(env, "run", "mptf_ros", "place_recognizer", "--ros-args", "-p", "descriptor:=scan_context",
+                 "-p", "exclude_recent_s:=20.0", "-p", "exclude_recent_frames:=10")
     echo = subprocess.Popen([str(ROS2), "topic", "echo", "--no-daemon", "--once", "/mptf/loop_candidates",
                              "std_msgs/msg/Float64MultiArray", "--qos-reliability", "reliable"], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
