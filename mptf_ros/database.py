@@ -1213,7 +1213,7 @@ def open_database(cfg: Any, backend: Any, log: Any = None) -> DescriptorDatabase
     """
     say = log or (lambda line: None)
     path = Path(cfg.database_path) if cfg.database_path else None
-    if path is None or not (path.exists() or path.is_symlink()):
+    if path is None or not path.exists():  # a dangling link: a new map, saved to its target
         return DescriptorDatabase(
             backend.dim, index=cfg.index, exclude_recent_s=cfg.exclude_recent_s,
             exclude_recent_frames=cfg.exclude_recent_frames, model_sha256=backend.model_sha256,
