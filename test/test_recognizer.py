@@ -183,7 +183,7 @@ def test_bad_settings_are_refused(tmp_path: Path) -> None:
     from mptf_ros.database import DescriptorDatabase
 
     backend = ScanContextBackend()
-    empty = DescriptorDatabase(backend.dim, descriptor=backend.name)
+    empty = DescriptorDatabase(backend.dim, backend=backend.name)
     with pytest.raises(RecognizerError, match="localization"):
         PlaceRecognizer(backend, empty, mode="localization")
     with pytest.raises(RecognizerError, match="mode"):

@@ -281,7 +281,7 @@ def test_replay_skips_and_counts_clouds_it_cannot_process(drive, tmp_path: Path)
     from mptf_ros.database import DescriptorDatabase
 
     backend = Failing()
-    rec = PlaceRecognizer(backend, DescriptorDatabase(backend.dim, descriptor=backend.name))
+    rec = PlaceRecognizer(backend, DescriptorDatabase(backend.dim, backend=backend.name))
     result = replay(bag, CFG, tmp_path / "out2", progress=False, recognizer=rec)
     assert result.summary["failed_clouds"] == 2 and result.summary["keyframes"] == 11
     assert result.summary["inserted"] == 9 and "RuntimeError: this step broke" in result.summary["failure_examples"][0]

@@ -132,7 +132,7 @@ def _timed_queries(db: Any, queries: np.ndarray, stamp: float) -> tuple[list[flo
         t = time.perf_counter()
         m = db.query(q, stamp, k=1)
         times.append(time.perf_counter() - t)
-        top.append(m[0].index if m else -1)
+        top.append(m[0].row if m else -1)
     return times, top
 
 
