@@ -138,3 +138,36 @@ def test_database_benchmark_runs_small() -> None:
     # clusters are rebuilt on load, not saved.
     assert rows[0]["mem_bytes"] == 32 * 4 + 32 + 8 + 4 + 360 + 96 + 17
     assert rows[0]["disk_bytes"] == pytest.approx(rows[0]["mem_bytes"] - 44, rel=0.05)
+
+
+def test_deprecated_names_still_work_and_warn(rng: np.random.Generator, tmp_path: Path) -> None:
+    """``descriptor=`` (the back end's name) is now ``backend=`` and ``Match.index`` (a row)
+    ``Match.row``; the old spellings work for one release with a DeprecationWarning."""
+    import dataclasses
+
+    from mptf_ros.database import DatabaseError, read_header
+
+    with pytest.warns(DeprecationWarning, match="descriptor= is deprecated: use backend="):
+        db = DescriptorDatabase(8, descriptor="scan_context")
+    assert db.backend_name == "scan_context"
+    assert DescriptorDatabase(8, "flat", 1.0, 0, "", "scan_context").backend_name == "scan_context"  # positional
+    with pytest.warns(DeprecationWarning), pytest.raises(TypeError, match="give backend= only"):
+        DescriptorDatabase(8, backend="mptf_v2", descriptor="scan_context")
+    with pytest.warns(DeprecationWarning, match="backend_name"):
+        assert db.descriptor_name == "scan_context"
+    x = unit(rng, 3, 8)
+    db.add_batch(x, np.arange(3.0))
+    path = tmp_path / "map.mptfdb"
+    db.save(path)
+    assert read_header(path)["descriptor"] == "scan_context"  # the file's key is unchanged
+    with pytest.warns(DeprecationWarning, match="expected_descriptor= is deprecated"):
+        assert len(DescriptorDatabase.load(path, expected_descriptor="scan_context")) == 3
+    with pytest.warns(DeprecationWarning), pytest.raises(DatabaseError, match="expected 'mptf'"):
+        DescriptorDatabase.load(path, expected_descriptor="mptf")
+    match = db.query(x[1], 0.0, k=1, exclude=False)[0]
+    assert match.row == 1
+    with pytest.warns(DeprecationWarning, match="Match.index is deprecated: use Match.row"):
+        assert match.index == 1
+    with pytest.raises(AttributeError):
+        match.index = 2  # type: ignore[misc]
+    assert [f.name for f in dataclasses.fields(Match)][-1] == "row"

@@ -3,6 +3,8 @@ prove their answer or decline, and a database gives the same results with the st
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from test_database import oracle, unit
@@ -41,7 +43,7 @@ def test_exact_search_through_int8_codes_matches_oracle(rng: np.random.Generator
     stages = db._exact
     assert stages.int8_axes is not None and stages.int8_axes.dim == 64  # fitted: n >= PRINCIPAL_FIT_AT
     proved, proved_axes = 0, 0
-    for i in range(40):
+    for _ in range(40):
         src = x[rng.integers(n)]
         noise = 1e-5 if kind == "collapsed" else 0.02 * np.linalg.norm(src) / np.sqrt(d)
         q = (src + noise * rng.standard_normal(d)).astype(np.float32)
@@ -85,7 +87,7 @@ def test_exact_search_through_clusters_matches_oracle(rng: np.random.Generator, 
     for c, rows in enumerate(ball.rows_of):  # every radius bounds its rows
         assert np.all(np.linalg.norm(xb[rows] - ball.centroids[c], axis=1) <= ball.radius[c])
     answered = 0
-    for i in range(40):
+    for _ in range(40):
         src = x[rng.integers(n)]
         q = (src + 0.3 / np.sqrt(d) * rng.standard_normal(d)).astype(np.float32)
         t = float(rng.uniform(n // 2, n + 50))
@@ -100,9 +102,60 @@ def test_exact_search_through_clusters_matches_oracle(rng: np.random.Generator, 
     # decreasing stamps: the time window becomes a row mask
     db.add(x[0], 0.0)
     x2, stamps2 = np.vstack([x, x[:1]]), np.append(stamps, 0.0)
-    for i in range(10):
+    for _ in range(10):
         q = (x[rng.integers(n)] + 0.01 * rng.standard_normal(d)).astype(np.float32)
         assert isinstance(db.allowed_rows(float(n)), np.ndarray)
         assert [m.row for m in db.query(q, float(n), k=3)] == oracle(x2, stamps2, q, float(n), 3, 5.0, 20)
 
 
+
+
+@pytest.mark.parametrize("kind", ["revisited_places", "low_rank", "unit", "near_duplicates"])
+def test_results_are_the_same_with_the_stages_off(rng: np.random.Generator, tmp_path: Path, kind: str) -> None:
+    """``exact_stages=False`` runs the plain FAISS scan alone: the same rows, ids and distances
+    as through the stages, with both exclusion windows, a row mask (decreasing stamps),
+    ``max_distance`` and ``candidates``, after a load (the stages are rebuilt) too."""
+    d, n = 64, 2600
+    if kind == "revisited_places":  # the clusters answer
+        x = (unit(rng, 50, d)[rng.integers(0, 50, n)] + 0.3 / np.sqrt(d) * rng.standard_normal((n, d))).astype(np.float32)
+    elif kind == "low_rank":  # the projected codes answer
+        x = (unit(rng, n, 8) @ np.linalg.qr(rng.standard_normal((d, 8)))[0].T).astype(np.float32)
+        x += 0.002 * rng.standard_normal((n, d)).astype(np.float32)
+    elif kind == "unit":  # the codes of the whole vectors answer
+        x = unit(rng, n, d)
+    else:  # copies closer than the codes' step: the clusters answer, ties broken by row
+        x = np.repeat(unit(rng, 5, d), n // 5, axis=0) + 1e-4 * rng.standard_normal((n, d)).astype(np.float32)
+    stamps = np.arange(n, dtype=np.float64)
+    staged = DescriptorDatabase(d, exclude_recent_s=5.0, exclude_recent_frames=20)
+    plain = DescriptorDatabase(d, exclude_recent_s=5.0, exclude_recent_frames=20, exact_stages=False)
+    for db in (staged, plain):
+        db.add_batch(x[:2100], stamps[:2100])
+        for r in range(2100, n):
+            db.add(x[r], stamps[r])
+    assert staged.exact_stages and not plain.exact_stages
+    assert len(staged._exact.stages) == 3 and plain._exact.stages == []
+    assert plain.bytes_per_entry()["index"] == 0 < staged.bytes_per_entry()["index"]
+
+    def results(db: DescriptorDatabase, q: np.ndarray, t: float, **kw: object) -> list[tuple[int, int, float]]:
+        return [(m.row, m.keyframe_id, m.distance) for m in db.query(q, t, **kw)]  # type: ignore[arg-type]
+
+    def compare(queries: int) -> None:
+        for _ in range(queries):
+            q = (x[rng.integers(n)] + 0.3 / np.sqrt(d) * rng.standard_normal(d)).astype(np.float32)
+            t = float(rng.uniform(n // 2, n + 50))
+            for kw in ({"k": 1}, {"k": 5}, {"k": 3, "candidates": 20}, {"k": 5, "max_distance": 0.2}, {"k": 2, "exclude": False}):
+                assert results(staged, q, t, **kw) == results(plain, q, t, **kw)
+
+    compare(25)
+    ball, axes, codes = (s.success for s in staged._exact.stages)  # the stage that answered
+    assert {"revisited_places": ball > 0.5, "low_rank": ball < 0.5 < axes, "unit": max(ball, axes) < 0.5 < codes,
+            "near_duplicates": max(axes, codes) < 0.5 < ball}[kind]
+    for db in (staged, plain):
+        db.add(x[0], 0.0)  # an older stamp: the time window becomes a row mask
+    assert isinstance(staged.allowed_rows(float(n)), np.ndarray)
+    compare(10)
+    staged.save(tmp_path / "map.mptfdb")
+    staged = DescriptorDatabase.load(tmp_path / "map.mptfdb")
+    plain = DescriptorDatabase.load(tmp_path / "map.mptfdb", exact_stages=False)
+    assert len(staged._exact.stages) == 3 and plain._exact.stages == []
+    compare(10)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from database_golden import KINDS, MODEL_SHA256, build, golden_path
 from test_database import filled, unit
 
 from mptf_ros.database import DatabaseError, DescriptorDatabase, read_header
@@ -209,3 +210,70 @@ def test_a_save_through_a_symlink_replaces_its_target(rng: np.random.Generator, 
     db.add(unit(rng, 1, 16)[0], 500.0)
     db.save(link)
     assert link.is_symlink() and len(DescriptorDatabase.load(target)) == 31 == len(DescriptorDatabase.load(link))
+
+
+def _parts(raw: bytes) -> tuple[bytes, dict, bytes, bytes]:
+    """Prefix, header, header bytes and payload of a database file."""
+    import json
+    import struct
+
+    magic, n, _ = struct.unpack("<8sQ32s", raw[:48])
+    return raw[:8], json.loads(raw[48 : 48 + n]), raw[48 : 48 + n], raw[48 + n :]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_file_written_before_the_package_split_loads(kind: str) -> None:
+    """test/data holds files the single-module database wrote (test/database_golden.py): they
+    load with every column and answer queries as the same database built now."""
+    old = DescriptorDatabase.load(golden_path(kind), expected_model_sha256=MODEL_SHA256, expected_dim=8)
+    new = build(DescriptorDatabase, kind)
+    assert (old.index_type, old.backend_name, old.sensor, len(old)) == (kind, new.backend_name, new.sensor, len(new))
+    assert (old.exclude_recent_s, old.exclude_recent_frames, old.next_keyframe_id) == (
+        new.exclude_recent_s, new.exclude_recent_frames, new.next_keyframe_id)
+    assert (old.nlist, old.nprobe, old.hnsw_m, old.ef_search, old.trained) == (
+        new.nlist, new.nprobe, new.hnsw_m, new.ef_search, new.trained)
+    np.testing.assert_array_equal(old.keyframe_ids, new.keyframe_ids)
+    np.testing.assert_array_equal(old.stamps, new.stamps)
+    np.testing.assert_array_equal(old.descriptors(), new.descriptors())
+    for kf in new.keyframe_ids:
+        for a, b in ((old.pose(kf), new.pose(kf)), (old.signature(kf), new.signature(kf))):
+            assert (a is None and b is None) or np.array_equal(a, b)
+    rng = np.random.default_rng(5)
+    for q in rng.standard_normal((10, 8)).astype(np.float32):
+        for exclude in (True, False):
+            got = [(m.row, m.keyframe_id, m.distance) for m in old.query(q, 200.0, k=4, exclude=exclude)]
+            assert got == [(m.row, m.keyframe_id, m.distance) for m in new.query(q, 200.0, k=4, exclude=exclude)]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_save_writes_the_bytes_the_single_module_database_wrote(tmp_path: Path, kind: str) -> None:
+    """The same database saved now gives the golden file's bytes, but for the save time (and
+    FAISS's own serialisation, compared only under the FAISS version that wrote the file)."""
+    import json
+
+    import faiss
+
+    path = tmp_path / "map.mptfdb"
+    build(DescriptorDatabase, kind).save(path)
+    old_prefix, old_h, old_head, old_payload = _parts(golden_path(kind).read_bytes())
+    new_prefix, new_h, new_head, new_payload = _parts(path.read_bytes())
+    assert new_prefix == old_prefix == b"MPTFDB\r\n"
+    assert new_head == json.dumps(new_h, sort_keys=True).encode()  # the same JSON encoding
+    same_faiss = old_h["faiss_version"] == faiss.__version__
+    for h in (old_h, new_h):
+        del h["saved_unix_s"]
+        if not same_faiss:
+            h.pop("faiss_version")
+    if same_faiss:
+        assert new_h == old_h and new_payload == old_payload
+        return
+    specs = {s["name"]: s for s in old_h["arrays"]}
+    assert [s["name"] for s in new_h["arrays"]] == list(specs)
+    for s in new_h["arrays"]:
+        if s["name"] != "faiss_index":
+            assert s == specs[s["name"]]
+            assert new_payload[s["offset"] : s["offset"] + s["nbytes"]] == old_payload[s["offset"] : s["offset"] + s["nbytes"]]
+    for h in (old_h, new_h):
+        for key in ("arrays", "payload_nbytes", "payload_sha256"):
+            h.pop(key)
+    assert new_h == old_h

@@ -56,16 +56,79 @@ def _backend_alias(backend: str, descriptor: str | None, new: str, old: str, def
     return descriptor
 
 
-def _index_setting(name: str, doc: str) -> property:
-    """An attribute of the database that lives in its ``VectorIndex``."""
+def _check_settings(
+    dim: int, index: str, exclude_recent_s: float, exclude_recent_frames: int,
+    nlist: int | None, nprobe: int, hnsw_m: int, ef_search: int,
+) -> None:
+    """ValueError naming the first constructor argument out of range."""
+    if int(dim) <= 0:
+        raise ValueError(f"dim must be positive, got {dim}")
+    if index not in INDEX_TYPES:
+        raise ValueError(f"index must be one of {INDEX_TYPES}, got {index!r}")
+    if not (math.isfinite(exclude_recent_s) and exclude_recent_s >= 0):
+        raise ValueError(f"exclude_recent_s must be a finite number >= 0, got {exclude_recent_s}")
+    if exclude_recent_frames < 0:
+        raise ValueError(f"exclude_recent_frames must be >= 0, got {exclude_recent_frames}")
+    if nlist is not None and nlist < 1:
+        raise ValueError(f"nlist must be >= 1 or None, got {nlist}")
+    if nprobe < 1 or hnsw_m < 2 or ef_search < 1:
+        raise ValueError(f"need nprobe >= 1, hnsw_m >= 2, ef_search >= 1; got {nprobe}, {hnsw_m}, {ef_search}")
+
+
+def _checked_batch(dim: int, descriptors: np.ndarray, stamps_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Descriptors as contiguous float32 (n, dim) and stamps as float64 (n,); ValueError else."""
+    x = np.ascontiguousarray(descriptors, dtype=np.float32)
+    if x.ndim != 2 or x.shape[1] != dim:
+        raise ValueError(f"descriptors must have shape (n, {dim}), got {x.shape}")
+    n = len(x)
+    st = np.asarray(stamps_s, dtype=np.float64).reshape(-1)
+    if st.shape != (n,):
+        raise ValueError(f"need one stamp per descriptor: {n} descriptors, {st.size} stamps")
+    if not np.isfinite(x).all():
+        raise ValueError("descriptors contain NaN or inf")
+    if not np.isfinite(st).all():
+        raise ValueError("stamps must be finite seconds")
+    return x, st
+
+
+def _checked_query(dim: int, descriptor: np.ndarray, stamp_s: float, k: int) -> np.ndarray:
+    """The query descriptor as float32 (dim,); ValueError for a bad descriptor, stamp or k."""
+    q = np.asarray(descriptor, dtype=np.float32).reshape(-1)
+    if q.shape != (dim,):
+        raise ValueError(f"descriptor must have shape ({dim},), got {np.shape(descriptor)}")
+    if not np.isfinite(q).all():
+        raise ValueError("query descriptor contains NaN or inf")
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    if not math.isfinite(stamp_s):
+        raise ValueError(f"stamp_s must be finite, got {stamp_s}")
+    return q
+
+
+def _delegate(part: str, name: str, doc: str, writable: bool = False) -> property:
+    """An attribute of the database that lives in one of its parts (``_index``, ``_store``)."""
 
     def get(self: DescriptorDatabase) -> Any:
-        return getattr(self._index, name)
+        return getattr(getattr(self, part), name)
 
     def set_(self: DescriptorDatabase, value: Any) -> None:
-        setattr(self._index, name, value)
+        setattr(getattr(self, part), name, value)
 
-    return property(get, set_, doc=doc)
+    return property(get, set_ if writable else None, doc=doc)
+
+
+def _matches(store: EntryStore, dist2: np.ndarray, rows: np.ndarray, k: int, max_distance: float | None) -> list[Match]:
+    """The first ``k`` search results within ``max_distance`` as Matches (L2, not squared)."""
+    out: list[Match] = []
+    for d2, r in zip(dist2, rows, strict=True):
+        dist = math.sqrt(max(float(d2), 0.0))
+        if max_distance is not None and dist > max_distance:
+            break
+        r = int(r)
+        out.append(Match(int(store.ids.data[r]), float(store.stamps.data[r]), dist, store.pose_at(r), store.signature_at(r), r))
+        if len(out) == k:
+            break
+    return out
 
 
 class DescriptorDatabase:
@@ -88,10 +151,14 @@ class DescriptorDatabase:
         descriptor: deprecated alias of ``backend``.
     """
 
-    nlist = _index_setting("nlist", "IVF lists (None: chosen from N when training).")
-    nprobe = _index_setting("nprobe", "IVF lists visited per query.")
-    hnsw_m = _index_setting("hnsw_m", "HNSW graph degree.")
-    ef_search = _index_setting("ef_search", "HNSW search breadth.")
+    nlist = _delegate("_index", "nlist", "IVF lists (None: chosen from N when training).", writable=True)
+    nprobe = _delegate("_index", "nprobe", "IVF lists visited per query.", writable=True)
+    hnsw_m = _delegate("_index", "hnsw_m", "HNSW graph degree.", writable=True)
+    ef_search = _delegate("_index", "ef_search", "HNSW search breadth.", writable=True)
+    trained = _delegate("_index", "trained", "True once the IVF is trained (an ``ivf`` database searches exactly until then).")
+    current_nlist = _delegate("_index", "current_nlist", "Lists of the trained IVF (0 while untrained or not IVF).")
+    next_keyframe_id = _delegate("_store", "next_keyframe_id", "The id the next entry gets when none is given.", writable=True)
+    signature_len = _delegate("_store", "signature_len", "Length of the yaw signatures, None until one was added.")
 
     def __init__(
         self,
@@ -111,18 +178,7 @@ class DescriptorDatabase:
         descriptor: str | None = None,
     ) -> None:
         backend = _backend_alias(backend, descriptor, "backend", "descriptor", "mptf")
-        if int(dim) <= 0:
-            raise ValueError(f"dim must be positive, got {dim}")
-        if index not in INDEX_TYPES:
-            raise ValueError(f"index must be one of {INDEX_TYPES}, got {index!r}")
-        if not (math.isfinite(exclude_recent_s) and exclude_recent_s >= 0):
-            raise ValueError(f"exclude_recent_s must be a finite number >= 0, got {exclude_recent_s}")
-        if exclude_recent_frames < 0:
-            raise ValueError(f"exclude_recent_frames must be >= 0, got {exclude_recent_frames}")
-        if nlist is not None and nlist < 1:
-            raise ValueError(f"nlist must be >= 1 or None, got {nlist}")
-        if nprobe < 1 or hnsw_m < 2 or ef_search < 1:
-            raise ValueError(f"need nprobe >= 1, hnsw_m >= 2, ef_search >= 1; got {nprobe}, {hnsw_m}, {ef_search}")
+        _check_settings(dim, index, exclude_recent_s, exclude_recent_frames, nlist, nprobe, hnsw_m, ef_search)
         self.dim = int(dim)
         self.index_type = index
         self.exclude_recent_s = float(exclude_recent_s)
@@ -150,17 +206,6 @@ class DescriptorDatabase:
         warnings.warn("descriptor_name is deprecated: use backend_name", DeprecationWarning, stacklevel=2)
         return self.backend_name
 
-    # ----------------------------------------------------------------------------- IVF
-    @property
-    def trained(self) -> bool:
-        """True when the IVF has been trained (an ``ivf`` database searches exactly until then)."""
-        return self._index.trained
-
-    @property
-    def current_nlist(self) -> int:
-        """Lists of the trained IVF (0 while untrained or not IVF)."""
-        return self._index.current_nlist
-
     def train_ivf(self, nlist: int | None = None, seed: int = 1234) -> None:
         """Build the IVF now from all entries (see ``VectorIndex.train_ivf``)."""
         self._index.train_ivf(nlist, seed)
@@ -168,15 +213,6 @@ class DescriptorDatabase:
     # ----------------------------------------------------------------------------- adding
     def __len__(self) -> int:
         return len(self._store)
-
-    @property
-    def next_keyframe_id(self) -> int:
-        """The id the next entry gets when none is given (above every stored id)."""
-        return self._store.next_keyframe_id
-
-    @next_keyframe_id.setter
-    def next_keyframe_id(self, value: int) -> None:
-        self._store.next_keyframe_id = int(value)
 
     @property
     def keyframe_ids(self) -> np.ndarray:
@@ -187,11 +223,6 @@ class DescriptorDatabase:
     def stamps(self) -> np.ndarray:
         """Stamps (s) in row order (a copy)."""
         return self._store.stamps.data.copy()
-
-    @property
-    def signature_len(self) -> int | None:
-        """Length of the yaw signatures, None until one was added."""
-        return self._store.signature_len
 
     def add(
         self,
@@ -219,17 +250,8 @@ class DescriptorDatabase:
         signatures: np.ndarray | None = None,
     ) -> np.ndarray:
         """Insert many keyframes in row order (bulk loading for maps and benchmarks); returns ids."""
-        x = np.ascontiguousarray(descriptors, dtype=np.float32)
-        if x.ndim != 2 or x.shape[1] != self.dim:
-            raise ValueError(f"descriptors must have shape (n, {self.dim}), got {x.shape}")
+        x, st = _checked_batch(self.dim, descriptors, stamps_s)
         n = len(x)
-        st = np.asarray(stamps_s, dtype=np.float64).reshape(-1)
-        if st.shape != (n,):
-            raise ValueError(f"need one stamp per descriptor: {n} descriptors, {st.size} stamps")
-        if not np.isfinite(x).all():
-            raise ValueError("descriptors contain NaN or inf")
-        if not np.isfinite(st).all():
-            raise ValueError("stamps must be finite seconds")
         store = self._store
         ids = store.check_ids(n, keyframe_ids)
         pose_rows = store.check_poses(n, poses)
@@ -302,15 +324,7 @@ class DescriptorDatabase:
         exclusion windows (localisation against a map of another session whose clock may
         overlap the query's).
         """
-        q = np.asarray(descriptor, dtype=np.float32).reshape(-1)
-        if q.shape != (self.dim,):
-            raise ValueError(f"descriptor must have shape ({self.dim},), got {np.shape(descriptor)}")
-        if not np.isfinite(q).all():
-            raise ValueError("query descriptor contains NaN or inf")
-        if k < 1:
-            raise ValueError(f"k must be >= 1, got {k}")
-        if not math.isfinite(stamp_s):
-            raise ValueError(f"stamp_s must be finite, got {stamp_s}")
+        q = _checked_query(self.dim, descriptor, stamp_s, k)
         allowed: int | np.ndarray = len(self) if not exclude else self.allowed_rows(stamp_s)
         count = int(allowed) if isinstance(allowed, int) else int(allowed.sum())
         fetch = min(max(k, candidates or 0), count)
@@ -318,18 +332,7 @@ class DescriptorDatabase:
             return []
         with threads(1):
             dist2, rows = self._search(q, fetch, allowed, count)
-        out: list[Match] = []
-        store = self._store
-        for d2, r in zip(dist2, rows):
-            dist = math.sqrt(max(float(d2), 0.0))
-            if max_distance is not None and dist > max_distance:
-                break
-            r = int(r)
-            out.append(Match(int(store.ids.data[r]), float(store.stamps.data[r]), dist,
-                             store.pose_at(r), store.signature_at(r), r))
-            if len(out) == k:
-                break
-        return out
+        return _matches(self._store, dist2, rows, k, max_distance)
 
     def _search(self, q: np.ndarray, fetch: int, allowed: int | np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
         """Squared distances and rows of the ``fetch`` nearest allowed entries.
@@ -343,16 +346,12 @@ class DescriptorDatabase:
         return found if found is not None else self._exact.search(flat, q, fetch, allowed)
 
     # ----------------------------------------------------------------------------- copies and sizes
-    def _settings(self) -> dict[str, Any]:
-        return dict(
-            exclude_recent_s=self.exclude_recent_s, exclude_recent_frames=self.exclude_recent_frames,
-            model_sha256=self.model_sha256, backend=self.backend_name, sensor=self.sensor,
-            nlist=self.nlist, nprobe=self.nprobe, hnsw_m=self.hnsw_m, ef_search=self.ef_search,
-        )
-
     def with_index(self, index: str) -> DescriptorDatabase:
         """A copy of this database's entries in an index of another type."""
-        out = DescriptorDatabase(self.dim, index=index, exact_stages=self.exact_stages, **self._settings())
+        out = DescriptorDatabase(
+            self.dim, index, self.exclude_recent_s, self.exclude_recent_frames, self.model_sha256, self.backend_name,
+            self.sensor, self.nlist, self.nprobe, self.hnsw_m, self.ef_search, exact_stages=self.exact_stages,
+        )
         n = len(self)
         if n:
             with threads(n):
@@ -385,11 +384,9 @@ class DescriptorDatabase:
             "descriptor": self.backend_name,
             "sensor": self.sensor,
             "dim": self.dim,
-            "count": len(self),
-            "next_keyframe_id": self.next_keyframe_id,
             "exclude_recent_s": self.exclude_recent_s,
             "exclude_recent_frames": self.exclude_recent_frames,
-            "signature_len": self.signature_len,
+            **self._store.header_fields(),
             **self._index.header_fields(),
         }
         fileformat.write_atomic(target, fields, {**self._store.file_arrays(), **self._index.file_arrays()})
@@ -419,7 +416,7 @@ class DescriptorDatabase:
         path = Path(path)
         header, payload = fileformat.check_file(path, expected_model_sha256, expected_backend, expected_dim, True)
         try:
-            db = cls._from_parts(header, payload, exact_stages)
+            db = _from_file(cls, header, payload, exact_stages)
         except (KeyError, TypeError, ValueError, RuntimeError) as err:
             raise DatabaseError(f"{path} is not a usable database: {err}") from err
         if exclude_recent_s is not None:
@@ -429,29 +426,31 @@ class DescriptorDatabase:
         db._file.remember(path)
         return db
 
-    @classmethod
-    def _from_parts(cls, h: dict[str, Any], payload: bytes, exact_stages: bool) -> DescriptorDatabase:
-        db = cls(
-            dim=int(h["dim"]), index=h["index"], exclude_recent_s=float(h["exclude_recent_s"]),
-            exclude_recent_frames=int(h["exclude_recent_frames"]), model_sha256=h["model_sha256"],
-            backend=h["descriptor"], sensor=h["sensor"], nlist=h["nlist"], nprobe=int(h["nprobe"]),
-            hnsw_m=int(h["hnsw_m"]), ef_search=int(h["ef_search"]), exact_stages=exact_stages,
-        )
-        arrays = fileformat.decode_arrays(h, payload)
-        n = int(h["count"])
-        ids, stamps = arrays["keyframe_ids"], arrays["stamps"]
-        if ids.shape != (n,) or stamps.shape != (n,):
-            raise ValueError(f"keyframe_ids/stamps shapes {ids.shape}/{stamps.shape} do not match count {n}")
-        if "faiss_index" in arrays:
-            db._index.restore(arrays["faiss_index"], n, h["trained_at"] if h["index"] == "ivf" else 0)
-        else:
-            x = arrays["descriptors"]
-            if x.shape != (n, db.dim):
-                raise ValueError(f"descriptors shape {x.shape} does not match ({n}, {db.dim})")
-            if n:
-                db._add_vectors(np.ascontiguousarray(x))
-        db._store.restore(arrays, n, h["signature_len"] if "signatures" in arrays else None, h["next_keyframe_id"])
-        return db
+
+def _from_file(cls: type[DescriptorDatabase], h: dict[str, Any], payload: bytes, exact_stages: bool) -> DescriptorDatabase:
+    """The database a checked file's header and payload describe (KeyError, TypeError or
+    ValueError where they do not fit together)."""
+    db = cls(
+        dim=int(h["dim"]), index=h["index"], exclude_recent_s=float(h["exclude_recent_s"]),
+        exclude_recent_frames=int(h["exclude_recent_frames"]), model_sha256=h["model_sha256"],
+        backend=h["descriptor"], sensor=h["sensor"], nlist=h["nlist"], nprobe=int(h["nprobe"]),
+        hnsw_m=int(h["hnsw_m"]), ef_search=int(h["ef_search"]), exact_stages=exact_stages,
+    )
+    arrays = fileformat.decode_arrays(h, payload)
+    n = int(h["count"])
+    ids, stamps = arrays["keyframe_ids"], arrays["stamps"]
+    if ids.shape != (n,) or stamps.shape != (n,):
+        raise ValueError(f"keyframe_ids/stamps shapes {ids.shape}/{stamps.shape} do not match count {n}")
+    if "faiss_index" in arrays:
+        db._index.restore(arrays["faiss_index"], n, h["trained_at"] if h["index"] == "ivf" else 0)
+    else:
+        x = arrays["descriptors"]
+        if x.shape != (n, db.dim):
+            raise ValueError(f"descriptors shape {x.shape} does not match ({n}, {db.dim})")
+        if n:
+            db._add_vectors(np.ascontiguousarray(x))
+    db._store.restore(arrays, n, h["signature_len"] if "signatures" in arrays else None, h["next_keyframe_id"])
+    return db
 
 
 def open_database(cfg: Any, backend: Any, log: Any = None) -> DescriptorDatabase:

@@ -174,7 +174,8 @@ def squared_distances(q: np.ndarray, xb: np.ndarray, rows: np.ndarray) -> np.nda
     q = np.ascontiguousarray(q, dtype=np.float32)
     ids = np.ascontiguousarray(rows, dtype=np.int64)
     out = np.empty(len(ids), np.float32)
-    faiss.fvec_L2sqr_by_idx(faiss.swig_ptr(out), faiss.swig_ptr(q), faiss.swig_ptr(xb), faiss.swig_ptr(ids), q.shape[0], 1, len(ids))
+    ptr = faiss.swig_ptr
+    faiss.fvec_L2sqr_by_idx(ptr(out), ptr(q), ptr(xb), ptr(ids), q.shape[0], 1, len(ids))
     return out
 
 

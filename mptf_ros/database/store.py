@@ -234,6 +234,9 @@ class EntryStore:
         out.next_keyframe_id = self.next_keyframe_id
         return out
 
+    def header_fields(self) -> dict[str, Any]:
+        return {"count": len(self), "next_keyframe_id": self.next_keyframe_id, "signature_len": self.signature_len}
+
     def file_arrays(self) -> dict[str, np.ndarray]:
         """The columns as saved, in file order (views, not copies)."""
         arrays: dict[str, np.ndarray] = {"keyframe_ids": self.ids.data, "stamps": self.stamps.data}
