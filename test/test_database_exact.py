@@ -49,7 +49,7 @@ def test_exact_search_through_int8_codes_matches_oracle(rng: np.random.Generator
         q = (src + noise * rng.standard_normal(d)).astype(np.float32)
         got = db.query(q, 1e9, k=5)
         assert [m.row for m in got] == oracle(x, stamps, q, 1e9, 5, 0.0, 50)
-        query = ExactQuery(q, vectors_of(flat, n), 5, db.allowed_rows(1e9))
+        query = ExactQuery(q, flat, 5, db.allowed_rows(1e9))
         proved += stages.int8.search(query) is not None
         proved_axes += stages.int8_axes.search(query) is not None
     if kind in ("near_duplicates", "collapsed"):
@@ -94,7 +94,7 @@ def test_exact_search_through_clusters_matches_oracle(rng: np.random.Generator, 
         for k in (1, 5):
             got = db.query(q, t, k=k)
             assert [m.row for m in got] == oracle(x, stamps, q, t, k, 5.0, 20)
-        answered += ball.search(ExactQuery(q, xb, 5, db.allowed_rows(t))) is not None
+        answered += ball.search(ExactQuery(q, db._index.flat_storage(), 5, db.allowed_rows(t))) is not None
     if kind == "revisited_places":
         assert answered >= 36
     else:

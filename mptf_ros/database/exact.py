@@ -19,7 +19,8 @@ A stage that answers under a quarter of the recent queries is skipped (and re-tr
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -32,21 +33,27 @@ __all__ = ["ExactQuery", "ExactSearch", "Stage", "BallPartition", "Int8Scan", "s
 
 @dataclass
 class ExactQuery:
-    """One exact query: the query vector, the index's vectors (a view), how many nearest rows
-    to return and which rows are allowed (a row count: a prefix; or a boolean row mask)."""
+    """One exact query: the query vector, the IndexFlatL2 searched, how many nearest rows to
+    return and which rows are allowed (a row count: a prefix; or a boolean row mask)."""
 
     q: np.ndarray
-    xb: np.ndarray
+    flat: Any
     fetch: int
     allowed: int | np.ndarray
-    _selector: tuple[Any, list[Any]] | None = field(default=None, repr=False)
+
+    @cached_property
+    def xb(self) -> np.ndarray:
+        """The index's vectors, a view (only the stages read them)."""
+        return vectors_of(self.flat, int(self.flat.ntotal))
+
+    @cached_property
+    def _selector(self) -> tuple[Any, list[Any]]:
+        return selector(self.allowed)
 
     @property
     def selector(self) -> Any:
         """The allowed rows as a FAISS ID selector, built on first use (a stage that answers
         from its own row lists never needs it)."""
-        if self._selector is None:
-            self._selector = selector(self.allowed)
         return self._selector[0]
 
 class Stage:
@@ -327,7 +334,7 @@ class ExactSearch:
     def search(self, flat: Any, q: np.ndarray, fetch: int, allowed: int | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Squared distances and rows of the ``fetch`` nearest allowed rows of the IndexFlatL2
         ``flat``, nearest first (ties by row), exactly as a plain scan gives them."""
-        query = ExactQuery(q, vectors_of(flat, int(flat.ntotal)), fetch, allowed)
+        query = ExactQuery(q, flat, fetch, allowed)
         for stage in self.stages:
             found = stage.search(query) if stage.worth_trying() else None
             if found is not None:
