@@ -18,6 +18,7 @@ the candidates and gives the yaw.
 
 from __future__ import annotations
 
+import logging
 import math
 from pathlib import Path
 from typing import Any, Protocol, Sequence
@@ -28,7 +29,8 @@ from mptf_ros import scan_context as sc
 from mptf_ros.pointcloud import Cloud
 from mptf_ros.projection import SensorConfig
 
-__all__ = ["Backend", "MptfBackend", "ScanContextBackend", "make_backend", "BackendError"]
+__all__ = ["Backend", "MptfBackend", "ScanContextBackend", "make_backend", "resolve_sensor", "backend_differs",
+           "BackendError"]
 
 
 class BackendError(ValueError):
@@ -112,7 +114,11 @@ class MptfBackend:
     default_distance_threshold = 0.8
 
     def __init__(self, model_path: str | Path, sensor: SensorConfig | None = None, device: str = "auto",
-                 signature_width: int = 360, cpu_threads: int = 0) -> None:
+                 signature_width: int = 360, cpu_threads: int = 0, device_pipeline: bool | None = None,
+                 precision: str = "fp32") -> None:
+        """``device_pipeline``: project on the model's device with torch (``model.device``); the
+        default (None) does so on CUDA only, so the CPU keeps the numpy views. ``precision``
+        (fp32 | bf16 | fp16) applies to that pipeline, within ``device.PRECISION_TOLERANCE``."""
         import torch
 
         from mptf_ros.model import load_model
@@ -138,6 +144,14 @@ class MptfBackend:
         if isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold > 0:
             self.default_distance_threshold = float(threshold)
         self._check_forward(path)
+        self._device_path: Any = None
+        if device_pipeline if device_pipeline is not None else torch.device(dev).type == "cuda":
+            from mptf_ros.model.device import DeviceError, DevicePipeline
+
+            try:
+                self._device_path = DevicePipeline(self.model, self.signature_width, precision=precision)
+            except DeviceError as err:
+                self._leave_device(err)
 
     def _check_forward(self, path: Path) -> None:
         """One forward pass on a fixed synthetic input at start: a file whose network gives
@@ -154,14 +168,40 @@ class MptfBackend:
             raise BackendError(f"model {path} gives a non-finite or misshapen descriptor {desc.shape} on a synthetic "
                                "input (broken weights?): refusing it")
 
-    def project(self, cloud: Cloud) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _leave_device(self, err: Exception) -> None:
+        """After a device failure: one log line, then the CPU path (numpy views, CPU model) for
+        the rest of the run."""
+        from mptf_ros.model import load_model
+
+        logging.getLogger(__name__).error("mptf back end on %s: %s; running on the CPU from now on", self.device, err)
+        self._device_path = None
+        self.model = load_model(self.model_path, "cpu", sensor=self.sensor)
+        self.device = "cpu"
+
+    def project(self, cloud: Cloud) -> Any:
+        if self._device_path is not None:
+            from mptf_ros.model.device import DeviceError
+
+            try:
+                return self._device_path.project(cloud)
+            except DeviceError as err:
+                self._leave_device(err)
         from mptf_ros.projection import azimuth_signature, input_views
 
         riv, bev = input_views(cloud.xyz, cloud.intensity, self.sensor, bev=self.model.config.bev)
         sig = azimuth_signature(cloud.xyz, self.sensor, width=self.signature_width)
         return riv, bev, sig
 
-    def embed(self, inputs: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    def embed(self, inputs: Any) -> tuple[np.ndarray, np.ndarray]:
+        from mptf_ros.model.device import DeviceError, DeviceInputs
+
+        if isinstance(inputs, DeviceInputs):
+            if self._device_path is not None:
+                try:
+                    return self._device_path.embed(inputs)
+                except DeviceError as err:
+                    self._leave_device(err)
+            return self.embed(self.project(inputs.cloud))  # the CPU path, from the cloud
         riv, bev, sig = inputs
         desc = np.asarray(self.model(riv, bev), dtype=np.float32).reshape(-1)
         return desc, sig
@@ -193,22 +233,103 @@ def _pick_device(device: str) -> str:
 
 def make_backend(config: Any) -> Backend:
     """The back end named by ``config.descriptor`` (a ``RecognizerConfig`` or any object with
-    ``descriptor``, ``sensor``, ``model_path``, ``device``). ``model_path`` empty = the shipped
-    model. Raises :class:`BackendError` with one clear line when it cannot be built."""
-    name = config.descriptor
-    sensor = SensorConfig.preset(config.sensor) if isinstance(config.sensor, str) else config.sensor
-    if name == "scan_context":
-        return ScanContextBackend(sensor)
-    if name == "mptf":
-        from mptf_ros.config import shipped_model_candidates, shipped_model_path
+    ``descriptor``, ``sensor``, ``model_path``, ``device``). Raises :class:`BackendError` with
+    one clear line when it cannot be built.
 
-        path = Path(config.model_path) if config.model_path else shipped_model_path()
-        if not config.model_path and not path.is_file():
-            looked = ", ".join(str(p) for p in shipped_model_candidates())
-            raise BackendError(
-                f"the shipped model {path.name} is not installed (looked in {looked}); "
-                "set model_path to a TorchScript model or use descriptor scan_context"
-            )
-        return MptfBackend(path, sensor=sensor, device=getattr(config, "device", "auto"),
-                           cpu_threads=int(getattr(config, "cpu_threads", 0)))
+    ``mptf``: ``model_path`` empty = the shipped model that fits ``sensor`` (the default one
+    for ``auto``); the projections use the model's own geometry, and a ``sensor`` preset
+    whose geometry does not fit it (rows, field of view: ``sensor_detect.check_model_fits``)
+    is refused. ``scan_context``: the preset's range limits (``auto``: the nuScenes preset's,
+    until :func:`resolve_sensor` has seen the clouds).
+    """
+    name = config.descriptor
+    wanted = None if config.sensor == "auto" else (
+        SensorConfig.preset(config.sensor) if isinstance(config.sensor, str) else config.sensor)
+    if name == "scan_context":
+        return ScanContextBackend(wanted or SensorConfig.nuscenes())
+    if name == "mptf":
+        path = Path(config.model_path) if config.model_path else _shipped_model_for(wanted)
+        if not path.is_file():
+            raise BackendError(f"model file {path} not found (set model_path, or use descriptor scan_context)")
+        backend = MptfBackend(path, sensor=None, device=getattr(config, "device", "auto"),
+                              cpu_threads=int(getattr(config, "cpu_threads", 0)))
+        if wanted is not None:
+            from mptf_ros.sensor_detect import check_model_fits
+
+            misfit = check_model_fits(backend.sensor, wanted)
+            if misfit:
+                raise BackendError(f"model {path} does not fit sensor {wanted.name}: {misfit}")
+        return backend
     raise BackendError(f"unknown descriptor {name!r}; choose mptf or scan_context")
+
+
+def _shipped_model_for(sensor: SensorConfig | None) -> Path:
+    """The shipped model whose geometry fits ``sensor`` (the default model when ``None``)."""
+    from mptf_ros.config import shipped_model_candidates, shipped_model_path, shipped_models
+    from mptf_ros.model.export import ModelFileError, read_model_sensor
+    from mptf_ros.sensor_detect import check_model_fits
+
+    models = shipped_models()
+    if not models:
+        looked = ", ".join(str(p) for p in shipped_model_candidates())
+        raise BackendError(f"the shipped model {shipped_model_path().name} is not installed (looked in {looked}); "
+                           "set model_path to a TorchScript model or use descriptor scan_context")
+    if sensor is None:
+        return models[0]
+    fitting = []
+    for path in models:
+        try:
+            if check_model_fits(read_model_sensor(path), sensor) is None:
+                fitting.append(path)
+        except ModelFileError:
+            continue
+    if not fitting:
+        names = ", ".join(f"{p.name} ({read_model_sensor(p).name})" for p in models)
+        raise BackendError(f"no shipped model fits sensor {sensor.name} (shipped: {names}): train one (mptf train) and "
+                           "set model_path, or use descriptor scan_context")
+    return fitting[0]
+
+
+def backend_differs(backend: Backend, config: Any) -> bool:
+    """Whether ``make_backend(config)`` would build something else than ``backend`` (another
+    model file, other range limits): after :func:`resolve_sensor`, a rebuild is needed only then."""
+    if backend.name != config.descriptor:
+        return True
+    wanted = None if config.sensor == "auto" else SensorConfig.preset(config.sensor)
+    if isinstance(backend, MptfBackend):
+        path = Path(config.model_path) if config.model_path else _shipped_model_for(wanted)
+        return path.resolve() != backend.model_path.resolve()
+    ranges = (wanted or SensorConfig.nuscenes()).min_range, (wanted or SensorConfig.nuscenes()).max_range
+    return ranges != (backend.sensor.min_range, backend.sensor.max_range)
+
+
+def resolve_sensor(config: Any, msgs: Sequence[Any]) -> tuple[Any, str]:
+    """The config to run on a stream whose first PointCloud2 messages are ``msgs``, and one
+    line saying what was detected and chosen.
+
+    ``sensor: auto`` becomes the detected preset (``sensor_detect``; with ``scan_context`` the
+    nuScenes preset's ranges when nothing fits). An explicit preset is checked against the
+    clouds: clouds that do not fit it are refused, so a mismatched projection never runs
+    silently. Raises :class:`BackendError` with one line.
+    """
+    from mptf_ros.sensor_detect import check_model_fits, detect_from_msgs
+
+    if config.descriptor == "mptf" and config.model_path and not Path(config.model_path).is_file():
+        raise BackendError(f"model file {config.model_path} not found (set model_path, or use descriptor scan_context)")
+    try:
+        found = detect_from_msgs(list(msgs), config.intensity_field or None)
+    except ValueError as err:
+        found, note = None, f"the sensor could not be told from the first clouds ({err})"
+    else:
+        note = f"sensor detected: {found.reason}"
+    if config.sensor == "auto":
+        if found is not None:
+            return config.replace(sensor=found.preset), note
+        if config.descriptor == "scan_context":
+            return config.replace(sensor="nuscenes"), f"{note}; Scan Context with the nuscenes preset's ranges"
+        raise BackendError(f"sensor: auto: {note}")
+    if found is not None and config.descriptor == "mptf":
+        misfit = check_model_fits(SensorConfig.preset(config.sensor), found.sensor)
+        if misfit:
+            raise BackendError(f"the clouds do not fit sensor {config.sensor} ({found.reason}): {misfit}")
+    return config, note

@@ -24,8 +24,11 @@ __all__ = [
     "flatten",
     "render_yaml",
     "parameter_help",
+    "parameter_table",
+    "launch_overrides",
     "shipped_model_path",
     "shipped_model_candidates",
+    "shipped_models",
     "SHIPPED_MODEL_NAME",
     "DESCRIPTORS",
     "MODES",
@@ -34,14 +37,17 @@ __all__ = [
 DESCRIPTORS = ("mptf", "scan_context")
 MODES = ("mapping", "localization")
 INDEXES = ("flat", "ivf", "hnsw")
-SENSORS = ("nuscenes", "kitti", "nclt")
+#: ``auto`` and the presets of ``projection.SENSOR_PRESETS`` (kept here as names: the schema
+#: imports nothing heavy; a test checks both lists agree).
+SENSORS = ("auto", "nuscenes", "kitti", "nclt", "vlp16", "vlp32c", "hdl32e", "hdl64e", "os0_32", "os0_64", "os0_128",
+           "os1_32", "os1_64", "os1_128", "os2_32", "os2_64", "os2_128", "pandar_xt32", "pandar64")
 OVERFLOW_POLICIES = ("drop", "publish_unverified")
 SHIPPED_MODEL_NAME = "mptf_synthetic.pt"
 # Verification defaults chosen on the synthetic drives (README, "Verification").
 COARSE_ITERATIONS = 20
 COARSE_MIN_FITNESS = 0.5
 FINE_ITERATIONS = 10
-MIN_CONSTRAINT = 1.0
+MIN_CONSTRAINT = 8.0
 #: ROS graph names: tokens of letters, digits and underscores (not starting with a digit),
 #: joined by single slashes; ``~`` for private names.
 _TOPIC_RE = re.compile(r"^(~/|/)?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
@@ -117,7 +123,9 @@ class RecognizerConfig:
         "LiDAR pose = odometry pose * this; candidate poses are given in the base frame", check="pose6",
     )
     intensity_field: str = _f("intensity", "PointCloud2 field read as intensity (Ouster: reflectivity); empty: geometry only")
-    sensor: str = _f("nuscenes", "sensor preset of the projections: nuscenes | kitti | nclt", choices=SENSORS)
+    sensor: str = _f("auto", "sensor preset (see README, Sensor presets); auto: detected from the first clouds "
+                     "(rings, elevations, intensity range), and with mptf the shipped model that fits it",
+                     choices=SENSORS)
     min_points: int = _f(1000, "clouds with fewer points within the sensor's range are skipped and counted, never inserted",
                          low=0, high=10_000_000)
     min_extent: float = _f(5.0, "metres; a cloud whose points (90th percentile of the horizontal range) do not reach this "
@@ -137,7 +145,7 @@ class RecognizerConfig:
     mode: str = _f("mapping", "mapping: query, then insert | localization: query the loaded database only", choices=MODES)
     top_k: int = _f(5, "candidates per keyframe at most, best first", low=1, high=100)
     distance_threshold: float = _f(
-        -1.0, "accept a match under this descriptor distance; negative: the back end's default", low=-1e9, high=1e9
+        -1.0, "accept a match under this descriptor distance; negative: the back end's default"
     )
     exclude_recent_s: float = _f(30.0, "seconds; entries newer than this before the query are not matched",
                                  low=0.0, high=1e9)
@@ -327,23 +335,79 @@ def parameter_help() -> dict[str, str]:
     return out
 
 
-def shipped_model_candidates() -> list[Path]:
-    """Where the shipped model may live, in lookup order: the checkout's ``models/`` (a
-    ``pip install -e``), ``share/mptf_ros/models`` of a colcon install (via
-    ament_index_python when available), ``sys.prefix/share/mptf_ros/models`` (a plain pip
-    install with data files)."""
-    candidates = [Path(__file__).resolve().parents[1] / "models" / SHIPPED_MODEL_NAME]
+def launch_overrides(defaults: RecognizerConfig, given: Any) -> dict[str, Any]:
+    """The parameters a launch file forwards: those of ``defaults`` (flattened names) found in
+    ``given`` (``context.launch_configurations``: the strings given on the command line),
+    typed like their defaults. Parameters not given are left to the params file."""
+    import yaml
+
+    out: dict[str, Any] = {}
+    for name, default in flatten(defaults).items():
+        if name not in given:
+            continue
+        text = str(given[name])
+        if isinstance(default, str):
+            out[name] = text
+            continue
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError as err:
+            raise ValueError(f"launch argument {name}:={text} is not a value: {err}") from err
+        if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if isinstance(default, list) and isinstance(value, list):
+            value = [float(v) if isinstance(v, int) and not isinstance(v, bool) else v for v in value]
+        out[name] = value
+    config_from_dict({**flatten(defaults), **out})  # refused here with the schema's one line
+    return out
+
+
+def parameter_table() -> str:
+    """The README's parameter table (markdown): name, type, default, accepted values, meaning,
+    generated from the schema so the README cannot drift from it (a test compares them)."""
+    rows = ["| parameter | type | default | accepted | meaning |", "| --- | --- | --- | --- | --- |"]
+    for section, prefix in ((RecognizerConfig(), ""), (RecognizerConfig().verification, "verification.")):
+        for f in fields(section):
+            value = getattr(section, f.name)
+            if is_dataclass(value):
+                continue
+            kind = ("bool" if isinstance(value, bool) else "int" if isinstance(value, int) else "double"
+                    if isinstance(value, float) else "double[6]" if isinstance(value, list) else "string")
+            meta = f.metadata
+            if meta.get("choices"):
+                accepted = " \\| ".join(meta["choices"])
+            elif meta.get("low") is not None:
+                accepted = f"{meta['low']:g} .. {meta['high']:g}"
+            else:
+                accepted = {"topic": "a topic name", "topic_or_empty": "a topic name or empty", "device": "auto, cpu, cuda[:N]",
+                            "pose6": "6 finite numbers"}.get(meta.get("check") or "", "")
+            default = _yaml_value(value) if not isinstance(value, str) or value else '""'
+            help_text = meta["help"].replace("|", "\\|") + (" (node only)" if meta.get("node_only") else "")
+            rows.append(f"| `{prefix}{f.name}` | {kind} | `{default}` | {accepted} | {help_text} |")
+    return "\n".join(rows) + "\n"
+
+
+def _model_folders() -> list[Path]:
+    """Where shipped models may live, in lookup order: the checkout's ``models/`` (a ``pip
+    install -e``), ``share/mptf_ros/models`` of a colcon install (via ament_index_python when
+    available), ``sys.prefix/share/mptf_ros/models`` (a plain pip install with data files)."""
+    folders = [Path(__file__).resolve().parents[1] / "models"]
     try:
         from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 
         try:
-            candidates.append(Path(get_package_share_directory("mptf_ros")) / "models" / SHIPPED_MODEL_NAME)
+            folders.append(Path(get_package_share_directory("mptf_ros")) / "models")
         except (PackageNotFoundError, LookupError, OSError, ValueError):
             pass  # not installed by colcon, or AMENT_PREFIX_PATH unset
     except ImportError:
         pass
-    candidates.append(Path(sys.prefix) / "share" / "mptf_ros" / "models" / SHIPPED_MODEL_NAME)
-    return list(dict.fromkeys(candidates))
+    folders.append(Path(sys.prefix) / "share" / "mptf_ros" / "models")
+    return list(dict.fromkeys(folders))
+
+
+def shipped_model_candidates() -> list[Path]:
+    """Where the default shipped model (:data:`SHIPPED_MODEL_NAME`) may live, in lookup order."""
+    return [folder / SHIPPED_MODEL_NAME for folder in _model_folders()]
 
 
 def shipped_model_path() -> Path:
@@ -354,6 +418,16 @@ def shipped_model_path() -> Path:
         if path.is_file():
             return path
     return next((p for p in candidates if p.parent.is_dir()), candidates[0])
+
+
+def shipped_models() -> list[Path]:
+    """Every shipped model file (``*.pt`` of the first models folder that has any), the
+    default one first."""
+    for folder in _model_folders():
+        found = sorted(folder.glob("*.pt"), key=lambda p: (p.name != SHIPPED_MODEL_NAME, p.name))
+        if found:
+            return found
+    return []
 
 
 def _yaml_value(value: Any) -> str:

@@ -239,7 +239,7 @@ def test_node_end_to_end(ros_env: dict[str, str], tmp_path: Path, drive) -> None
             peer.publish(later, pose)
             time.sleep(0.1)
         wait_for(lambda: peer.count("cands") > before and peer.diag_value("clouds") == 6, 60,
-                 "the restarted node's candidates", proc)
+                 "the restarted node's candidates", proc, peer.diag_state)
         new = decode(peer.got["cands"][before])[0]
         assert int(new.query_id) >= keyframes and frame_of[round(new.match_stamp, 3)] % lap < 12
         assert math.isnan(new.fitness)  # map clouds are not kept across restarts: no GICP for them
@@ -264,6 +264,20 @@ def test_missing_model_stops_the_node_with_one_line(ros_env: dict[str, str], tmp
     proc = start_node(ros_env, descriptor="mptf", model_path=str(broken))
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 1 and "cannot load model" in out and len(out.strip().splitlines()) == 1, out
+    # a model file that loads but whose network gives NaN used to be accepted; every cloud failed
+    import torch
+
+    from mptf_ros.model import ModelConfig, MPTFNet, export_torchscript
+    from mptf_ros.projection import SensorConfig
+
+    net = MPTFNet(ModelConfig.small()).eval()
+    with torch.no_grad():
+        next(net.parameters()).fill_(float("nan"))
+    nan_model = tmp_path / "nan.pt"
+    export_torchscript(net, nan_model, SensorConfig.nuscenes())
+    proc = start_node(ros_env, descriptor="mptf", model_path=str(nan_model))
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 1 and "non-finite" in out and len(out.strip().splitlines()) == 1, out
 
 
 def wait_handled(peer: Peer, n: int, proc: subprocess.Popen, timeout: float = 60.0) -> None:
@@ -391,3 +405,66 @@ def test_a_fifo_as_database_path_is_refused_at_start(ros_env: dict[str, str], tm
     proc = start_node(ros_env, descriptor="scan_context", database_path=str(fifo))
     out, _ = proc.communicate(timeout=60)  # used to hang here, reading the FIFO
     assert proc.returncode == 1 and "is a FIFO, not a regular file" in out and len(out.strip().splitlines()) == 1, out
+
+
+def test_live_node_keeps_up_with_the_shipped_model(ros_env: dict[str, str], tmp_path: Path) -> None:
+    """The shipped model with verification on, fed a short synthetic drive at 10 Hz over DDS
+    (every cloud a keyframe): the node keeps up (the README's figure is the long drive of
+    `mptf bench live`), and finds what an offline replay of the same bag finds."""
+    from mptf_ros.cli.replay import demo_frames
+    from mptf_ros.config import RecognizerConfig, shipped_model_path
+    from mptf_ros.projection import SensorConfig
+    from mptf_ros.replay import replay
+    from mptf_ros.ros.live_bench import run_live_bench
+    from mptf_ros.world import write_rosbag
+
+    if not shipped_model_path().is_file():
+        pytest.skip("the shipped model is not in this checkout")
+    bag = tmp_path / "drive"
+    write_rosbag(bag, demo_frames(200), SensorConfig.nuscenes())  # 0.5 s apart: rate 5 is 10 Hz
+    cfg = RecognizerConfig(cpu_threads=1)
+    offline = replay(bag, cfg, progress=False).summary["evaluation"]
+    live = run_live_bench(bag, cfg, rate=5.0, echo=lambda line: None)
+    ev = live["evaluation"]
+    assert offline["recall"] > 0.3 and offline["precision"] == 1.0
+    assert live["dropped_share"] < 0.05, live
+    assert ev["precision"] == 1.0 and ev["recall"] >= offline["recall"] - 0.1, (live, offline)
+
+
+def test_the_first_cloud_settles_the_sensor(ros_env: dict[str, str]) -> None:
+    """sensor: auto detects the preset from the first cloud and says so; an explicit preset
+    the clouds do not fit stops the node with one line instead of projecting them wrongly."""
+    from conftest import real_scan_path
+    from mptf_ros.pointcloud import load_scan
+    from mptf_ros.ros.conversions import cloud_to_msg
+
+    kitti = load_scan(real_scan_path("kitti"), "kitti")
+    msg = cloud_to_msg(kitti.xyz, kitti.intensity, 1_000_000_000)
+
+    def until(cond: Callable[[], bool], proc: subprocess.Popen) -> None:
+        """Publish the cloud again every second until ``cond`` (best effort: one may be lost)."""
+        deadline = time.monotonic() + 60
+        while not cond() and proc.poll() is None and time.monotonic() < deadline:
+            peer.clouds.publish(msg)
+            for _ in range(50):
+                if cond() or proc.poll() is not None:
+                    break
+                time.sleep(0.02)
+
+    peer = Peer()
+    proc = start_node(ros_env, descriptor="scan_context")
+    try:
+        wait_for(lambda: peer.clouds.get_subscription_count() > 0, 60, "the node's subscription", proc)
+        until(lambda: peer.diag_value("clouds") >= 1, proc)
+        out = stop_node(proc)
+        assert proc.returncode == 0 and "sensor detected" in out and "-> kitti" in out, out
+        proc = start_node(ros_env, descriptor="mptf", sensor="nuscenes", cpu_threads=1)
+        wait_for(lambda: peer.clouds.get_subscription_count() > 0, 60, "the node's subscription", proc)
+        until(lambda: False, proc)  # until the node exits
+        out, _ = proc.communicate(timeout=60)
+        assert proc.returncode == 1, out
+        assert "place_recognizer: the clouds do not fit sensor nuscenes" in out and "-> kitti" in out, out
+    finally:
+        if proc.poll() is None:
+            stop_node(proc)
+        peer.close()

@@ -28,12 +28,14 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
+from mptf_ros.backends import BackendError, backend_differs, resolve_sensor
 from mptf_ros.config import RecognizerConfig, config_from_dict, flatten, parameter_help
 from mptf_ros.live import LivePipeline
 from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.pointcloud import Cloud, cloud_from_msg
-from mptf_ros.poses import PoseBuffer, pose_from_xyzrpy
+from mptf_ros.poses import PoseBuffer, pose_from_xyzrpy, pose_of_msg, stamp_ns
 from mptf_ros.recognizer import Keyframe, PlaceRecognizer
+from mptf_ros import sensor_detect
 from mptf_ros.ros import conversions as conv
 
 __all__ = ["PlaceRecognizerNode", "main", "OUTPUT_QOS"]
@@ -58,6 +60,7 @@ class PlaceRecognizerNode(Node):
         self.cfg = self._read_parameters()
         self._warn_unknown_parameters()
         self.recognizer = PlaceRecognizer.from_config(self.cfg, log=self.get_logger().info)
+        sensor_detect.preload()  # the first cloud's sensor check must not wait for imports
         self.lidar_to_base = pose_from_xyzrpy(self.cfg.lidar_to_base)
         self.counters = {"odom_refused": 0, "no_pose": 0, "published": 0, "saves": 0, "save_failures": 0}
         self._odom_lock = threading.Lock()
@@ -71,6 +74,8 @@ class PlaceRecognizerNode(Node):
         self._problem_seen: dict[str, float] = {}
         self._stopping = threading.Event()
         self._inserted = 0
+        self._sensor_settled = False
+        self._fatal: str | None = None
 
         self.pub = self.create_publisher(Float64MultiArray, "/mptf/loop_candidates", OUTPUT_QOS)
         self.pub_lio = (self.create_publisher(Float64MultiArray, "lio_loop/loop_closure_detection", OUTPUT_QOS)
@@ -130,23 +135,46 @@ class PlaceRecognizerNode(Node):
     def _load(self, msg: PointCloud2) -> tuple[Cloud, np.ndarray | None, None]:
         """Decode a cloud and find its pose (the pipeline's describe thread)."""
         cloud = cloud_from_msg(msg, self.cfg.intensity_field or None)
+        if not self._sensor_settled:
+            self._settle_sensor(msg)
         pose = self._pose_for(cloud.stamp_s) if self.cfg.odom_topic else None
         return cloud, pose, None
 
+    def _settle_sensor(self, msg: PointCloud2) -> None:
+        """On the first cloud: detect the sensor (``sensor: auto``) or check the configured
+        preset against it, and rebuild the recognizer when the detected preset asks for
+        another model or range limits. Clouds that fit neither stop the node with one line."""
+        self._sensor_settled = True
+        try:
+            cfg, note = resolve_sensor(self.cfg, [msg])
+        except BackendError as err:
+            self._fatal = str(err)
+            self.get_logger().error(self._fatal)
+            rclpy.try_shutdown()  # spin returns; main exits with status 1
+            raise
+        self.get_logger().info(note)
+        if backend_differs(self.recognizer.backend, cfg):
+            rebuilt = PlaceRecognizer.from_config(cfg, log=self.get_logger().info)
+            old, self.recognizer, self.pipeline.recognizer = self.recognizer, rebuilt, rebuilt
+            old.close()
+            self.get_logger().info(f"sensor {cfg.sensor}: {rebuilt.backend.name} back end with the "
+                                   f"{rebuilt.backend.sensor.name} projection geometry")
+        self.cfg = cfg
+
     def _on_odom(self, msg: Odometry) -> None:
         try:
-            pose = conv.pose_of_odometry(msg) @ self.lidar_to_base
+            pose = pose_of_msg(msg) @ self.lidar_to_base
         except ValueError as err:  # a quaternion without a direction
             pose, reason = None, str(err)
         else:
             reason = "pose contains NaN or inf"
         if pose is None or not np.all(np.isfinite(pose)):
             self.counters["odom_refused"] += 1
-            self._warn(f"refusing an odometry message at {conv.stamp_ns(msg.header) * 1e-9:.3f} s: {reason}")
+            self._warn(f"refusing an odometry message at {stamp_ns(msg.header) * 1e-9:.3f} s: {reason}")
             return
         self._odom_frame = msg.header.frame_id or self._odom_frame
         with self._odom_lock:
-            self._poses.add(conv.stamp_ns(msg.header) * 1e-9, pose)
+            self._poses.add(stamp_ns(msg.header) * 1e-9, pose)
 
     def _pose_for(self, stamp: float) -> np.ndarray | None:
         """The odometry pose at ``stamp``, waiting briefly for odometry that lags the cloud."""
@@ -238,11 +266,15 @@ class PlaceRecognizerNode(Node):
             "clouds": s.clouds, "keyframes": s.keyframes, "skipped_sparse": s.skipped_sparse,
             "skipped_degenerate": s.skipped_degenerate, "candidates": s.candidates,
             "rejected_by_verification": s.rejected_by_verification,
-            "rejected_degenerate_registration": s.rejected_degenerate_registration,
+            "rejected_degenerate_registration": s.rejected_degenerate_registration, "unverified": s.unverified,
             "verification_queue": self.pipeline.queue_length, "verification_queue_peak": p.queue_peak,
             "verification_dropped": p.verification_dropped, "published_unverified": p.published_unverified,
             "database_size": len(self.recognizer.database), "descriptor": self.recognizer.backend.name,
         }
+        verifier = self.recognizer.verifier
+        if verifier is not None:
+            values["clouds_evicted"] = verifier.store.evicted
+            values["prepared_misses"] = verifier.prepared_misses
         for key, ms in p.latency_summary().items():
             values[key] = math.nan if ms is None else float(ms)
         for step, ms in s.last_ms.items():
@@ -307,6 +339,9 @@ def main(args: list[str] | None = None) -> None:
         saved = node.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
+    if node._fatal is not None:
+        print(f"place_recognizer: {node._fatal}", file=sys.stderr, flush=True)
+        raise SystemExit(1)
     if not saved:
         raise SystemExit(1)
 
