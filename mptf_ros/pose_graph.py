@@ -109,6 +109,8 @@ class PoseGraph:
             threshold on the whitened loop residual.
         incremental: keep an iSAM2 instance and update it on ``optimize()`` (the node's mode).
         max_iterations: iterations of the batch optimiser / extra iSAM2 updates per ``optimize``.
+        chain_prior_sigmas: (translation m, rotation rad) of the weak prior on the first key
+            of a further odometry chain (``add_odometry(..., new_chain_at=...)``).
     """
 
     def __init__(
@@ -119,6 +121,7 @@ class PoseGraph:
         robust_param: float = 1.0,
         incremental: bool = False,
         max_iterations: int = 100,
+        chain_prior_sigmas: tuple[float, float] = (10.0, 0.3),
     ) -> None:
         import gtsam
 
@@ -129,7 +132,8 @@ class PoseGraph:
             raise ValueError("GNC is a batch method: use robust='gnc' with incremental=False")
         if robust_param <= 0 or max_iterations < 1:
             raise ValueError("robust_param must be positive and max_iterations >= 1")
-        for name, pair in (("odometry_sigmas", odometry_sigmas), ("loop_sigmas", loop_sigmas)):
+        for name, pair in (("odometry_sigmas", odometry_sigmas), ("loop_sigmas", loop_sigmas),
+                           ("chain_prior_sigmas", chain_prior_sigmas)):
             if len(pair) != 2 or min(pair) <= 0:
                 raise ValueError(f"{name} must be two positive numbers (translation m, rotation rad), got {pair}")
         self.robust = robust
@@ -139,6 +143,7 @@ class PoseGraph:
         self._odom_noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(*odometry_sigmas))
         self._loop_base = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(*loop_sigmas))
         self._prior_noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(1e-6, 1e-6))
+        self._chain_prior_noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(*chain_prior_sigmas))
         self._loop_noise = self._robust_noise()
         self._graph = gtsam.NonlinearFactorGraph()  # every factor (batch mode, GNC)
         self._pending = gtsam.NonlinearFactorGraph()  # not yet given to iSAM2
@@ -165,7 +170,7 @@ class PoseGraph:
         if unknown:
             raise ValueError(f"unknown pose graph settings {sorted(unknown)}; known: {sorted(known)}")
         args = dict(config)
-        for key in ("odometry_sigmas", "loop_sigmas"):
+        for key in ("odometry_sigmas", "loop_sigmas", "chain_prior_sigmas"):
             if key in args:
                 args[key] = tuple(args[key])
         return cls(**args)
@@ -206,8 +211,13 @@ class PoseGraph:
         """The absolute odometry pose given for ``key``."""
         return self._odometry[int(key)].copy()
 
-    def add_odometry(self, key: int, pose_4x4: np.ndarray) -> None:
-        """Add keyframe ``key`` at its absolute odometry pose; chain it to the previous keyframe."""
+    def add_odometry(self, key: int, pose_4x4: np.ndarray, new_chain_at: np.ndarray | None = None) -> None:
+        """Add keyframe ``key`` at its absolute odometry pose; chain it to the previous keyframe.
+
+        ``new_chain_at``: ``key`` starts a new odometry chain (another session, in its own
+        odometry frame) instead, its initial estimate this map pose under a weak prior
+        (``chain_prior_sigmas``); loop factors tie the chain to the others.
+        """
         import gtsam
 
         key = int(key)
@@ -217,8 +227,13 @@ class PoseGraph:
             raise ValueError(f"keyframe {key} was already added")
         T = _check_pose(pose_4x4, f"odometry pose of keyframe {key}")
         if not self._order:
+            if new_chain_at is not None:
+                raise ValueError("the first keyframe is fixed at its odometry pose: it cannot start a new chain")
             self._add_factor(gtsam.PriorFactorPose3(key, _pose3(T), self._prior_noise), inlier=True)
             guess = _pose3(T)
+        elif new_chain_at is not None:
+            guess = _pose3(_check_pose(new_chain_at, f"new chain start of keyframe {key}"))
+            self._add_factor(gtsam.PriorFactorPose3(key, guess, self._chain_prior_noise), inlier=True)
         else:
             prev = self._order[-1]
             rel = _pose3(np.linalg.inv(self._odometry[prev]) @ T)

@@ -16,6 +16,7 @@ app = typer.Typer(
         "train, evaluate, export and benchmark.\n\n"
         "Examples:\n\n"
         "  mptf show ../shared/data/nuscenes/scan.pcd.bin --format nuscenes --out views.png\n\n"
+        "  mptf slam drive.mcap --out slam_out\n\n"
         "  mptf bench preprocess"
     ),
     no_args_is_help=True,
@@ -30,6 +31,7 @@ COMMAND_MODULES = [
     "mptf_ros.cli.database",
     "mptf_ros.cli.world",
     "mptf_ros.cli.replay",
+    "mptf_ros.cli.slam",
     "mptf_ros.cli.train",
     "mptf_ros.cli.model",
 ]

@@ -22,7 +22,9 @@ class SimFrame:
     """One simulated scan. ``xyz`` in the sensor frame (x forward, y left, z up), ``intensity`` in
     the preset's raw units, ``pose`` the exact LiDAR pose in the town frame (z up),
     ``odom_pose`` the same with odometry drift. ``ring`` (0 = top beam), ``time`` (s since the
-    sweep start) and ``kind`` (object kind hit, -1 ego roof) per point."""
+    sweep start, the column's firing time) and ``kind`` (object kind hit, -1 ego roof) per point.
+    ``motion_distortion``: the points are raw (each in the frame of its firing time), else
+    every point is exact in the frame of ``pose``."""
 
     index: int
     stamp_ns: int
@@ -35,6 +37,7 @@ class SimFrame:
     ring: np.ndarray | None = None
     time: np.ndarray | None = None
     kind: np.ndarray | None = None
+    motion_distortion: bool = False
 
     @property
     def stamp_s(self) -> float:
@@ -97,7 +100,7 @@ def simulate_drive(town: Town, sensor: str = "nuscenes", frames: int = 100, sess
         out.append(SimFrame(
             index=k, stamp_ns=t0 + int(round(times[k] * 1e9)), xyz=sc.xyz, intensity=sc.intensity,
             pose=poses[k], odom_pose=odom[k], session=session, sensor=sensor,
-            ring=sc.ring, time=sc.time, kind=sc.kind,
+            ring=sc.ring, time=sc.time, kind=sc.kind, motion_distortion=motion_distortion,
         ))
         if progress is not None:
             progress(1)  # type: ignore[operator]

@@ -5,7 +5,8 @@ KITTI: ``velodyne/NNNNNN.bin`` (float32 x, y, z, intensity in the preset's raw u
 since the first frame), ``calib.txt`` (``Tr`` identity, so the poses are already LiDAR poses),
 ``sensor.yaml`` (``preset`` and the ``SensorConfig`` fields).
 rosbag2: ``/points`` (PointCloud2, nuScenes layout x y z intensity ring as float32 for the
-nuscenes preset, Velodyne XYZIRT otherwise), ``/odom`` (nav_msgs/Odometry with drift) and
+nuscenes preset, plus a float32 ``time`` with motion distortion; Velodyne XYZIRT otherwise,
+whose ``time`` is the firing time with motion distortion and 0 without), ``/odom`` (nav_msgs/Odometry with drift) and
 ``/ground_truth`` (exact), all stamped with the scan time.
 """
 
@@ -119,18 +120,24 @@ def _quat(R: np.ndarray) -> tuple[float, float, float, float]:
 def _cloud_fields(cfg: SensorConfig, f: SimFrame) -> tuple[list[tuple[str, int, int]], int, np.ndarray]:
     n = len(f.xyz)
     ring = f.ring if f.ring is not None else np.zeros(n, np.uint16)
+    # Raw sweeps carry each point's firing time (s since the stamp) so odometry can deskew them;
+    # a compensated sweep's points are all exact at the stamp: time 0.
+    time = f.time if f.motion_distortion and f.time is not None else np.zeros(n, np.float32)
     if cfg.name == "nuscenes":
-        dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<f4")])
+        names = ["x", "y", "z", "intensity", "ring"] + (["time"] if f.motion_distortion else [])
+        dt = np.dtype([(name, "<f4") for name in names])
         rec = np.empty(n, dt)
         rec["ring"] = ring
-        fields = [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7), ("ring", 16, 7)]
+        if f.motion_distortion:
+            rec["time"] = time
+        fields = [(name, 4 * i, 7) for i, name in enumerate(names)]
     else:
         dt = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "time"],
                        "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f4"],
                        "offsets": [0, 4, 8, 12, 16, 18], "itemsize": 22})
         rec = np.empty(n, dt)
         rec["ring"] = ring
-        rec["time"] = f.time if f.time is not None else 0.0
+        rec["time"] = time
         fields = [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7), ("ring", 16, 4), ("time", 18, 7)]
     rec["x"], rec["y"], rec["z"] = f.xyz[:, 0], f.xyz[:, 1], f.xyz[:, 2]
     rec["intensity"] = f.intensity

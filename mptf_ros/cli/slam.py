@@ -1,0 +1,83 @@
+"""``mptf slam``: odometry (a bag topic or KISS-ICP), loop closures, a robust pose graph, a map."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from mptf_ros.slam import SlamSettings
+
+_DEFAULT = SlamSettings()
+
+
+def register(app: typer.Typer, bench: typer.Typer) -> None:
+    app.command(name="slam")(slam_cmd)
+
+
+def slam_cmd(
+    bags: list[Path] = typer.Argument(..., help="rosbag2 folders or files (.mcap, .db3) or ROS 1 .bag; several: sessions mapped into one graph"),
+    out: Path = typer.Option(Path("slam_out"), "--out", help="results folder (created)"),
+    odom_topic: Optional[str] = typer.Option(None, "--odom-topic", help="nav_msgs/Odometry topic; default: KISS-ICP odometry on the clouds"),
+    topic: Optional[str] = typer.Option(None, "--topic", help="PointCloud2 topic (default: the bag's only one)"),
+    gt_topic: Optional[str] = typer.Option(None, "--gt-topic", help="ground-truth Odometry topic (default: /ground_truth if present)"),
+    model: Optional[Path] = typer.Option(None, "--model", help="TorchScript MPTF model (implies --descriptor mptf)"),
+    descriptor: Optional[str] = typer.Option(None, "--descriptor", help="mptf | scan_context (default: the config's)"),
+    config: Optional[Path] = typer.Option(None, "--config", help="recognizer YAML config (config/place_recognizer.yaml or a results config.yaml)"),
+    sensor: Optional[str] = typer.Option(None, "--sensor", help="sensor preset: nuscenes | kitti | nclt"),
+    keyframe_distance: float = typer.Option(_DEFAULT.keyframe_distance, "--keyframe-distance", help="metres between keyframes (when the config sets none)"),
+    map_voxel: float = typer.Option(_DEFAULT.map_voxel, "--map-voxel", help="metres; voxel of map.ply"),
+    robust: str = typer.Option(_DEFAULT.robust, "--robust", help="loop factor kernel: cauchy | huber | geman_mcclure | tukey | gnc | none"),
+    session_loops: int = typer.Option(_DEFAULT.session_loops, "--session-loops", help="agreeing loops needed to place a further session"),
+    deskew: bool = typer.Option(_DEFAULT.deskew, "--deskew/--no-deskew", help="KISS-ICP: deskew with per-point times (time, t, timestamp)"),
+    threads: int = typer.Option(_DEFAULT.odometry_threads, "--threads", help="KISS-ICP threads; 0: all cores"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
+) -> None:
+    """Map a bag: odometry (--odom-topic, else KISS-ICP on the clouds), keyframes by distance,
+    verified loop closures from the place recognizer, a GTSAM pose graph under a robust kernel.
+    Writes odometry.tum, optimized.tum (and .kitti), loops.csv, map.ply, trajectory.png,
+    config.yaml and summary.json (evo APE/RPE against /ground_truth when the bag has it).
+
+    Examples:
+
+      mptf slam drive.mcap --out slam_out                      # KISS-ICP odometry, shipped model
+
+      mptf slam drive.mcap --odom-topic /odom --descriptor scan_context
+
+      mptf slam day1/ day2/ day3/ --out town_map                # three sessions, one map
+
+      evo_ape tum slam_out/ground_truth.tum slam_out/optimized.tum -a
+    """
+    from mptf_ros.backends import BackendError
+    from mptf_ros.cli.replay import _config
+    from mptf_ros.odometry import OdometryError
+    from mptf_ros.replay import ReplayError
+    from mptf_ros.slam import SlamError, slam
+
+    try:
+        cfg = _config(config, descriptor, model, sensor)
+        settings = SlamSettings(keyframe_distance=keyframe_distance, map_voxel=map_voxel, robust=robust,
+                                session_loops=session_loops, deskew=deskew, odometry_threads=threads)
+        result = slam(bags, cfg, out, settings, topic, odom_topic, gt_topic, progress)
+    except (BackendError, ReplayError, SlamError, OdometryError, ValueError) as err:
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(2) from err
+    s = result.summary
+    loops = s["loops"]
+    typer.echo(f"{s['keyframes']} keyframes in {len(s['sessions'])} session(s), {loops['verified_candidates_used']} "
+               f"verified loops, {loops['kept_by_robust_kernel']} kept by the {robust} kernel"
+               + (f" ({loops['false_kept']} of them false in the ground truth)" if "false_kept" in loops else ""))
+    for k, sess in enumerate(s["sessions"]):
+        if not sess["placed"]:
+            typer.echo(f"session {k} ({sess['bag']}) is not in the map: too few agreeing loops into earlier sessions "
+                       f"({sess.get('placement', {})})")
+    ev = s.get("evaluation")
+    if ev:
+        if "optimized" in ev:
+            typer.echo(f"APE (aligned, RMSE): odometry {ev['odometry']['ape_rmse_m']:.3f} m -> optimised "
+                       f"{ev['optimized']['ape_rmse_m']:.3f} m")
+        elif ev.get("optimized_all_sessions"):
+            typer.echo(f"APE (aligned, RMSE): odometry {ev['odometry_rms_of_sessions_ape_rmse_m']:.3f} m (each session "
+                       f"aligned alone) -> optimised {ev['optimized_all_sessions']['ape_rmse_m']:.3f} m (one alignment)")
+    typer.echo(f"results in {out}/ ({', '.join(s['files'])})")

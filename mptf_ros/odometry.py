@@ -1,0 +1,191 @@
+"""LiDAR odometry for bags without an odometry topic: KISS-ICP on the clouds, deskewed.
+
+:class:`LidarOdometry` wraps KISS-ICP's Python API (``kiss_icp.kiss_icp.KissICP``) for one
+stream of scans. Raw sweeps are deskewed with their per-point times under KISS-ICP's own
+constant-velocity model (its ``Preprocessor``), and each pose is given at the scan's stamp
+(KISS-ICP's own poses refer to the last point of a sweep). :func:`point_times` reads the
+per-point time field of a ``PointCloud2`` in the drivers' conventions (Velodyne ``time`` f32
+seconds, Ouster ``t`` u32 nanoseconds, Hesai / RoboSense / Livox ``timestamp`` f64, absolute
+seconds or nanoseconds) as seconds since the header stamp, for exactly the points that
+``pointcloud.cloud_from_msg`` keeps. No ROS import.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from mptf_ros.pointcloud import POINTFIELD_DTYPES
+from mptf_ros.projection import SensorConfig
+
+__all__ = ["LidarOdometry", "OdometryError", "point_times", "TIME_FIELDS"]
+
+#: Per-point time fields, in the order they are looked for.
+TIME_FIELDS = ("time", "t", "timestamp")
+
+#: A sweep whose times span less than this (s) is treated as compensated (no deskew): KISS-ICP
+#: normalises times by their span and aborts the process on a zero span.
+MIN_TIME_SPAN_S = 1e-6
+
+
+class OdometryError(RuntimeError):
+    """Odometry cannot run (KISS-ICP missing, bad input)."""
+
+
+def point_times(msg: Any, intensity_field: str | None = "intensity") -> np.ndarray | None:
+    """Per-point times of a PointCloud2 (rclpy or rosbags), in seconds since its header stamp.
+
+    The first of ``TIME_FIELDS`` the message has is read; ``None`` when it has none. The
+    points are those ``cloud_from_msg(msg, intensity_field)`` keeps (the same finite mask on
+    x, y, z and the intensity field), in the same order. Units: integer fields are
+    nanoseconds, float fields seconds unless their values exceed 1e12 (nanoseconds); values
+    beyond a day are absolute times and get the stamp subtracted.
+    """
+    by_name = {f.name: f for f in msg.fields}
+    name = next((n for n in TIME_FIELDS if n in by_name), None)
+    if name is None:
+        return None
+    wanted = ["x", "y", "z"] + ([intensity_field] if intensity_field and intensity_field in by_name else []) + [name]
+    order = ">" if bool(msg.is_bigendian) else "<"
+    point_step, row_step = int(msg.point_step), int(msg.row_step)
+    height, width = int(msg.height), int(msg.width)
+    formats = []
+    for n in wanted:
+        base = POINTFIELD_DTYPES.get(int(by_name[n].datatype))
+        if base is None:
+            raise ValueError(f"PointCloud2 field '{n}' has unknown datatype {by_name[n].datatype}")
+        formats.append(order + base)
+    dtype = np.dtype({"names": wanted, "formats": formats, "offsets": [int(by_name[n].offset) for n in wanted],
+                      "itemsize": point_step})
+    data = msg.data if isinstance(msg.data, np.ndarray) else np.frombuffer(memoryview(msg.data), dtype=np.uint8)
+    data = data.reshape(-1).view(np.uint8)
+    if data.size != row_step * height or row_step < width * point_step:
+        raise ValueError(f"PointCloud2 data has {data.size} bytes, expected row_step * height = {row_step * height}")
+    if height == 0 or width == 0:
+        return np.zeros(0, dtype=np.float64)
+    points = data.reshape(height, row_step)[:, : width * point_step].copy().view(dtype).reshape(-1)
+    finite = np.ones(len(points), dtype=bool)
+    for n in wanted[:-1]:  # as cloud_from_msg: float32 coordinates and intensity
+        finite &= np.isfinite(points[n].astype(np.float32))
+    values = points[name][finite].astype(np.float64)
+    stamp_s = int(msg.header.stamp.sec) + 1e-9 * int(msg.header.stamp.nanosec)
+    return _seconds_since_stamp(values, np.dtype(formats[-1]).kind != "f", stamp_s)
+
+
+def _seconds_since_stamp(values: np.ndarray, integer: bool, stamp_s: float) -> np.ndarray:
+    if values.size == 0:
+        return values
+    typical = float(np.median(np.abs(values)))
+    seconds = values * 1e-9 if integer or typical > 1e12 else values
+    if float(np.median(np.abs(seconds))) > 86_400.0:  # absolute time (Hesai, Livox): relative to the stamp
+        seconds = seconds - stamp_s
+    return seconds
+
+
+def _se3_power(T: np.ndarray, fraction: float) -> np.ndarray:
+    """``T ** fraction`` on SE(3) (exp of the scaled log): the share of a constant-velocity motion."""
+    import gtsam
+
+    return np.asarray(gtsam.Pose3.Expmap(fraction * gtsam.Pose3.Logmap(gtsam.Pose3(T))).matrix())
+
+
+class LidarOdometry:
+    """KISS-ICP odometry of one scan stream: ``register(xyz, times, stamp_s) -> 4x4 pose``.
+
+    Poses are LiDAR poses in the odometry frame, at each scan's stamp. The first scan's pose
+    is the identity; with no motion estimate yet it is neither deskewed nor moved back to its
+    stamp, so it refers to the end of its sweep (as KISS-ICP's own first pose). With per-point ``times`` (seconds since the stamp) spanning more than
+    ``MIN_TIME_SPAN_S`` and ``deskew``, the sweep is deskewed with the motion KISS-ICP
+    predicts over the sweep's own span (scaled from the last inter-scan motion, so dropped or
+    skipped scans do not over-correct). ``deskewed`` then holds the last scan's points in the
+    frame of the returned pose, in input order (for maps and place recognition).
+
+    Args:
+        max_range, min_range: metres; points outside are not registered (``min_range`` drops
+            the own vehicle's returns).
+        voxel_size: metres, KISS-ICP's map voxel; ``None``: its default, ``max_range / 100``.
+        deskew: use per-point times when given.
+        max_threads: KISS-ICP's threads; 0: all cores.
+    """
+
+    def __init__(self, max_range: float = 100.0, min_range: float = 1.0, voxel_size: float | None = None,
+                 deskew: bool = True, max_threads: int = 0) -> None:
+        try:
+            from kiss_icp.config import KISSConfig
+            from kiss_icp.kiss_icp import KissICP
+            from kiss_icp.preprocess import Preprocessor
+        except ImportError as err:
+            raise OdometryError(f"KISS-ICP is not installed (pip install -r requirements.txt): {err}") from err
+        if not 0.0 <= min_range < max_range or (voxel_size is not None and voxel_size <= 0) or max_threads < 0:
+            raise OdometryError(f"need 0 <= min_range < max_range, voxel_size > 0, max_threads >= 0; got "
+                                f"{min_range}, {max_range}, {voxel_size}, {max_threads}")
+        voxel = float(voxel_size) if voxel_size is not None else max_range / 100.0
+        # Deskewing happens here (below); KISS-ICP registers the already deskewed sweep.
+        config = KISSConfig(
+            data={"max_range": float(max_range), "min_range": float(min_range), "deskew": False},
+            mapping={"voxel_size": voxel},
+            registration={"max_num_threads": int(max_threads)},
+        )
+        self.config = config
+        self.deskew = bool(deskew)
+        self._kiss = KissICP(config)
+        # Every point kept, in order, so the deskewed sweep lines up with the input's intensities.
+        self._deskewer = Preprocessor(max_range=np.inf, min_range=-1.0, deskew=True, max_num_threads=int(max_threads))
+        self._last_stamp: float | None = None
+        self._interval: float | None = None
+        self.deskewed: np.ndarray = np.zeros((0, 3))
+        self.frames = 0
+        self.deskewed_frames = 0
+
+    @classmethod
+    def for_sensor(cls, sensor: SensorConfig, **settings: Any) -> LidarOdometry:
+        """Ranges from a sensor preset: its ``min_range`` (own vehicle) and 100 m."""
+        settings.setdefault("min_range", sensor.min_range)
+        settings.setdefault("max_range", max(100.0, sensor.max_range))
+        return cls(**settings)
+
+    def register(self, xyz: np.ndarray, times: np.ndarray | None = None, stamp_s: float | None = None) -> np.ndarray:
+        """Register one scan; return its LiDAR pose (4x4) at ``stamp_s`` (time 0 of ``times``).
+
+        ``stamp_s`` (seconds) gives the interval between scans; without it scans are taken to
+        follow each other without a gap (one sweep apart).
+        """
+        xyz = np.ascontiguousarray(xyz, dtype=np.float64)
+        if xyz.ndim != 2 or xyz.shape[1] != 3 or not np.isfinite(xyz).all():
+            raise OdometryError(f"xyz must be finite (N, 3), got shape {xyz.shape}")
+        if stamp_s is not None and self._last_stamp is not None:
+            if stamp_s <= self._last_stamp:
+                raise OdometryError(f"scan stamps must increase: {stamp_s} after {self._last_stamp}")
+            self._interval = float(stamp_s) - self._last_stamp
+        span, t_ref = 0.0, 0.0
+        if self.deskew and times is not None:
+            times = np.asarray(times, dtype=np.float64).reshape(-1)
+            if times.shape != (len(xyz),):
+                raise OdometryError(f"{len(times)} point times for {len(xyz)} points")
+            if len(times) and np.isfinite(times).all():
+                span = float(times.max() - times.min())
+        if span > MIN_TIME_SPAN_S:
+            t_ref = float(times.max())  # type: ignore[union-attr]
+            interval = self._interval if self._interval else span
+            sweep_motion = _se3_power(self._kiss.last_delta, span / interval)
+            points = self._deskewer.preprocess(xyz, times, sweep_motion)  # in the frame at t_ref
+            self.deskewed_frames += 1
+        else:
+            points = xyz
+        self._kiss.register_frame(points, np.zeros(0))
+        pose_ref = np.asarray(self._kiss.last_pose, dtype=np.float64)
+        pose = pose_ref
+        if t_ref != 0.0:
+            # back from the last point's time to the stamp along the newest motion estimate
+            interval = self._interval if self._interval else span
+            pose = pose_ref @ _se3_power(self._kiss.last_delta, -t_ref / interval)
+        if points is xyz:
+            self.deskewed = xyz
+        else:
+            rel = np.linalg.inv(pose) @ pose_ref
+            self.deskewed = points @ rel[:3, :3].T + rel[:3, 3]
+        if stamp_s is not None:
+            self._last_stamp = float(stamp_s)
+        self.frames += 1
+        return pose

@@ -1,0 +1,609 @@
+"""Offline SLAM of bags: odometry, loop closures from the place recognizer, a robust pose graph,
+and the files a user opens (``mptf slam``).
+
+Per bag (a *session*): odometry from the bag's ``nav_msgs/Odometry`` topic when given, else
+KISS-ICP on the clouds (:class:`mptf_ros.odometry.LidarOdometry`, deskewed with per-point
+times when the layout has them); every cloud goes through one :class:`PlaceRecognizer` (the
+node's core, with GICP verification) fed with the odometry poses, so keyframes come by
+travelled distance and candidates carry ``T_match_query``. The keyframes and the verified
+loops make a batch GTSAM pose graph under a robust kernel (Cauchy by default).
+
+Several bags are several sessions in one map. The recognizer's database spans all of them, so
+a later session finds loops into the earlier ones. Each session keeps its own odometry chain
+(its own odometry frame). Session 0 fixes the map frame. A later session is placed by its
+loops into the sessions placed before it: each such loop proposes a map-from-odometry offset
+for the session, and the offset that most loops agree on (``session_loops`` at least, within
+3 m and 3 degrees) starts the session's chain under a weak prior. Then the loops and the
+robust kernel take over. A session that no offset fits well enough stays out of the map, and
+the summary says so.
+
+Outputs (``write_results``): ``odometry.tum`` / ``optimized.tum`` (TUM ``stamp x y z qx qy qz
+qw``, every cloud's LiDAR pose; the optimised pose of a cloud is its odometry pose corrected
+like the keyframes around it), the same as ``*.kitti`` (3x4 row major), ``loops.csv``,
+``map.ply`` (the keyframe clouds in the optimised frame, voxelised), ``trajectory.png`` and
+``summary.json`` (with evo APE / RPE against the ground truth when the bag has it). No ROS
+import.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mptf_ros.config import RecognizerConfig, render_yaml
+from mptf_ros.loop_candidates import LoopCandidate
+from mptf_ros.pointcloud import Cloud, cloud_from_msg
+from mptf_ros.pose_graph import PoseGraph, interpolate_pose
+from mptf_ros.poses import invert, pose_from_xyzrpy, quat_from_matrix
+from mptf_ros.replay import BagClouds
+
+__all__ = ["SlamSettings", "SlamResult", "SlamError", "slam", "write_results", "trajectory_metrics"]
+
+
+class SlamError(ValueError):
+    """``mptf slam`` cannot run as asked (no verification, no usable cloud, ...)."""
+
+
+@dataclass(frozen=True)
+class SlamSettings:
+    """Settings of ``mptf slam`` beyond the recognizer's config (each a CLI option)."""
+
+    keyframe_distance: float = 2.0  # m between keyframes, when the recognizer config sets none
+    map_voxel: float = 0.4  # m, voxel of map.ply
+    robust: str = "cauchy"  # loop factor kernel (pose_graph.ROBUST_KERNELS)
+    robust_param: float = 1.0  # kernel width in sigmas
+    odometry_sigmas: tuple[float, float] = (0.1, 0.01)  # m, rad per keyframe step
+    loop_sigmas: tuple[float, float] = (0.2, 0.02)  # m, rad per loop
+    loops_per_query: int = 1  # verified candidates of one keyframe used as loops, best first
+    kept_residual_m: float = 1.0  # a loop whose residual after optimisation is under this is kept
+    session_loops: int = 3  # agreeing loops needed to place a further session
+    radius: float = 9.0  # m: a loop within this in the ground truth is true
+    deskew: bool = True  # KISS-ICP: deskew with per-point times
+    odometry_threads: int = 0  # KISS-ICP threads; 0: all cores
+
+    def __post_init__(self) -> None:
+        if self.keyframe_distance <= 0 or self.map_voxel <= 0 or self.kept_residual_m <= 0 or self.radius <= 0:
+            raise SlamError("keyframe_distance, map_voxel, kept_residual_m and radius must be positive")
+        if self.loops_per_query < 1 or self.session_loops < 1 or self.odometry_threads < 0:
+            raise SlamError("loops_per_query and session_loops must be >= 1, odometry_threads >= 0")
+
+
+@dataclass
+class Keyframe:
+    """One recognizer keyframe: its graph key, session, cloud index, odometry / ground-truth
+    LiDAR poses and its cloud (voxelised, LiDAR frame) for the map."""
+
+    key: int
+    session: int
+    index: int
+    stamp: float
+    odom: np.ndarray
+    gt: np.ndarray | None
+    cloud: np.ndarray
+
+
+@dataclass
+class Session:
+    """One bag: every cloud's stamp, odometry and ground-truth LiDAR pose, and counters."""
+
+    bag: str
+    odometry_source: str
+    stamps: list[float] = field(default_factory=list)
+    odom: list[np.ndarray] = field(default_factory=list)
+    gt: list[np.ndarray | None] = field(default_factory=list)
+    keyframes: list[int] = field(default_factory=list)  # keys
+    counts: dict[str, int] = field(default_factory=dict)
+    placed: bool = False
+    placement: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Loop:
+    """A loop factor of the graph and what became of it."""
+
+    candidate: LoopCandidate
+    key_query: int
+    key_match: int
+    T: np.ndarray  # T_match_query of the LiDAR frames (the candidate's is of the base frame)
+    residual_m: float = math.nan
+    residual_rad: float = math.nan
+    kept: bool = False
+    gt_distance_m: float = math.nan
+
+
+@dataclass
+class SlamResult:
+    sessions: list[Session]
+    keyframes: dict[int, Keyframe]
+    loops: list[Loop]
+    optimized: dict[int, np.ndarray]  # key -> optimised LiDAR pose (placed sessions only)
+    summary: dict[str, Any]
+    out_dir: Path | None = None
+
+    def optimized_trajectory(self, s: int) -> list[np.ndarray] | None:
+        """Every cloud's optimised pose in session ``s`` (None when the session is not placed):
+        its odometry pose corrected by the keyframe corrections around it, interpolated."""
+        sess = self.sessions[s]
+        if not sess.placed or not sess.keyframes:
+            return None
+        kfs = [self.keyframes[k] for k in sess.keyframes]
+        index = np.array([kf.index for kf in kfs])
+        corr = [self.optimized[kf.key] @ invert(kf.odom) for kf in kfs]
+        out = []
+        for i, (t, T) in enumerate(zip(sess.stamps, sess.odom)):
+            j = int(np.searchsorted(index, i, side="right")) - 1
+            if j < 0:
+                C = corr[0]
+            elif j == len(kfs) - 1 or index[j] == i:
+                C = corr[j]
+            else:
+                C = interpolate_pose(t, kfs[j].stamp, corr[j], kfs[j + 1].stamp, corr[j + 1])
+            out.append(C @ T)
+        return out
+
+
+def _scans_with_times(source: BagClouds) -> Iterator[tuple[Cloud, np.ndarray | None, np.ndarray | None]]:
+    """``(cloud, per-point times or None, ground-truth pose or None)`` of a bag, malformed clouds
+    counted in ``source.bad`` and skipped.
+
+    Like ``BagClouds.__iter__`` plus the per-point times that deskewing needs; once
+    ``cloud_from_msg`` returns the times with the cloud, this goes (see the README).
+    """
+    from rosbags.highlevel import AnyReader
+
+    from mptf_ros.odometry import point_times
+
+    with AnyReader([source.path]) as reader:
+        conns = [c for c in reader.connections if c.topic == source.topic]
+        for conn, _, raw in reader.messages(connections=conns):
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+                cloud = cloud_from_msg(msg, source.intensity_field)
+                times = point_times(msg, source.intensity_field)
+            except ValueError as err:
+                source.bad += 1
+                if len(source.errors) < 10:
+                    source.errors.append(str(err))
+                continue
+            yield cloud, times, source.gt.lookup(cloud.stamp_s) if source.gt_topic else None
+
+
+def _voxelise(xyz: np.ndarray, voxel: float) -> np.ndarray:
+    import small_gicp
+
+    if len(xyz) == 0:
+        return np.zeros((0, 3), dtype=np.float32)
+    down = small_gicp.voxelgrid_sampling(np.ascontiguousarray(xyz, dtype=np.float64), float(voxel))
+    return np.asarray(down.points())[:, :3].astype(np.float32)
+
+
+def _angle(R: np.ndarray) -> float:
+    return math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def slam(
+    bags: Sequence[str | Path],
+    cfg: RecognizerConfig,
+    out_dir: str | Path | None = None,
+    settings: SlamSettings | None = None,
+    topic: str | None = None,
+    odom_topic: str | None = None,
+    gt_topic: str | None = None,
+    progress: bool = True,
+) -> SlamResult:
+    """Map ``bags`` (one session each) and write the results folder when ``out_dir`` is given."""
+    from mptf_ros.recognizer import PlaceRecognizer
+
+    settings = settings or SlamSettings()
+    if not bags:
+        raise SlamError("no bag given")
+    if not cfg.verification.icp:
+        raise SlamError("mptf slam needs verified loops with a pose: set verification.icp: true")
+    if cfg.mode != "mapping":
+        raise SlamError(f"mptf slam maps: mode must be mapping, got {cfg.mode!r}")
+    if cfg.keyframe_distance == 0:
+        cfg = cfg.replace(keyframe_distance=settings.keyframe_distance)
+    started = time.perf_counter()
+    rec = PlaceRecognizer.from_config(cfg)
+    sensor = rec.backend.sensor
+    lidar_to_base = pose_from_xyzrpy(cfg.lidar_to_base)
+    base_to_lidar = invert(lidar_to_base)
+    sessions: list[Session] = []
+    keyframes: dict[int, Keyframe] = {}
+    candidates: list[LoopCandidate] = []
+    try:
+        for s, bag in enumerate(bags):
+            source = BagClouds(bag, topic, odom_topic or None, gt_topic, cfg.intensity_field or None,
+                               cfg.odom_tolerance_s, cfg.lidar_to_base)
+            sess = Session(bag=str(bag), odometry_source=f"topic {source.odom_topic}" if source.odom_topic else "kiss-icp")
+            sess.counts = dict.fromkeys(("clouds", "no_odometry", "keyframes", "deskewed"), 0)
+            sessions.append(sess)
+            for cloud, pose, gt in _session_stream(source, sensor, settings, sess, progress, s, len(bags)):
+                sess.counts["clouds"] += 1
+                if pose is None:
+                    sess.counts["no_odometry"] += 1
+                    continue
+                index = len(sess.stamps)
+                sess.stamps.append(cloud.stamp_s)
+                sess.odom.append(pose)
+                sess.gt.append(gt)
+                cands = rec.process(cloud, pose)
+                if rec.last_keyframe_id is not None:
+                    key = int(rec.last_keyframe_id)
+                    r = np.linalg.norm(cloud.xyz, axis=1)
+                    near = cloud.xyz[(r >= sensor.min_range) & (r < sensor.max_range)]
+                    keyframes[key] = Keyframe(key, s, index, cloud.stamp_s, pose, gt, _voxelise(near, settings.map_voxel))
+                    sess.keyframes.append(key)
+                    sess.counts["keyframes"] += 1
+                usable = [c for c in cands if c.has_pose][: settings.loops_per_query]
+                candidates += usable
+            sess.counts["malformed"] = source.bad
+    finally:
+        rec.close()
+    if not keyframes:
+        raise SlamError("no keyframe: no cloud with odometry and enough points in " + ", ".join(map(str, bags)))
+    loops = [Loop(c, int(c.query_id), int(c.match_id), base_to_lidar @ c.transform() @ lidar_to_base)
+             for c in candidates if int(c.query_id) in keyframes and int(c.match_id) in keyframes]
+    graph = _optimise(sessions, keyframes, loops, settings)
+    optimized = {k: graph.pose(k) for k in graph.keys}
+    _grade_loops(graph, keyframes, loops, settings)
+    result = SlamResult(sessions, keyframes, loops, optimized, {})
+    result.summary = _summary(result, cfg, settings, rec, time.perf_counter() - started)
+    if out_dir is not None:
+        result.out_dir = write_results(Path(out_dir), result, cfg, settings)
+    return result
+
+
+def _session_stream(source: BagClouds, sensor: Any, settings: SlamSettings, sess: Session, progress: bool,
+                    s: int, n: int) -> Iterator[tuple[Cloud, np.ndarray | None, np.ndarray | None]]:
+    """``(cloud, odometry LiDAR pose or None, ground truth or None)``; with KISS-ICP the cloud
+    is the deskewed sweep in the frame of its pose."""
+    stream: Any
+    if source.odom_topic:
+        stream = source
+    else:
+        from mptf_ros.odometry import LidarOdometry
+
+        odometry = LidarOdometry.for_sensor(sensor, deskew=settings.deskew, max_threads=settings.odometry_threads)
+
+        def kiss() -> Iterator[tuple[Cloud, np.ndarray | None, np.ndarray | None]]:
+            for cloud, times, gt in _scans_with_times(source):
+                if len(cloud) == 0:
+                    yield cloud, None, gt
+                    continue
+                pose = odometry.register(cloud.xyz, times, cloud.stamp_s)
+                sess.counts["deskewed"] = odometry.deskewed_frames
+                yield Cloud(odometry.deskewed.astype(np.float32), cloud.intensity, cloud.stamp_ns, cloud.frame_id), pose, gt
+
+        stream = kiss()
+    if progress:
+        from tqdm import tqdm
+
+        desc = "slam" if n == 1 else f"slam {s + 1}/{n}"
+        stream = tqdm(stream, total=len(source), unit="cloud", desc=desc, dynamic_ncols=True)
+    yield from stream
+
+
+def _optimise(sessions: list[Session], keyframes: dict[int, Keyframe], loops: list[Loop],
+              settings: SlamSettings) -> PoseGraph:
+    """Batch pose graph: session 0, then every further session placed by its loops."""
+    graph = PoseGraph(odometry_sigmas=settings.odometry_sigmas, loop_sigmas=settings.loop_sigmas,
+                      robust=settings.robust, robust_param=settings.robust_param, incremental=False)
+    session_of = {k: kf.session for k, kf in keyframes.items()}
+    for s, sess in enumerate(sessions):
+        if not sess.keyframes:
+            continue
+        start = None
+        if len(graph):
+            placed = {k for k in graph.keys}
+            into = [lp for lp in loops if session_of[lp.key_query] == s and lp.key_match in placed]
+            into += [_reversed(lp) for lp in loops if session_of[lp.key_match] == s and lp.key_query in placed]
+            offset, support = _session_offset(graph, keyframes, into, settings.session_loops)
+            sess.placement = {"loops_into_placed_sessions": len(into), "agreeing": support}
+            if offset is None:
+                continue
+            start = offset @ keyframes[sess.keyframes[0]].odom
+        for i, key in enumerate(sess.keyframes):
+            graph.add_odometry(key, keyframes[key].odom, new_chain_at=start if i == 0 else None)
+        sess.placed = True
+        for lp in loops:
+            if lp.key_query in graph and lp.key_match in graph and (
+                    session_of[lp.key_query] == s or session_of[lp.key_match] == s):
+                graph.add_loop(lp.key_query, lp.key_match, lp.T)
+        graph.optimize()
+    return graph
+
+
+def _reversed(lp: Loop) -> Loop:
+    return Loop(lp.candidate, lp.key_match, lp.key_query, invert(lp.T))
+
+
+def _session_offset(graph: PoseGraph, keyframes: dict[int, Keyframe], into: list[Loop],
+                    needed: int) -> tuple[np.ndarray | None, int]:
+    """The map-from-odometry offset of a session that most of its loops into placed keyframes
+    agree on (within 3 m and 3 degrees), or None when fewer than ``needed`` agree."""
+    if not into:
+        return None, 0
+    proposals = [graph.pose(lp.key_match) @ lp.T @ invert(keyframes[lp.key_query].odom) for lp in into]
+    support = []
+    for A in proposals:
+        n = 0
+        for B in proposals:
+            D = invert(A) @ B
+            n += float(np.linalg.norm(A[:3, 3] - B[:3, 3])) < 3.0 and _angle(D[:3, :3]) < math.radians(3.0)
+        support.append(n)
+    best = int(np.argmax(support))
+    if support[best] < needed:
+        return None, int(support[best])
+    return proposals[best], int(support[best])
+
+
+def _grade_loops(graph: PoseGraph, keyframes: dict[int, Keyframe], loops: list[Loop], settings: SlamSettings) -> None:
+    errors = {(f.key_query, f.key_match): (m, r) for f, m, r in graph.loop_errors()}
+    for lp in loops:
+        if (lp.key_query, lp.key_match) in errors:
+            lp.residual_m, lp.residual_rad = errors[(lp.key_query, lp.key_match)]
+            lp.kept = lp.residual_m < settings.kept_residual_m
+        a, b = keyframes[lp.key_query].gt, keyframes[lp.key_match].gt
+        if a is not None and b is not None:
+            lp.gt_distance_m = float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
+
+
+# --------------------------------------------------------------------------- evaluation
+
+
+def trajectory_metrics(estimate: Sequence[np.ndarray], truth: Sequence[np.ndarray], rpe_delta_m: float = 10.0) -> dict[str, float]:
+    """evo APE (translation, after a rigid SE(3) Umeyama alignment, as ``evo_ape -a``) and RPE
+    (translation over ``rpe_delta_m`` metres of travel) of index-paired LiDAR poses."""
+    import copy
+
+    from evo.core import metrics
+    from evo.core.trajectory import PoseTrajectory3D
+
+    stamps = np.arange(len(truth), dtype=np.float64)
+    ref = PoseTrajectory3D(poses_se3=[np.asarray(T, dtype=np.float64) for T in truth], timestamps=stamps)
+    est = PoseTrajectory3D(poses_se3=[np.asarray(T, dtype=np.float64) for T in estimate], timestamps=stamps.copy())
+    aligned = copy.deepcopy(est)
+    aligned.align(ref, correct_scale=False)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, aligned))
+    out = {
+        "ape_rmse_m": float(ape.get_statistic(metrics.StatisticsType.rmse)),
+        "ape_median_m": float(ape.get_statistic(metrics.StatisticsType.median)),
+        "ape_max_m": float(ape.get_statistic(metrics.StatisticsType.max)),
+        "path_length_m": float(ref.path_length),
+    }
+    if ref.path_length > 2 * rpe_delta_m:
+        rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=rpe_delta_m, delta_unit=metrics.Unit.meters,
+                          all_pairs=False)
+        rpe.process_data((ref, est))
+        out[f"rpe_rmse_m_per_{rpe_delta_m:g}m"] = float(rpe.get_statistic(metrics.StatisticsType.rmse))
+    return out
+
+
+def _evaluation(result: SlamResult) -> dict[str, Any] | None:
+    per_session = []
+    joint_est: list[np.ndarray] = []
+    joint_ref: list[np.ndarray] = []
+    for s, sess in enumerate(result.sessions):
+        rows = [i for i, g in enumerate(sess.gt) if g is not None]
+        if len(rows) < 3:
+            per_session.append(None)
+            continue
+        ref = [sess.gt[i] for i in rows]
+        entry: dict[str, Any] = {"odometry": trajectory_metrics([sess.odom[i] for i in rows], ref)}
+        opt = result.optimized_trajectory(s)
+        if opt is not None:
+            entry["optimized"] = trajectory_metrics([opt[i] for i in rows], ref)
+            joint_est += [opt[i] for i in rows]
+            joint_ref += ref
+        per_session.append(entry)
+    if not any(per_session):
+        return None
+    out: dict[str, Any] = {"metric": "evo APE translation RMSE after SE(3) alignment; RPE translation RMSE over 10 m"}
+    if len(result.sessions) == 1:
+        out.update(per_session[0])
+        odo, opt = out["odometry"]["ape_rmse_m"], out.get("optimized", {}).get("ape_rmse_m")
+    else:
+        out["sessions"] = per_session
+        out["optimized_all_sessions"] = trajectory_metrics(joint_est, joint_ref) if joint_est else None
+        odo = float(np.sqrt(np.mean([e["odometry"]["ape_rmse_m"] ** 2 for e in per_session if e])))
+        opt = out["optimized_all_sessions"]["ape_rmse_m"] if joint_est else None
+        out["odometry_rms_of_sessions_ape_rmse_m"] = odo
+    out["ape_ratio_odometry_over_optimized"] = odo / opt if opt else None
+    return out
+
+
+def _summary(result: SlamResult, cfg: RecognizerConfig, settings: SlamSettings, rec: Any, seconds: float) -> dict[str, Any]:
+    loops = result.loops
+    graded = [lp for lp in loops if not math.isnan(lp.gt_distance_m)]
+    kept = [lp for lp in loops if lp.kept]
+    summary: dict[str, Any] = {
+        "bags": [s.bag for s in result.sessions],
+        "descriptor": rec.backend.name,
+        "sessions": [
+            {"bag": s.bag, "odometry": s.odometry_source, **s.counts, "placed": s.placed, **({"placement": s.placement} if s.placement else {})}
+            for s in result.sessions
+        ],
+        "keyframes": len(result.keyframes),
+        "keyframe_distance_m": cfg.keyframe_distance,
+        "recognizer": {k: v for k, v in rec.stats.to_dict().items() if k != "last_ms"},
+        "loops": {
+            "verified_candidates_used": len(loops),
+            "kept_by_robust_kernel": len(kept),
+            "overruled": sum(1 for lp in loops if not lp.kept and not math.isnan(lp.residual_m)),
+            "not_in_graph": sum(1 for lp in loops if math.isnan(lp.residual_m)),
+            "kept_residual_m": settings.kept_residual_m,
+        },
+        "settings": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(settings).items()},
+        "seconds": round(seconds, 2),
+    }
+    if graded:
+        false_kept = [lp for lp in kept if lp.gt_distance_m > settings.radius]
+        summary["loops"].update({
+            "radius_m": settings.radius,
+            "true_candidates": sum(lp.gt_distance_m <= settings.radius for lp in graded),
+            "false_candidates": sum(lp.gt_distance_m > settings.radius for lp in graded),
+            "false_kept": len(false_kept),
+            "kept_gt_distance_max_m": max((lp.gt_distance_m for lp in kept), default=None),
+        })
+    summary["evaluation"] = _evaluation(result)
+    return summary
+
+
+# --------------------------------------------------------------------------- files
+
+
+def _write_tum(path: Path, stamps: Sequence[float], poses: Sequence[np.ndarray]) -> None:
+    lines = []
+    for t, T in zip(stamps, poses):
+        qx, qy, qz, qw = quat_from_matrix(T[:3, :3])
+        x, y, z = T[:3, 3]
+        lines.append(f"{t:.9f} {x:.6f} {y:.6f} {z:.6f} {qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}")
+    path.write_text("\n".join(lines) + ("\n" if lines else ""))
+
+
+def _write_kitti(path: Path, poses: Sequence[np.ndarray]) -> None:
+    path.write_text("".join(" ".join(f"{v:.9e}" for v in np.asarray(T)[:3].ravel()) + "\n" for T in poses))
+
+
+def write_ply(path: Path, xyz: np.ndarray) -> Path:
+    """A binary little-endian PLY of float32 x, y, z (MeshLab, CloudCompare, Open3D, RViz tools)."""
+    pts = np.ascontiguousarray(xyz, dtype="<f4")
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {len(pts)}\nproperty float x\nproperty float y\nproperty float z\nend_header\n")
+    with path.open("wb") as fh:
+        fh.write(header.encode("ascii"))
+        fh.write(pts.tobytes())
+    return path
+
+
+def write_results(out: Path, result: SlamResult, cfg: RecognizerConfig, settings: SlamSettings) -> Path:
+    """Every output file; ``summary.json`` last, listing them."""
+    out.mkdir(parents=True, exist_ok=True)
+    stamps = [t for s in result.sessions for t in s.stamps]
+    _write_tum(out / "odometry.tum", stamps, [T for s in result.sessions for T in s.odom])
+    _write_kitti(out / "odometry.kitti", [T for s in result.sessions for T in s.odom])
+    opt_stamps, opt_poses = [], []
+    for s, sess in enumerate(result.sessions):
+        traj = result.optimized_trajectory(s)
+        if traj is not None:
+            opt_stamps += sess.stamps
+            opt_poses += traj
+    _write_tum(out / "optimized.tum", opt_stamps, opt_poses)
+    _write_kitti(out / "optimized.kitti", opt_poses)
+    if any(g is not None for s in result.sessions for g in s.gt):
+        rows = [(t, g) for s in result.sessions for t, g in zip(s.stamps, s.gt) if g is not None]
+        _write_tum(out / "ground_truth.tum", [t for t, _ in rows], [g for _, g in rows])
+    with (out / "loops.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["query_id", "match_id", "query_session", "match_session", "query_stamp", "match_stamp",
+                    "distance", "fitness", "residual_m", "residual_rad", "kept", "gt_distance_m"])
+        for lp in result.loops:
+            c = lp.candidate
+            w.writerow([lp.key_query, lp.key_match, result.keyframes[lp.key_query].session,
+                        result.keyframes[lp.key_match].session, f"{c.query_stamp:.9f}", f"{c.match_stamp:.9f}",
+                        f"{c.distance:.6g}", f"{c.fitness:.4f}", f"{lp.residual_m:.4f}", f"{lp.residual_rad:.5f}",
+                        int(lp.kept), f"{lp.gt_distance_m:.3f}"])
+    clouds = [kf.cloud @ result.optimized[k][:3, :3].T.astype(np.float32) + result.optimized[k][:3, 3].astype(np.float32)
+              for k, kf in result.keyframes.items() if k in result.optimized]
+    world = _voxelise(np.concatenate(clouds), settings.map_voxel) if clouds else np.zeros((0, 3), np.float32)
+    write_ply(out / "map.ply", world)
+    result.summary["map_points"] = int(len(world))
+    (out / "config.yaml").write_text(render_yaml(cfg, ros=False))
+    plot_trajectories(out / "trajectory.png", result)
+    result.summary["files"] = sorted(p.name for p in out.iterdir() if p.is_file()) + ["summary.json"]
+    (out / "summary.json").write_text(json.dumps(result.summary, indent=2, default=_json_default) + "\n")
+    return out
+
+
+def _json_default(v: Any) -> Any:
+    if isinstance(v, (np.integer, np.floating)):
+        return v.item()
+    raise TypeError(f"{type(v).__name__} is not JSON serialisable")
+
+
+def _aligned_xy(poses: Sequence[np.ndarray], truth: Sequence[np.ndarray | None]) -> np.ndarray:
+    """Positions after the rigid fit onto the ground truth (as APE), or as they are without it."""
+    xyz = np.array([T[:3, 3] for T in poses])
+    rows = [i for i, g in enumerate(truth) if g is not None]
+    if len(rows) < 3:
+        return xyz
+    ref = np.array([truth[i][:3, 3] for i in rows])  # type: ignore[index]
+    est = xyz[rows]
+    mu_e, mu_r = est.mean(axis=0), ref.mean(axis=0)
+    u, _, vt = np.linalg.svd((ref - mu_r).T @ (est - mu_e))
+    R = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+    return (xyz - mu_e) @ R.T + mu_r
+
+
+def plot_trajectories(path: Path, result: SlamResult) -> Path:
+    """Odometry, optimised trajectory and ground truth (x, y), with the loops: kept (green),
+    overruled by the robust kernel (grey), kept but false in the ground truth (red)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
+    has_gt = False
+    all_opt_truth: list[np.ndarray | None] = []
+    all_opt: list[np.ndarray] = []
+    for s, sess in enumerate(result.sessions):
+        suffix = "" if len(result.sessions) == 1 else f" {s}"
+        if any(g is not None for g in sess.gt):
+            has_gt = True
+            gt = np.array([g[:3, 3] for g in sess.gt if g is not None])
+            ax.plot(gt[:, 0], gt[:, 1], "-", color="black", lw=2.2, alpha=0.35, label="ground truth" if s == 0 else None)
+        odo = _aligned_xy(sess.odom, sess.gt)
+        ax.plot(odo[:, 0], odo[:, 1], "-", color="tab:orange", lw=1.0, label=f"odometry{suffix}" + (" (aligned)" if has_gt else ""))
+        traj = result.optimized_trajectory(s)
+        if traj is not None:
+            all_opt += traj
+            all_opt_truth += sess.gt
+    if all_opt:
+        opt = _aligned_xy(all_opt, all_opt_truth) if has_gt else np.array([T[:3, 3] for T in all_opt])
+        ax.plot(opt[:, 0], opt[:, 1], "-", color="tab:blue", lw=1.2, label="optimised" + (" (aligned)" if has_gt else ""))
+        # the loops on the optimised keyframes, in the plotted frame
+        key_row: dict[int, int] = {}
+        row = 0
+        for s, sess in enumerate(result.sessions):
+            if result.optimized_trajectory(s) is None:
+                continue
+            for k in sess.keyframes:
+                key_row[k] = row + result.keyframes[k].index
+            row += len(sess.stamps)
+        styles = {"kept": ("tab:green", 0.9, "kept loops"), "overruled": ("0.6", 0.6, "overruled by the robust kernel"),
+                  "false": ("tab:red", 2.0, "kept, false in the ground truth")}
+        used: set[str] = set()
+        for lp in result.loops:
+            if lp.key_query not in key_row or lp.key_match not in key_row:
+                continue
+            kind = "kept" if lp.kept else "overruled"
+            if lp.kept and lp.gt_distance_m > 9.0:
+                kind = "false"
+            colour, lw, label = styles[kind]
+            a, b = opt[key_row[lp.key_query]], opt[key_row[lp.key_match]]
+            ax.plot([a[0], b[0]], [a[1], b[1]], "-", color=colour, lw=lw, label=None if kind in used else label)
+            used.add(kind)
+    ev = result.summary.get("evaluation") or {}
+    title = "mptf slam"
+    if len(result.sessions) == 1 and "optimized" in ev:
+        title += f": APE {ev['odometry']['ape_rmse_m']:.2f} m (odometry) -> {ev['optimized']['ape_rmse_m']:.2f} m"
+    ax.set_title(title)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
