@@ -212,6 +212,9 @@ def slam(
     if cfg.keyframe_distance == 0:
         cfg = cfg.replace(keyframe_distance=settings.keyframe_distance)
     started = time.perf_counter()
+    # every bag is checked (topics, odometry) before the model loads
+    sources = [BagClouds(bag, topic, odom_topic or None, gt_topic, cfg.intensity_field or None,
+                         cfg.odom_tolerance_s, cfg.lidar_to_base) for bag in bags]
     rec = PlaceRecognizer.from_config(cfg)
     sensor = rec.backend.sensor
     lidar_to_base = pose_from_xyzrpy(cfg.lidar_to_base)
@@ -220,9 +223,7 @@ def slam(
     keyframes: dict[int, Keyframe] = {}
     candidates: list[LoopCandidate] = []
     try:
-        for s, bag in enumerate(bags):
-            source = BagClouds(bag, topic, odom_topic or None, gt_topic, cfg.intensity_field or None,
-                               cfg.odom_tolerance_s, cfg.lidar_to_base)
+        for s, (bag, source) in enumerate(zip(bags, sources)):
             sess = Session(bag=str(bag), odometry_source=f"topic {source.odom_topic}" if source.odom_topic else "kiss-icp")
             sess.counts = dict.fromkeys(("clouds", "no_odometry", "keyframes", "deskewed"), 0)
             sessions.append(sess)
