@@ -589,8 +589,15 @@ class LoopClosureGraph:
         """The newest odometry pose corrected by the optimisation of the last keyframe."""
         if not self._kf_stamps:
             return None
+        return self.map_to_odom() @ self._recent[-1][1]
+
+    def map_to_odom(self) -> np.ndarray:
+        """The correction of the newest keyframe, its optimised pose times the inverse of its
+        odometry pose (identity before the first keyframe): map pose = this @ odometry pose."""
+        if not self._kf_stamps:
+            return np.eye(4)
         k = len(self._kf_stamps) - 1
-        return self.graph.pose(k) @ np.linalg.inv(self._kf_odom[k]) @ self._recent[-1][1]
+        return self.graph.pose(k) @ np.linalg.inv(self._kf_odom[k])
 
     def write_tum(self, path: str | Path) -> Path:
         """The optimised keyframe trajectory as TUM (stamps in seconds)."""

@@ -2,7 +2,9 @@
 
 The node runs as its own process (``.venv/bin/pose_graph``); this test publishes a drifting
 odometry stream and loop candidates (true ones and wrong ones), and checks the optimised
-``nav_msgs/Path``, the loop markers and the trajectory file written on shutdown.
+``nav_msgs/Path``, the loop markers, the map-to-odom correction and the corrected odometry
+against the optimised graph, the map (topic and service) and the trajectory file written on
+shutdown.
 """
 
 from __future__ import annotations
@@ -68,10 +70,15 @@ def odometry_msg(stamp: float, T: np.ndarray) -> object:
 
 def test_pose_graph_node_optimises_a_drifting_drive(ros_env: dict[str, str], tmp_path: Path) -> None:
     import rclpy
+    from geometry_msgs.msg import TransformStamped
     from nav_msgs.msg import Odometry, Path as PathMsg
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
     from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+    from std_srvs.srv import Trigger
     from visualization_msgs.msg import MarkerArray
+
+    from mptf_ros.pointcloud import cloud_from_msg
 
     drive = _drive(laps=2, step=1.0, every=10, outlier_rate=0.2)
     stamps = 0.1 * np.arange(len(drive.truth))
@@ -79,10 +86,11 @@ def test_pose_graph_node_optimises_a_drifting_drive(ros_env: dict[str, str], tmp
     for q, m, T in drive.loops:
         by_query.setdefault(q, []).insert(0, _candidate(drive, q, m, T, stamps))  # a wrong one goes first
     trajectory = tmp_path / "optimised.tum"
+    map_file = tmp_path / "map.ply"
     log = tmp_path / "pose_graph.log"
     node_proc = start(
         [str(BIN / "pose_graph"), "--ros-args", "-p", "keyframe_distance:=2.0", "-p", "max_loops_per_query:=2",
-         "-p", "publish_every_n_keyframes:=100000", "-p", f"trajectory_path:={trajectory}"],
+         "-p", "publish_every_n_keyframes:=100000", "-p", f"trajectory_path:={trajectory}", "-p", f"map_path:={map_file}"],
         ros_env, log,
     )
     rclpy.init()
@@ -96,8 +104,20 @@ def test_pose_graph_node_optimises_a_drifting_drive(ros_env: dict[str, str], tmp
         markers: list = []
         node.create_subscription(PathMsg, "/mptf/optimized_path", paths.append, latched)
         node.create_subscription(MarkerArray, "/mptf/pose_graph_markers", markers.append, latched)
+        corrections: dict[float, object] = {}
+        corrected: dict[float, object] = {}
+        maps: list = []
+
+        def by_stamp(store: dict) -> Callable[[object], None]:
+            return lambda msg: store.__setitem__(round(msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec, 3), msg)
+
+        node.create_subscription(TransformStamped, "/mptf/map_to_odom", by_stamp(corrections), reliable)
+        node.create_subscription(Odometry, "/mptf/odometry", by_stamp(corrected), reliable)
+        node.create_subscription(PointCloud2, "/mptf/map", maps.append, latched)
+        save_map = node.create_client(Trigger, "/pose_graph/save_map")
         spin_until(
-            node, lambda: odom_pub.get_subscription_count() > 0 and cand_pub.get_subscription_count() > 0,
+            node, lambda: odom_pub.get_subscription_count() > 0 and cand_pub.get_subscription_count() > 0
+            and save_map.service_is_ready(),
             60, f"the pose_graph node to subscribe (log: {log.read_text() if log.exists() else ''})",
         )
         last_query = max(by_query)
@@ -116,7 +136,7 @@ def test_pose_graph_node_optimises_a_drifting_drive(ros_env: dict[str, str], tmp
             60, f"the path after the last loop ({len(paths)} paths, last {paths[-1].poses[-1].header.stamp.sec if paths else None}, want {stamps[last_query]:.1f}); log: {log.read_text()}",
         )
         path = paths[-1]
-        assert path.header.frame_id == "odom"
+        assert path.header.frame_id == "map"  # the optimised frame: map_frame
         keyframe_stamps = [p.header.stamp.sec + 1e-9 * p.header.stamp.nanosec for p in path.poses]
         index = [int(round(t / 0.1)) for t in keyframe_stamps]
         optimised = {
@@ -137,6 +157,20 @@ def test_pose_graph_node_optimises_a_drifting_drive(ros_env: dict[str, str], tmp
         colors = [(round(c.r), round(c.g)) for c in lines.colors[::2]]
         assert len(lines.points) == 2 * len(colors) and len(colors) > 10
         assert colors.count((1, 0)) == drive.wrong, (colors.count((1, 0)), drive.wrong)
+        # The map: the latched keyframe centres of the last path, and the same on request.
+        spin_until(node, lambda: bool(maps) and maps[-1].width == len(path.poses), 10, "the map cloud")
+        centres = cloud_from_msg(maps[-1], intensity_field=None).xyz
+        np.testing.assert_allclose(centres, [optimised[k][:3, 3] for k in sorted(optimised)], atol=1e-3)
+        future = save_map.call_async(Trigger.Request())
+        spin_until(node, future.done, 30, "the save_map service")
+        assert future.result().success, future.result().message
+        saved = int(future.result().message.split()[0])
+        # One more odometry message after the last optimisation: its correction is that of the
+        # newest keyframe in the optimised graph (written on shutdown, below).
+        extra_stamp = float(stamps[-1]) + 0.1
+        odom_pub.publish(odometry_msg(extra_stamp, drive.odometry[-1]))
+        key = round(extra_stamp, 3)
+        spin_until(node, lambda: key in corrections and key in corrected, 30, "the correction of the last odometry message")
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
@@ -145,6 +179,29 @@ def test_pose_graph_node_optimises_a_drifting_drive(ros_env: dict[str, str], tmp
     tum = np.loadtxt(trajectory)
     assert tum.ndim == 2 and tum.shape[1] == 8 and len(tum) >= len(path.poses)
     assert "loops of" in log.read_text()
+    ply_header = map_file.read_bytes().split(b"end_header", 1)[0].decode()
+    assert f"element vertex {saved}" in ply_header and len(path.poses) <= saved <= len(tum)
+    # /mptf/map_to_odom against the optimised graph: newest keyframe's pose times the inverse
+    # of its odometry pose; /mptf/odometry is that correction applied to the message's pose.
+    def pose_of(t: object) -> np.ndarray:
+        tr, q = t.transform.translation, t.transform.rotation
+        return pose_from_xyzquat(tr.x, tr.y, tr.z, q.x, q.y, q.z, q.w)
+
+    last = tum[-1]
+    newest = pose_from_xyzquat(*last[1:8])
+    expected = newest @ np.linalg.inv(drive.odometry[int(round(last[0] / 0.1))])
+    M = pose_of(corrections[key])
+    assert corrections[key].header.frame_id == "map" and corrections[key].child_frame_id == "odom"
+    np.testing.assert_allclose(M[:3, 3], expected[:3, 3], atol=0.05)
+    np.testing.assert_allclose(M[:3, :3], expected[:3, :3], atol=5e-3)
+    c = corrected[key].pose.pose
+    C = pose_from_xyzquat(c.position.x, c.position.y, c.position.z,
+                          c.orientation.x, c.orientation.y, c.orientation.z, c.orientation.w)
+    assert corrected[key].header.frame_id == "map" and corrected[key].child_frame_id == "base_link"
+    np.testing.assert_allclose(C, M @ drive.odometry[-1], atol=1e-5)
+    # every odometry message got its correction, and the corrections moved the drift away
+    assert len(corrected) >= 0.9 * len(stamps) and len(corrections) == len(corrected)
+    assert not np.allclose(M, np.eye(4), atol=0.5)
 
 
 def test_pose_graph_node_fed_by_a_running_place_recognizer(ros_env: dict[str, str], tmp_path: Path) -> None:

@@ -5,6 +5,13 @@ replay uses): odometry messages become keyframes by travelled distance, candidat
 to keyframes by stamp and added as robust loop factors, iSAM2 optimises incrementally, and the
 keyframe trajectory is published as ``nav_msgs/Path`` with the loops as a
 ``visualization_msgs/MarkerArray``.
+
+As a loop-closure back end for any odometry (KISS-ICP, FAST-LIO, wheel odometry, ...): every
+odometry message is answered with the map-to-odom correction of the newest keyframe
+(``geometry_msgs/TransformStamped`` on ``/mptf/map_to_odom``, and on TF where ``tf2_ros`` is
+importable) and the corrected ``nav_msgs/Odometry`` on ``/mptf/odometry``. The optimised
+keyframe centres go out as a latched ``PointCloud2`` (``/mptf/map``) and into a PLY file on
+the ``~/save_map`` service.
 """
 
 from __future__ import annotations
@@ -12,19 +19,23 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import rclpy
-from geometry_msgs.msg import Point, PoseStamped
+from geometry_msgs.msg import Point, PoseStamped, TransformStamped
 from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import ColorRGBA, Float64MultiArray
+from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 from mptf_ros.loop_candidates import decode
 from mptf_ros.pose_graph import ROBUST_KERNELS, LoopClosureGraph, PoseGraph
 from mptf_ros.poses import pose_from_xyzquat, quat_from_matrix
+from mptf_ros.ros.conversions import cloud_to_msg
 
 #: name -> (default, description); every parameter of the node.
 PARAMETERS: dict[str, tuple[Any, str]] = {
@@ -32,7 +43,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "candidates_topic": ("/mptf/loop_candidates", "std_msgs/Float64MultiArray loop candidates (SPEC 6 layout)"),
     "path_topic": ("/mptf/optimized_path", "nav_msgs/Path of the optimised keyframes (transient local)"),
     "markers_topic": ("/mptf/pose_graph_markers", "visualization_msgs/MarkerArray: loop closures on the optimised path"),
-    "frame_id": ("", "frame of the published path and markers; empty: the odometry's header.frame_id"),
+    "frame_id": ("", "frame of the published path, markers and map; empty: map_frame"),
     "min_fitness": (0.3, "candidates need a registration fitness of at least this (NaN fails); 0: any candidate with a pose"),
     "max_loops_per_query": (1, "loop factors taken from one candidate message at most, best first"),
     "robust_kernel": ("cauchy", f"loop factor kernel: {' | '.join(k for k in ROBUST_KERNELS if k != 'gnc')}"),
@@ -43,6 +54,12 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "keyframe_angle": (0.2, "radians turned between graph keyframes"),
     "publish_every_n_keyframes": (10, "publish the path every n new keyframes (always after a loop)"),
     "trajectory_path": ("", "write the optimised trajectory here (TUM format) on shutdown; empty: do not"),
+    "map_frame": ("map", "frame of the corrected odometry and parent of the map-to-odom correction"),
+    "map_to_odom_topic": ("/mptf/map_to_odom", "geometry_msgs/TransformStamped map -> odometry frame, one per odometry message"),
+    "corrected_odom_topic": ("/mptf/odometry", "nav_msgs/Odometry: every odometry message corrected by the newest map-to-odom"),
+    "publish_tf": (True, "also broadcast map -> odometry frame on TF (when tf2_ros is importable)"),
+    "map_topic": ("/mptf/map", "sensor_msgs/PointCloud2 of the optimised keyframe centres (transient local)"),
+    "map_path": ("map.ply", "PLY file the ~/save_map service writes (optimised keyframe centres)"),
 }
 
 
@@ -81,7 +98,7 @@ class PoseGraphNode(Node):
             min_fitness=float(p["min_fitness"]),
             max_loops_per_query=int(p["max_loops_per_query"]),
         )
-        self.frame_id = str(p["frame_id"])
+        self.frame_id = str(p["frame_id"]) or str(p["map_frame"])
         self.publish_every = max(int(p["publish_every_n_keyframes"]), 1)
         self.trajectory_path = str(p["trajectory_path"])
         self._loops_optimised = 0
@@ -96,6 +113,15 @@ class PoseGraphNode(Node):
         candidates_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
         self.path_pub = self.create_publisher(Path, str(p["path_topic"]), latched)
         self.markers_pub = self.create_publisher(MarkerArray, str(p["markers_topic"]), latched)
+        self.map_pub = self.create_publisher(PointCloud2, str(p["map_topic"]), latched)
+        # Outputs at the odometry's rate: reliable, a short queue, as the odometry itself.
+        per_message = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        self.map_to_odom_pub = self.create_publisher(TransformStamped, str(p["map_to_odom_topic"]), per_message)
+        self.corrected_pub = self.create_publisher(Odometry, str(p["corrected_odom_topic"]), per_message)
+        self.map_frame = str(p["map_frame"])
+        self.map_path = str(p["map_path"])
+        self.tf_broadcaster = _tf_broadcaster(self) if bool(p["publish_tf"]) else None
+        self.create_service(Trigger, "~/save_map", self.on_save_map)
         self.create_subscription(Odometry, str(p["odom_topic"]), self.on_odometry, odom_qos)
         self.create_subscription(Float64MultiArray, str(p["candidates_topic"]), self.on_candidates, candidates_qos)
         self.get_logger().info(
@@ -106,8 +132,6 @@ class PoseGraphNode(Node):
     # -- callbacks -------------------------------------------------------------------------
 
     def on_odometry(self, msg: Odometry) -> None:
-        if not self.frame_id:
-            self.frame_id = msg.header.frame_id or "odom"
         pos, q = msg.pose.pose.position, msg.pose.pose.orientation
         try:
             pose = pose_from_xyzquat(pos.x, pos.y, pos.z, q.x, q.y, q.z, q.w)
@@ -121,6 +145,49 @@ class PoseGraphNode(Node):
             self.driver.graph.update()
             if key % self.publish_every == 0:
                 self.publish()
+        self.publish_correction(msg, pose)
+
+    def publish_correction(self, msg: Odometry, pose: Any) -> None:
+        """map -> odom (topic, TF) and the corrected odometry, for one odometry message."""
+        correction = self.driver.map_to_odom()
+        odom_frame = msg.header.frame_id or "odom"
+        tf = TransformStamped()
+        tf.header.stamp = msg.header.stamp
+        tf.header.frame_id, tf.child_frame_id = self.map_frame, odom_frame
+        t, r = tf.transform.translation, tf.transform.rotation
+        t.x, t.y, t.z = (float(v) for v in correction[:3, 3])
+        r.x, r.y, r.z, r.w = quat_from_matrix(correction[:3, :3])
+        self.map_to_odom_pub.publish(tf)
+        if self.tf_broadcaster is not None:
+            self.tf_broadcaster.sendTransform(tf)
+        corrected = Odometry()
+        corrected.header.stamp = msg.header.stamp
+        corrected.header.frame_id, corrected.child_frame_id = self.map_frame, msg.child_frame_id
+        T = correction @ pose
+        p, q = corrected.pose.pose.position, corrected.pose.pose.orientation
+        p.x, p.y, p.z = (float(v) for v in T[:3, 3])
+        q.x, q.y, q.z, q.w = quat_from_matrix(T[:3, :3])
+        corrected.pose.covariance = msg.pose.covariance
+        corrected.twist = msg.twist  # in the child frame: a map correction leaves it as it is
+        self.corrected_pub.publish(corrected)
+
+    def on_save_map(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        """Write the optimised keyframe centres to ``map_path`` (binary PLY)."""
+        from pathlib import Path as FilePath
+
+        from mptf_ros.slam import write_ply
+
+        trajectory = self.driver.trajectory()
+        if not trajectory:
+            response.success, response.message = False, "no keyframe yet: nothing to save"
+            return response
+        try:
+            path = write_ply(FilePath(self.map_path), np.array([T[:3, 3] for _, T in trajectory]))
+        except OSError as err:
+            response.success, response.message = False, f"cannot write {self.map_path}: {err}"
+            return response
+        response.success, response.message = True, f"{len(trajectory)} keyframe centres written to {path}"
+        return response
 
     def on_candidates(self, msg: Float64MultiArray) -> None:
         try:
@@ -147,7 +214,7 @@ class PoseGraphNode(Node):
         trajectory = self.driver.trajectory()
         if not trajectory:
             return
-        frame = self.frame_id or "odom"
+        frame = self.frame_id
         path = Path()
         path.header.frame_id = frame
         _to_stamp(path.header.stamp, trajectory[-1][0])
@@ -161,6 +228,9 @@ class PoseGraphNode(Node):
             path.poses.append(ps)
         self.path_pub.publish(path)
         self.markers_pub.publish(self._markers(path.header))
+        centres = np.array([T[:3, 3] for _, T in trajectory], dtype=np.float32)
+        stamp_ns = path.header.stamp.sec * 1_000_000_000 + path.header.stamp.nanosec
+        self.map_pub.publish(cloud_to_msg(centres, None, stamp_ns, frame))
 
     def _markers(self, header: Any) -> MarkerArray:
         """One line per loop between its optimised keyframes: green when the optimised graph
@@ -198,6 +268,17 @@ class PoseGraphNode(Node):
             f"{counts['same_keyframe']} within one keyframe, {counts['expired']} expired, "
             f"{self.driver.waiting} still waiting for odometry), {self.bad_messages} bad messages"
         )
+
+
+def _tf_broadcaster(node: Node) -> Any:
+    """A ``tf2_ros.TransformBroadcaster`` on a ROS machine; None (said once) where tf2_ros is
+    not importable (the PyPI wheels have no tf2_ros)."""
+    try:
+        from tf2_ros import TransformBroadcaster
+    except ImportError:
+        node.get_logger().info("tf2_ros is not importable: map -> odom goes out on the topic only, not on TF")
+        return None
+    return TransformBroadcaster(node)
 
 
 def main(args: list[str] | None = None) -> None:
