@@ -42,7 +42,7 @@ from mptf_ros.config import RecognizerConfig, render_yaml
 from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.pointcloud import Cloud, cloud_from_msg
 from mptf_ros.pose_graph import PoseGraph, interpolate_pose
-from mptf_ros.poses import invert, pose_from_xyzrpy, quat_from_matrix
+from mptf_ros.poses import invert, pose_from_xyzrpy
 from mptf_ros.replay import BagClouds
 
 __all__ = ["SlamSettings", "SlamResult", "SlamError", "slam", "write_results", "trajectory_metrics"]
@@ -463,17 +463,20 @@ def _summary(result: SlamResult, cfg: RecognizerConfig, settings: SlamSettings, 
 # --------------------------------------------------------------------------- files
 
 
-def _write_tum(path: Path, stamps: Sequence[float], poses: Sequence[np.ndarray]) -> None:
-    lines = []
-    for t, T in zip(stamps, poses):
-        qx, qy, qz, qw = quat_from_matrix(T[:3, :3])
-        x, y, z = T[:3, 3]
-        lines.append(f"{t:.9f} {x:.6f} {y:.6f} {z:.6f} {qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}")
-    path.write_text("\n".join(lines) + ("\n" if lines else ""))
+def _write_trajectory(stem: Path, stamps: Sequence[float], poses: Sequence[np.ndarray]) -> None:
+    """``stem.tum`` and ``stem.kitti`` with evo's own writers (what ``evo_ape`` reads)."""
+    from evo.tools import file_interface
+    from evo.core.trajectory import PoseTrajectory3D
 
-
-def _write_kitti(path: Path, poses: Sequence[np.ndarray]) -> None:
-    path.write_text("".join(" ".join(f"{v:.9e}" for v in np.asarray(T)[:3].ravel()) + "\n" for T in poses))
+    tum, kitti = stem.with_suffix(".tum"), stem.with_suffix(".kitti")
+    if not poses:
+        tum.write_text("")
+        kitti.write_text("")
+        return
+    traj = PoseTrajectory3D(poses_se3=[np.asarray(T, dtype=np.float64) for T in poses],
+                            timestamps=np.asarray(stamps, dtype=np.float64))
+    file_interface.write_tum_trajectory_file(str(tum), traj)
+    file_interface.write_kitti_poses_file(str(kitti), traj)
 
 
 def write_ply(path: Path, xyz: np.ndarray) -> Path:
@@ -490,20 +493,18 @@ def write_ply(path: Path, xyz: np.ndarray) -> Path:
 def write_results(out: Path, result: SlamResult, cfg: RecognizerConfig, settings: SlamSettings) -> Path:
     """Every output file; ``summary.json`` last, listing them."""
     out.mkdir(parents=True, exist_ok=True)
-    stamps = [t for s in result.sessions for t in s.stamps]
-    _write_tum(out / "odometry.tum", stamps, [T for s in result.sessions for T in s.odom])
-    _write_kitti(out / "odometry.kitti", [T for s in result.sessions for T in s.odom])
+    _write_trajectory(out / "odometry", [t for s in result.sessions for t in s.stamps],
+                      [T for s in result.sessions for T in s.odom])
     opt_stamps, opt_poses = [], []
     for s, sess in enumerate(result.sessions):
         traj = result.optimized_trajectory(s)
         if traj is not None:
             opt_stamps += sess.stamps
             opt_poses += traj
-    _write_tum(out / "optimized.tum", opt_stamps, opt_poses)
-    _write_kitti(out / "optimized.kitti", opt_poses)
+    _write_trajectory(out / "optimized", opt_stamps, opt_poses)
     if any(g is not None for s in result.sessions for g in s.gt):
         rows = [(t, g) for s in result.sessions for t, g in zip(s.stamps, s.gt) if g is not None]
-        _write_tum(out / "ground_truth.tum", [t for t, _ in rows], [g for _, g in rows])
+        _write_trajectory(out / "ground_truth", [t for t, _ in rows], [g for _, g in rows])
     with (out / "loops.csv").open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["query_id", "match_id", "query_session", "match_session", "query_stamp", "match_stamp",
