@@ -258,6 +258,22 @@ class PoseGraph:
         self._add_factor(gtsam.BetweenFactorPose3(km, kq, _pose3(T), self._loop_noise), inlier=False)
         self._loops.append(LoopFactor(kq, km, T.copy()))
 
+    def add_edge(self, key_from: int, key_to: int, T_from_to: np.ndarray, sigmas: tuple[float, float]) -> None:
+        """A Gaussian between-factor measured by registering two keyframes (nearby keyframes of
+        one chain, say): ``key_to``'s pose in ``key_from``'s frame, with its own (translation m,
+        rotation rad) standard deviation. Not a loop: no robust kernel, not in ``loops``."""
+        import gtsam
+
+        a, b = int(key_from), int(key_to)
+        for k in (a, b):
+            if k not in self._odometry:
+                raise ValueError(f"edge refers to keyframe {k}, which has no odometry pose yet")
+        if a == b or len(sigmas) != 2 or min(sigmas) <= 0:
+            raise ValueError(f"an edge needs two different keyframes and two positive sigmas, got {a}, {b}, {sigmas}")
+        T = _check_pose(T_from_to, "edge transform")
+        noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(*sigmas))
+        self._add_factor(gtsam.BetweenFactorPose3(a, b, _pose3(T), noise), inlier=True)
+
     def _add_factor(self, factor: Any, inlier: bool) -> None:
         if inlier:
             self._known_inliers.append(self._graph.size())

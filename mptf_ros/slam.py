@@ -68,12 +68,17 @@ class SlamSettings:
     radius: float = 9.0  # m: a loop within this in the ground truth is true
     deskew: bool = True  # KISS-ICP: deskew with per-point times
     odometry_threads: int = 0  # KISS-ICP threads; 0: all cores
+    keyframe_edges: tuple[int, ...] = (1, 3, 6)  # GICP from each keyframe to these earlier ones; (): none
+    edge_sigmas: tuple[float, float] = (0.05, 0.002)  # m, rad of a keyframe GICP edge
 
     def __post_init__(self) -> None:
         if self.keyframe_distance <= 0 or self.map_voxel <= 0 or self.kept_residual_m <= 0 or self.radius <= 0:
             raise SlamError("keyframe_distance, map_voxel, kept_residual_m and radius must be positive")
         if self.loops_per_query < 1 or self.session_loops < 1 or self.odometry_threads < 0:
             raise SlamError("loops_per_query and session_loops must be >= 1, odometry_threads >= 0")
+        if any(g < 1 for g in self.keyframe_edges) or len(self.edge_sigmas) != 2 or min(self.edge_sigmas) <= 0:
+            raise SlamError(f"keyframe_edges must be keyframe gaps >= 1 and edge_sigmas two positive numbers, "
+                            f"got {self.keyframe_edges}, {self.edge_sigmas}")
 
 
 @dataclass
@@ -120,10 +125,65 @@ class Loop:
 
 
 @dataclass
+class Edge:
+    """A GICP registration between two nearby keyframes of one session: ``T`` is ``key_to``'s
+    LiDAR pose in ``key_from``'s frame."""
+
+    key_from: int
+    key_to: int
+    T: np.ndarray
+
+
+class KeyframeEdges:
+    """GICP of each new keyframe cloud onto a few earlier keyframes of its session (``gaps``
+    keyframes back), started from the odometry: edges that keep the map locally rigid where
+    the odometry drifts (KISS-ICP's roll and pitch follow the ground's undulations only in
+    part). A registration that ends further from the odometry's guess than the odometry can
+    drift (0.5 m + 5 % of the distance, 2 degrees), or does not converge, is dropped."""
+
+    def __init__(self, gaps: Sequence[int], voxel: float, max_correspondence: float = 1.0) -> None:
+        self.gaps = tuple(sorted(set(int(g) for g in gaps)))
+        self.voxel = float(voxel)
+        self.max_correspondence = float(max_correspondence)
+        self._window: list[tuple[int, np.ndarray, Any, Any]] = []
+        self.rejected = 0
+
+    def reset(self) -> None:
+        """A new session: its keyframes are not registered onto the previous one's."""
+        self._window = []
+
+    def add(self, key: int, odom: np.ndarray, cloud: np.ndarray) -> list[Edge]:
+        import small_gicp
+
+        if not self.gaps:
+            return []
+        pc, tree = small_gicp.preprocess_points(np.asarray(cloud, dtype=np.float64), downsampling_resolution=self.voxel,
+                                                num_neighbors=10, num_threads=1)
+        edges = []
+        for gap in self.gaps:
+            if gap > len(self._window):
+                break
+            key_j, odom_j, pc_j, tree_j = self._window[-gap]
+            guess = invert(odom_j) @ odom
+            res = small_gicp.align(pc_j, pc, tree_j, init_T_target_source=guess, registration_type="GICP",
+                                   max_correspondence_distance=self.max_correspondence, num_threads=1)
+            T = np.asarray(res.T_target_source)
+            D = invert(guess) @ T
+            if (not res.converged or np.linalg.norm(D[:3, 3]) > 0.5 + 0.05 * np.linalg.norm(guess[:3, 3])
+                    or _angle(D[:3, :3]) > math.radians(2.0)):
+                self.rejected += 1
+                continue
+            edges.append(Edge(key_j, key, T))
+        self._window = (self._window + [(key, odom, pc, tree)])[-self.gaps[-1]:]
+        return edges
+
+
+@dataclass
 class SlamResult:
     sessions: list[Session]
     keyframes: dict[int, Keyframe]
     loops: list[Loop]
+    edges: list[Edge]
     optimized: dict[int, np.ndarray]  # key -> optimised LiDAR pose (placed sessions only)
     summary: dict[str, Any]
     out_dir: Path | None = None
@@ -222,8 +282,11 @@ def slam(
     sessions: list[Session] = []
     keyframes: dict[int, Keyframe] = {}
     candidates: list[LoopCandidate] = []
+    edges: list[Edge] = []
+    local = KeyframeEdges(settings.keyframe_edges, settings.map_voxel)
     try:
         for s, (bag, source) in enumerate(zip(bags, sources)):
+            local.reset()
             sess = Session(bag=str(bag), odometry_source=f"topic {source.odom_topic}" if source.odom_topic else "kiss-icp")
             sess.counts = dict.fromkeys(("clouds", "no_odometry", "keyframes", "deskewed"), 0)
             sessions.append(sess)
@@ -242,6 +305,7 @@ def slam(
                     r = np.linalg.norm(cloud.xyz, axis=1)
                     near = cloud.xyz[(r >= sensor.min_range) & (r < sensor.max_range)]
                     keyframes[key] = Keyframe(key, s, index, cloud.stamp_s, pose, gt, _voxelise(near, settings.map_voxel))
+                    edges += local.add(key, pose, keyframes[key].cloud)
                     sess.keyframes.append(key)
                     sess.counts["keyframes"] += 1
                 usable = [c for c in cands if c.has_pose][: settings.loops_per_query]
@@ -253,11 +317,13 @@ def slam(
         raise SlamError("no keyframe: no cloud with odometry and enough points in " + ", ".join(map(str, bags)))
     loops = [Loop(c, int(c.query_id), int(c.match_id), base_to_lidar @ c.transform() @ lidar_to_base)
              for c in candidates if int(c.query_id) in keyframes and int(c.match_id) in keyframes]
-    graph = _optimise(sessions, keyframes, loops, settings)
+    graph = _optimise(sessions, keyframes, loops, edges, settings)
     optimized = {k: graph.pose(k) for k in graph.keys}
     _grade_loops(graph, keyframes, loops, settings)
-    result = SlamResult(sessions, keyframes, loops, optimized, {})
+    result = SlamResult(sessions, keyframes, loops, edges, optimized, {})
     result.summary = _summary(result, cfg, settings, rec, time.perf_counter() - started)
+    result.summary["keyframe_edges"] = {"gaps": list(settings.keyframe_edges), "edges": len(edges),
+                                        "rejected": local.rejected}
     if out_dir is not None:
         result.out_dir = write_results(Path(out_dir), result, cfg, settings)
     return result
@@ -293,9 +359,10 @@ def _session_stream(source: BagClouds, sensor: Any, settings: SlamSettings, sess
     yield from stream
 
 
-def _optimise(sessions: list[Session], keyframes: dict[int, Keyframe], loops: list[Loop],
+def _optimise(sessions: list[Session], keyframes: dict[int, Keyframe], loops: list[Loop], edges: list[Edge],
               settings: SlamSettings) -> PoseGraph:
-    """Batch pose graph: session 0, then every further session placed by its loops."""
+    """Batch pose graph: session 0, then every further session placed by its loops; odometry
+    chains, keyframe GICP edges and robust loops."""
     graph = PoseGraph(odometry_sigmas=settings.odometry_sigmas, loop_sigmas=settings.loop_sigmas,
                       robust=settings.robust, robust_param=settings.robust_param, incremental=False)
     session_of = {k: kf.session for k, kf in keyframes.items()}
@@ -314,6 +381,9 @@ def _optimise(sessions: list[Session], keyframes: dict[int, Keyframe], loops: li
             start = offset @ keyframes[sess.keyframes[0]].odom
         for i, key in enumerate(sess.keyframes):
             graph.add_odometry(key, keyframes[key].odom, new_chain_at=start if i == 0 else None)
+        for e in edges:
+            if session_of[e.key_to] == s:
+                graph.add_edge(e.key_from, e.key_to, e.T, settings.edge_sigmas)
         sess.placed = True
         for lp in loops:
             if lp.key_query in graph and lp.key_match in graph and (
@@ -534,17 +604,17 @@ def _json_default(v: Any) -> Any:
 
 
 def _aligned_xy(poses: Sequence[np.ndarray], truth: Sequence[np.ndarray | None]) -> np.ndarray:
-    """Positions after the rigid fit onto the ground truth (as APE), or as they are without it."""
+    """Positions after the rigid fit onto the ground truth (evo's Umeyama, as APE), or as they
+    are without it."""
+    from evo.core.geometry import umeyama_alignment
+
     xyz = np.array([T[:3, 3] for T in poses])
     rows = [i for i, g in enumerate(truth) if g is not None]
     if len(rows) < 3:
         return xyz
     ref = np.array([truth[i][:3, 3] for i in rows])  # type: ignore[index]
-    est = xyz[rows]
-    mu_e, mu_r = est.mean(axis=0), ref.mean(axis=0)
-    u, _, vt = np.linalg.svd((ref - mu_r).T @ (est - mu_e))
-    R = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
-    return (xyz - mu_e) @ R.T + mu_r
+    R, t, _ = umeyama_alignment(xyz[rows].T, ref.T, with_scale=False)
+    return xyz @ R.T + t
 
 
 def plot_trajectories(path: Path, result: SlamResult) -> Path:

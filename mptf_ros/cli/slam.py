@@ -30,6 +30,8 @@ def slam_cmd(
     map_voxel: float = typer.Option(_DEFAULT.map_voxel, "--map-voxel", help="metres; voxel of map.ply"),
     robust: str = typer.Option(_DEFAULT.robust, "--robust", help="loop factor kernel: cauchy | huber | geman_mcclure | tukey | gnc | none"),
     session_loops: int = typer.Option(_DEFAULT.session_loops, "--session-loops", help="agreeing loops needed to place a further session"),
+    keyframe_edges: str = typer.Option(",".join(map(str, _DEFAULT.keyframe_edges)), "--keyframe-edges",
+                                       help="GICP from each keyframe to the keyframes this many before it, as graph edges; none: odometry only"),
     deskew: bool = typer.Option(_DEFAULT.deskew, "--deskew/--no-deskew", help="KISS-ICP: deskew with per-point times (time, t, timestamp)"),
     threads: int = typer.Option(_DEFAULT.odometry_threads, "--threads", help="KISS-ICP threads; 0: all cores"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
@@ -41,11 +43,13 @@ def slam_cmd(
 
     Examples:
 
-      mptf slam drive.mcap --out slam_out                      # KISS-ICP odometry, shipped model
+      mptf slam drive.mcap --out slam_out               # KISS-ICP, shipped model
 
       mptf slam drive.mcap --odom-topic /odom --descriptor scan_context
 
-      mptf slam day1/ day2/ day3/ --out town_map                # three sessions, one map
+      mptf slam day1/ day2/ day3/ --out town_map        # three sessions, one map
+
+      mptf slam drive.mcap --keyframe-edges none        # odometry and loops only
 
       evo_ape tum slam_out/ground_truth.tum slam_out/optimized.tum -a
     """
@@ -57,16 +61,18 @@ def slam_cmd(
 
     try:
         cfg = _config(config, descriptor, model, sensor)
+        gaps = () if keyframe_edges.strip().lower() in ("", "none", "0") else tuple(int(g) for g in keyframe_edges.split(","))
         settings = SlamSettings(keyframe_distance=keyframe_distance, map_voxel=map_voxel, robust=robust,
-                                session_loops=session_loops, deskew=deskew, odometry_threads=threads)
+                                session_loops=session_loops, deskew=deskew, odometry_threads=threads, keyframe_edges=gaps)
         result = slam(bags, cfg, out, settings, topic, odom_topic, gt_topic, progress)
     except (BackendError, ReplayError, SlamError, OdometryError, ValueError) as err:
         typer.echo(f"error: {err}", err=True)
         raise typer.Exit(2) from err
     s = result.summary
     loops = s["loops"]
-    typer.echo(f"{s['keyframes']} keyframes in {len(s['sessions'])} session(s), {loops['verified_candidates_used']} "
-               f"verified loops, {loops['kept_by_robust_kernel']} kept by the {robust} kernel"
+    typer.echo(f"{s['keyframes']} keyframes in {len(s['sessions'])} session(s), {s['keyframe_edges']['edges']} keyframe "
+               f"edges, {loops['verified_candidates_used']} verified loops, {loops['kept_by_robust_kernel']} kept by the "
+               f"{robust} kernel"
                + (f" ({loops['false_kept']} of them false in the ground truth)" if "false_kept" in loops else ""))
     for k, sess in enumerate(s["sessions"]):
         if not sess["placed"]:
