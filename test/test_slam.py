@@ -192,3 +192,27 @@ def test_a_second_odometry_chain_is_placed_by_its_loops() -> None:
     graph.optimize()
     est = graph.poses()
     assert ate_rmse(est, dict(enumerate(truth))) < 0.05
+
+
+def test_keyframe_edges_register_nearby_keyframes_and_drop_what_the_odometry_cannot_explain(town: Town) -> None:
+    from mptf_ros.slam import KeyframeEdges
+
+    frames = simulate_drive(town, "nuscenes", frames=7, stride=3, traffic=False)  # about 1.4 m apart
+    edges = KeyframeEdges(gaps=(1, 3), voxel=0.4)
+    tilt = np.eye(4)  # the odometry's error: 0.5 degree of pitch, 0.1 m of height per keyframe
+    tilt[:3, :3] = [[np.cos(0.0087), 0, np.sin(0.0087)], [0, 1, 0], [-np.sin(0.0087), 0, np.cos(0.0087)]]
+    tilt[2, 3] = 0.1
+    odom = frames[0].pose
+    found = []
+    for k, f in enumerate(frames):
+        if k:
+            odom = odom @ np.linalg.inv(frames[k - 1].pose) @ f.pose @ tilt
+        found += edges.add(k, odom, f.xyz[np.linalg.norm(f.xyz, axis=1) > 1.0])
+    assert sorted((e.key_from, e.key_to) for e in found) == sorted([(k - 1, k) for k in range(1, 7)] + [(k - 3, k) for k in range(3, 7)])
+    for e in found:
+        G = np.linalg.inv(frames[e.key_from].pose) @ frames[e.key_to].pose
+        E = np.linalg.inv(G) @ e.T
+        assert np.linalg.norm(E[:3, 3]) < 0.05 and np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))) < 0.2
+    wild = odom.copy()
+    wild[:3, 3] += [3.0, 0.0, 0.0]  # a guess 3 m off: GICP lands far from it, the edge is dropped
+    assert edges.add(7, wild, frames[-1].xyz) == [] and edges.rejected >= 1
