@@ -13,7 +13,6 @@ import pytest
 from typer.testing import CliRunner
 
 from mptf_ros.cli.main import app
-from mptf_ros.pointcloud import cloud_from_msg
 from mptf_ros.pose_graph import PoseGraph, ate_rmse
 from mptf_ros.world import Town, simulate_drive, write_rosbag
 
