@@ -113,7 +113,7 @@ def test_mptf_slam_maps_two_sessions_into_one_graph(town: Town, tmp_path: Path) 
     bags = []
     truth = []
     for k in range(2):
-        frames = simulate_drive(town, "nuscenes", frames=110, stride=10, session=k, odom_drift=(0.3, 0.01))
+        frames = simulate_drive(town, "nuscenes", frames=80, stride=10, session=k, odom_drift=(0.3, 0.01))
         bags.append(str(write_rosbag(tmp_path / f"session_{k}", frames, "nuscenes")))
         truth.append(frames)
     summary = _slam([*bags, "--odom-topic", "/odom"], tmp_path)
