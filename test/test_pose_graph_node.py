@@ -157,10 +157,12 @@ def test_pose_graph_node_optimises_a_drifting_drive(ros_env: dict[str, str], tmp
         colors = [(round(c.r), round(c.g)) for c in lines.colors[::2]]
         assert len(lines.points) == 2 * len(colors) and len(colors) > 10
         assert colors.count((1, 0)) == drive.wrong, (colors.count((1, 0)), drive.wrong)
-        # The map: the latched keyframe centres of the last path, and the same on request.
-        spin_until(node, lambda: bool(maps) and maps[-1].width == len(path.poses), 10, "the map cloud")
+        # The map: the latched keyframe centres of the newest path (the node may still be
+        # publishing: compare the newest of both), and the same on request.
+        spin_until(node, lambda: bool(maps) and maps[-1].width == len(paths[-1].poses), 30, "the map cloud")
         centres = cloud_from_msg(maps[-1], intensity_field=None).xyz
-        np.testing.assert_allclose(centres, [optimised[k][:3, 3] for k in sorted(optimised)], atol=1e-3)
+        newest_path = [[p.pose.position.x, p.pose.position.y, p.pose.position.z] for p in paths[-1].poses]
+        np.testing.assert_allclose(centres, newest_path, atol=1e-3)
         future = save_map.call_async(Trigger.Request())
         spin_until(node, future.done, 30, "the save_map service")
         assert future.result().success, future.result().message
