@@ -8,6 +8,10 @@ benchmarks never care which one runs:
   ``describe(cloud)`` is both.
 - ``rerank(descriptor, signature, matches)`` scores the database matches exactly and gives each
   a yaw: ``[(match, distance, yaw)]`` best first.
+- ``describe_many(clouds)`` and ``distances(query, database, allowed)``: the same
+  descriptors and the same ranking for a whole evaluation split (``mptf evaluate``), so what is
+  measured is what the node runs; ``exhaustive=True`` is Scan Context's paper protocol (every
+  database entry compared exactly, no ring-key prefilter).
 
 ``mptf``: the TorchScript MPTF-Net (CUDA when present, else CPU); distance = the L2 distance
 between unit descriptors found by FAISS; yaw from the azimuth signatures
@@ -18,9 +22,11 @@ the candidates and gives the yaw.
 
 from __future__ import annotations
 
+import logging
 import math
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any, Protocol, Sequence
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -28,7 +34,8 @@ from mptf_ros import scan_context as sc
 from mptf_ros.pointcloud import Cloud
 from mptf_ros.projection import SensorConfig
 
-__all__ = ["Backend", "MptfBackend", "ScanContextBackend", "make_backend", "BackendError"]
+__all__ = ["Backend", "MptfBackend", "ScanContextBackend", "make_backend", "resolve_sensor", "backend_differs",
+           "BackendError"]
 
 
 class BackendError(ValueError):
@@ -51,6 +58,17 @@ class Backend(Protocol):
     def search_k(self, top_k: int) -> int: ...
 
     def rerank(self, descriptor: np.ndarray, signature: np.ndarray, matches: Sequence[Any]) -> list[tuple[Any, float, float]]: ...
+
+    def describe_many(self, clouds: Iterable[Cloud]) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def distances(self, query: tuple[np.ndarray, np.ndarray], database: tuple[np.ndarray, np.ndarray],
+                  allowed: np.ndarray | None = None, exhaustive: bool = False, fetch: int = 25) -> np.ndarray: ...
+
+
+def _stack(pairs: list[tuple[np.ndarray, np.ndarray]], dim: int) -> tuple[np.ndarray, np.ndarray]:
+    if not pairs:
+        return np.zeros((0, dim), np.float32), np.zeros((0, 0), np.uint8)
+    return np.stack([d for d, _ in pairs]).astype(np.float32), np.stack([s for _, s in pairs])
 
 
 class ScanContextBackend:
@@ -91,15 +109,41 @@ class ScanContextBackend:
         """Ring-key neighbours fetched from FAISS before the exact comparison."""
         return max(int(top_k), self.num_candidates)
 
+    def describe_many(self, clouds: Iterable[Cloud]) -> tuple[np.ndarray, np.ndarray]:
+        """``(ring keys (N, rings), quantised grids (N, rings * sectors))`` of many clouds."""
+        return _stack([self.describe(c) for c in clouds], self.dim)
+
+    def distances(self, query: tuple[np.ndarray, np.ndarray], database: tuple[np.ndarray, np.ndarray],
+                  allowed: np.ndarray | None = None, exhaustive: bool = False, fetch: int = 25) -> np.ndarray:
+        """``(Q, D)`` Scan Context distances as the node ranks them: the ``search_k(fetch)``
+        nearest ring keys among the ``allowed`` entries, then the exact best-shift distance on
+        the stored grids; the others inf. ``exhaustive``: the exact distance against every
+        allowed entry (the paper's protocol)."""
+        q_grid = np.stack([sc.dequantize(s, self.config) for s in query[1]])
+        db_grid = np.stack([sc.dequantize(s, self.config) for s in database[1]])
+        ok = np.ones((len(q_grid), len(db_grid)), dtype=bool) if allowed is None else np.asarray(allowed, dtype=bool)
+        if exhaustive:
+            d, _ = sc.sc_distance_matrix(q_grid, db_grid)
+            return np.where(ok, d, np.inf)
+        keys = np.sqrt(np.maximum(_sq_l2(query[0], database[0]), 0.0))
+        keys[~ok] = np.inf
+        n = min(self.search_k(fetch), len(db_grid))
+        out = np.full(keys.shape, np.inf)
+        for i in range(len(q_grid)):
+            cand = np.argpartition(keys[i], n - 1)[:n] if n < len(db_grid) else np.arange(len(db_grid))
+            cand = cand[np.isfinite(keys[i, cand])]
+            if len(cand):
+                out[i, cand] = sc.sc_distance_matrix(q_grid[i:i + 1], db_grid[cand])[0][0]
+        return out
+
     def rerank(self, descriptor: np.ndarray, signature: np.ndarray, matches: Sequence[Any]) -> list[tuple[Any, float, float]]:
         query = sc.dequantize(signature, self.config)
         usable = [m for m in matches if m.signature is not None]
         if not usable:
             return []
         grids = np.stack([sc.dequantize(m.signature, self.config) for m in usable])
-        d = sc.sc_distances_many(query, grids)  # (n, shifts): one vectorised pass
-        best = np.argmin(d, axis=1)
-        out = [(m, float(d[i, k]), sc.shift_to_yaw(int(k), self.config.num_sectors)) for i, (m, k) in enumerate(zip(usable, best))]
+        d, best = sc.sc_distance_matrix(query[None], grids)  # one vectorised pass
+        out = [(m, float(d[0, i]), sc.shift_to_yaw(int(best[0, i]), self.config.num_sectors)) for i, m in enumerate(usable)]
         out.sort(key=lambda t: t[1])
         return out
 
@@ -112,7 +156,11 @@ class MptfBackend:
     default_distance_threshold = 0.8
 
     def __init__(self, model_path: str | Path, sensor: SensorConfig | None = None, device: str = "auto",
-                 signature_width: int = 360, cpu_threads: int = 0) -> None:
+                 signature_width: int = 360, cpu_threads: int = 0, device_pipeline: bool | None = None,
+                 precision: str = "fp32") -> None:
+        """``device_pipeline``: project on the model's device with torch (``model.device``); the
+        default (None) does so on CUDA only, so the CPU keeps the numpy views. ``precision``
+        (fp32 | bf16 | fp16) applies to that pipeline, within ``device.PRECISION_TOLERANCE``."""
         import torch
 
         from mptf_ros.model import load_model
@@ -137,16 +185,65 @@ class MptfBackend:
         threshold = getattr(self.model, "distance_threshold", None)
         if isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold > 0:
             self.default_distance_threshold = float(threshold)
+        self._check_forward(path)
+        self._device_path: Any = None
+        if device_pipeline if device_pipeline is not None else torch.device(dev).type == "cuda":
+            from mptf_ros.model.device import DeviceError, DevicePipeline
 
-    def project(self, cloud: Cloud) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        from mptf_ros.projection import input_views
-        from mptf_ros.verification import azimuth_signature
+            try:
+                self._device_path = DevicePipeline(self.model, self.signature_width, precision=precision)
+            except DeviceError as err:
+                self._leave_device(err)
+
+    def _check_forward(self, path: Path) -> None:
+        """One forward pass on a fixed synthetic input at start: a file whose network gives
+        NaN (broken weights) is refused here instead of failing on every cloud."""
+        rng = np.random.default_rng(0)
+        h, w = self.sensor.height, self.sensor.width
+        riv = rng.random((2, h, w), dtype=np.float32)
+        bev = rng.random((4, h, w), dtype=np.float32)
+        try:
+            desc = np.asarray(self.model(riv, bev), dtype=np.float32).reshape(-1)
+        except RuntimeError as err:
+            raise BackendError(f"model {path} fails on a synthetic input: {err}") from err
+        if desc.shape != (self.dim,) or not np.isfinite(desc).all():
+            raise BackendError(f"model {path} gives a non-finite or misshapen descriptor {desc.shape} on a synthetic "
+                               "input (broken weights?): refusing it")
+
+    def _leave_device(self, err: Exception) -> None:
+        """After a device failure: one log line, then the CPU path (numpy views, CPU model) for
+        the rest of the run."""
+        from mptf_ros.model import load_model
+
+        logging.getLogger(__name__).error("mptf back end on %s: %s; running on the CPU from now on", self.device, err)
+        self._device_path = None
+        self.model = load_model(self.model_path, "cpu", sensor=self.sensor)
+        self.device = "cpu"
+
+    def project(self, cloud: Cloud) -> Any:
+        if self._device_path is not None:
+            from mptf_ros.model.device import DeviceError
+
+            try:
+                return self._device_path.project(cloud)
+            except DeviceError as err:
+                self._leave_device(err)
+        from mptf_ros.projection import azimuth_signature, input_views
 
         riv, bev = input_views(cloud.xyz, cloud.intensity, self.sensor, bev=self.model.config.bev)
         sig = azimuth_signature(cloud.xyz, self.sensor, width=self.signature_width)
         return riv, bev, sig
 
-    def embed(self, inputs: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    def embed(self, inputs: Any) -> tuple[np.ndarray, np.ndarray]:
+        from mptf_ros.model.device import DeviceError, DeviceInputs
+
+        if isinstance(inputs, DeviceInputs):
+            if self._device_path is not None:
+                try:
+                    return self._device_path.embed(inputs)
+                except DeviceError as err:
+                    self._leave_device(err)
+            return self.embed(self.project(inputs.cloud))  # the CPU path, from the cloud
         riv, bev, sig = inputs
         desc = np.asarray(self.model(riv, bev), dtype=np.float32).reshape(-1)
         return desc, sig
@@ -156,6 +253,42 @@ class MptfBackend:
 
     def search_k(self, top_k: int) -> int:
         return int(top_k)
+
+    def describe_many(self, clouds: Iterable[Cloud], batch: int = 16) -> tuple[np.ndarray, np.ndarray]:
+        """``(descriptors (N, 256), signatures (N, signature_width))``: the views of each cloud
+        as :meth:`project` makes them, the network run on batches of ``batch``."""
+        descs: list[np.ndarray] = []
+        sigs: list[np.ndarray] = []
+        views: list[tuple[np.ndarray, np.ndarray]] = []
+
+        def flush() -> None:
+            if views:
+                out = np.asarray(self.model(np.stack([r for r, _ in views]), np.stack([b for _, b in views])), np.float32)
+                descs.extend(out.reshape(len(views), -1))
+                views.clear()
+
+        for cloud in clouds:
+            inputs = self.project(cloud)
+            if not isinstance(inputs, tuple):  # the device pipeline: one cloud at a time
+                flush()
+                d, s = self.embed(inputs)
+                descs.append(d)
+                sigs.append(s)
+                continue
+            riv, bev, sig = inputs
+            views.append((riv, bev))
+            sigs.append(sig)
+            if len(views) == batch:
+                flush()
+        flush()
+        return _stack(list(zip(descs, sigs)), self.dim)
+
+    def distances(self, query: tuple[np.ndarray, np.ndarray], database: tuple[np.ndarray, np.ndarray],
+                  allowed: np.ndarray | None = None, exhaustive: bool = False, fetch: int = 25) -> np.ndarray:
+        """``(Q, D)`` L2 distances between the descriptors, as the database's exact search
+        gives them (inf where not ``allowed``); ``exhaustive`` changes nothing here."""
+        d = np.sqrt(np.maximum(_sq_l2(query[0], database[0]), 0.0))
+        return d if allowed is None else np.where(allowed, d, np.inf)
 
     def rerank(self, descriptor: np.ndarray, signature: np.ndarray, matches: Sequence[Any]) -> list[tuple[Any, float, float]]:
         from mptf_ros.verification import yaw_from_signatures
@@ -168,6 +301,12 @@ class MptfBackend:
         return out
 
 
+def _sq_l2(q: np.ndarray, db: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    db = np.asarray(db, dtype=np.float64)
+    return (q * q).sum(1)[:, None] + (db * db).sum(1)[None, :] - 2.0 * q @ db.T
+
+
 def _pick_device(device: str) -> str:
     if device != "auto":
         return device
@@ -178,22 +317,103 @@ def _pick_device(device: str) -> str:
 
 def make_backend(config: Any) -> Backend:
     """The back end named by ``config.descriptor`` (a ``RecognizerConfig`` or any object with
-    ``descriptor``, ``sensor``, ``model_path``, ``device``). ``model_path`` empty = the shipped
-    model. Raises :class:`BackendError` with one clear line when it cannot be built."""
-    name = config.descriptor
-    sensor = SensorConfig.preset(config.sensor) if isinstance(config.sensor, str) else config.sensor
-    if name == "scan_context":
-        return ScanContextBackend(sensor)
-    if name == "mptf":
-        from mptf_ros.config import shipped_model_candidates, shipped_model_path
+    ``descriptor``, ``sensor``, ``model_path``, ``device``). Raises :class:`BackendError` with
+    one clear line when it cannot be built.
 
-        path = Path(config.model_path) if config.model_path else shipped_model_path()
-        if not config.model_path and not path.is_file():
-            looked = ", ".join(str(p) for p in shipped_model_candidates())
-            raise BackendError(
-                f"the shipped model {path.name} is not installed (looked in {looked}); "
-                "set model_path to a TorchScript model or use descriptor scan_context"
-            )
-        return MptfBackend(path, sensor=sensor, device=getattr(config, "device", "auto"),
-                           cpu_threads=int(getattr(config, "cpu_threads", 0)))
+    ``mptf``: ``model_path`` empty = the shipped model that fits ``sensor`` (the default one
+    for ``auto``); the projections use the model's own geometry, and a ``sensor`` preset
+    whose geometry does not fit it (rows, field of view: ``sensor_detect.check_model_fits``)
+    is refused. ``scan_context``: the preset's range limits (``auto``: the nuScenes preset's,
+    until :func:`resolve_sensor` has seen the clouds).
+    """
+    name = config.descriptor
+    wanted = None if config.sensor == "auto" else (
+        SensorConfig.preset(config.sensor) if isinstance(config.sensor, str) else config.sensor)
+    if name == "scan_context":
+        return ScanContextBackend(wanted or SensorConfig.nuscenes())
+    if name == "mptf":
+        path = Path(config.model_path) if config.model_path else _shipped_model_for(wanted)
+        if not path.is_file():
+            raise BackendError(f"model file {path} not found (set model_path, or use descriptor scan_context)")
+        backend = MptfBackend(path, sensor=None, device=getattr(config, "device", "auto"),
+                              cpu_threads=int(getattr(config, "cpu_threads", 0)))
+        if wanted is not None:
+            from mptf_ros.sensor_detect import check_model_fits
+
+            misfit = check_model_fits(backend.sensor, wanted)
+            if misfit:
+                raise BackendError(f"model {path} does not fit sensor {wanted.name}: {misfit}")
+        return backend
     raise BackendError(f"unknown descriptor {name!r}; choose mptf or scan_context")
+
+
+def _shipped_model_for(sensor: SensorConfig | None) -> Path:
+    """The shipped model whose geometry fits ``sensor`` (the default model when ``None``)."""
+    from mptf_ros.config import shipped_model_candidates, shipped_model_path, shipped_models
+    from mptf_ros.model.export import ModelFileError, read_model_sensor
+    from mptf_ros.sensor_detect import check_model_fits
+
+    models = shipped_models()
+    if not models:
+        looked = ", ".join(str(p) for p in shipped_model_candidates())
+        raise BackendError(f"the shipped model {shipped_model_path().name} is not installed (looked in {looked}); "
+                           "set model_path to a TorchScript model or use descriptor scan_context")
+    if sensor is None:
+        return models[0]
+    fitting = []
+    for path in models:
+        try:
+            if check_model_fits(read_model_sensor(path), sensor) is None:
+                fitting.append(path)
+        except ModelFileError:
+            continue
+    if not fitting:
+        names = ", ".join(f"{p.name} ({read_model_sensor(p).name})" for p in models)
+        raise BackendError(f"no shipped model fits sensor {sensor.name} (shipped: {names}): train one (mptf train) and "
+                           "set model_path, or use descriptor scan_context")
+    return fitting[0]
+
+
+def backend_differs(backend: Backend, config: Any) -> bool:
+    """Whether ``make_backend(config)`` would build something else than ``backend`` (another
+    model file, other range limits): after :func:`resolve_sensor`, a rebuild is needed only then."""
+    if backend.name != config.descriptor:
+        return True
+    wanted = None if config.sensor == "auto" else SensorConfig.preset(config.sensor)
+    if isinstance(backend, MptfBackend):
+        path = Path(config.model_path) if config.model_path else _shipped_model_for(wanted)
+        return path.resolve() != backend.model_path.resolve()
+    ranges = (wanted or SensorConfig.nuscenes()).min_range, (wanted or SensorConfig.nuscenes()).max_range
+    return ranges != (backend.sensor.min_range, backend.sensor.max_range)
+
+
+def resolve_sensor(config: Any, msgs: Sequence[Any]) -> tuple[Any, str]:
+    """The config to run on a stream whose first PointCloud2 messages are ``msgs``, and one
+    line saying what was detected and chosen.
+
+    ``sensor: auto`` becomes the detected preset (``sensor_detect``; with ``scan_context`` the
+    nuScenes preset's ranges when nothing fits). An explicit preset is checked against the
+    clouds: clouds that do not fit it are refused, so a mismatched projection never runs
+    silently. Raises :class:`BackendError` with one line.
+    """
+    from mptf_ros.sensor_detect import check_model_fits, detect_from_msgs
+
+    if config.descriptor == "mptf" and config.model_path and not Path(config.model_path).is_file():
+        raise BackendError(f"model file {config.model_path} not found (set model_path, or use descriptor scan_context)")
+    try:
+        found = detect_from_msgs(list(msgs), config.intensity_field or None)
+    except ValueError as err:
+        found, note = None, f"the sensor could not be told from the first clouds ({err})"
+    else:
+        note = f"sensor detected: {found.reason}"
+    if config.sensor == "auto":
+        if found is not None:
+            return config.replace(sensor=found.preset), note
+        if config.descriptor == "scan_context":
+            return config.replace(sensor="nuscenes"), f"{note}; Scan Context with the nuscenes preset's ranges"
+        raise BackendError(f"sensor: auto: {note}")
+    if found is not None and config.descriptor == "mptf":
+        misfit = check_model_fits(SensorConfig.preset(config.sensor), found.sensor)
+        if misfit:
+            raise BackendError(f"the clouds do not fit sensor {config.sensor} ({found.reason}): {misfit}")
+    return config, note

@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from mptf_ros.poses import stamp_ns
+
 __all__ = ["Cloud", "cloud_from_msg", "load_scan", "POINTFIELD_DTYPES", "SCAN_FORMATS"]
 
 log = logging.getLogger(__name__)
@@ -63,8 +65,15 @@ def cloud_from_msg(msg: Any, intensity_field: str | None = "intensity") -> Cloud
     height, width = int(msg.height), int(msg.width)
     point_step, row_step = int(msg.point_step), int(msg.row_step)
     order = ">" if bool(msg.is_bigendian) else "<"
+    for name, value in (("height", height), ("width", width), ("row_step", row_step)):
+        if value < 0:  # rclpy refuses these (unsigned fields); other message objects may not
+            raise ValueError(f"PointCloud2 {name} must not be negative, got {value}")
     if point_step <= 0:
         raise ValueError(f"PointCloud2 point_step must be positive, got {point_step}")
+    names_seen = [f.name for f in msg.fields]
+    duplicates = sorted({n for n in names_seen if names_seen.count(n) > 1})
+    if duplicates:
+        raise ValueError(f"PointCloud2 defines field {duplicates[0]!r} more than once (fields: {names_seen})")
     by_name = {f.name: f for f in msg.fields}
     for axis in ("x", "y", "z"):
         if axis not in by_name:
@@ -116,8 +125,7 @@ def cloud_from_msg(msg: Any, intensity_field: str | None = "intensity") -> Cloud
     if not finite.all():
         xyz, intensity = xyz[finite], intensity[finite]
     header = msg.header
-    stamp_ns = int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
-    return Cloud(xyz=np.ascontiguousarray(xyz), intensity=intensity, stamp_ns=stamp_ns, frame_id=str(header.frame_id))
+    return Cloud(xyz=np.ascontiguousarray(xyz), intensity=intensity, stamp_ns=stamp_ns(header), frame_id=str(header.frame_id))
 
 
 def _warn_missing_intensity(field: str, available: list[str]) -> None:

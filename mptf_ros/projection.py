@@ -17,6 +17,7 @@ import numpy as np
 
 __all__ = [
     "SensorConfig",
+    "SENSOR_PRESETS",
     "azimuth_columns",
     "range_image",
     "ndt_bev",
@@ -26,6 +27,7 @@ __all__ = [
     "EPS_IT",
     "rotate_z",
     "input_views",
+    "azimuth_signature",
 ]
 
 #: Covariance regularisation of the geometric NDT statistics (m^2), SPEC 3.
@@ -82,13 +84,101 @@ class SensorConfig:
         """Velodyne HDL-32E as in NCLT (stored with the ground below), 10 Hz."""
         return cls(name="nclt", height=32, fov_up=4.0, fov_down=-35.0, intensity_max=255.0, scan_rate_hz=10.0)
 
+    # -- presets of the LiDARs robots carry (mptf_ros.lidar_specs: beams, sources) -----------
+    @classmethod
+    def vlp16(cls) -> SensorConfig:
+        """Velodyne VLP-16: 16 beams +15..-15 deg, 10 Hz, intensity 0..255."""
+        return cls.from_spec("vlp16")
+
+    @classmethod
+    def vlp32c(cls) -> SensorConfig:
+        """Velodyne VLP-32C: 32 beams +15..-25 deg (dense near the horizon), 10 Hz."""
+        return cls.from_spec("vlp32c")
+
+    @classmethod
+    def hdl32e(cls) -> SensorConfig:
+        """Velodyne HDL-32E: 32 beams +10.67..-30.67 deg, 10 Hz (the nuScenes sensor at its default rate)."""
+        return cls.from_spec("hdl32e")
+
+    @classmethod
+    def hdl64e(cls) -> SensorConfig:
+        """Velodyne HDL-64E S2: 64 beams +2..-24.8 deg, 10 Hz, intensity 0..255 (the KITTI sensor
+        as its ROS driver publishes it; KITTI's files scale reflectance to 0..1)."""
+        return cls.from_spec("hdl64e")
+
+    @classmethod
+    def os0_32(cls) -> SensorConfig:
+        """Ouster OS0-32: 32 beams about +44..-45 deg, 10 Hz, reflectivity 0..255."""
+        return cls.from_spec("os0_32")
+
+    @classmethod
+    def os0_64(cls) -> SensorConfig:
+        """Ouster OS0-64: 64 beams about +46..-45 deg, 10 Hz, reflectivity 0..255."""
+        return cls.from_spec("os0_64")
+
+    @classmethod
+    def os0_128(cls) -> SensorConfig:
+        """Ouster OS0-128: 128 beams about +46..-46 deg, 10 Hz, reflectivity 0..255."""
+        return cls.from_spec("os0_128")
+
+    @classmethod
+    def os1_32(cls) -> SensorConfig:
+        """Ouster OS1-32: 32 beams +21.2..-21.2 deg, 10 Hz, reflectivity 0..255."""
+        return cls.from_spec("os1_32")
+
+    @classmethod
+    def os1_64(cls) -> SensorConfig:
+        """Ouster OS1-64: 64 beams about +21..-21.4 deg, 10 Hz, reflectivity 0..255."""
+        return cls.from_spec("os1_64")
+
+    @classmethod
+    def os1_128(cls) -> SensorConfig:
+        """Ouster OS1-128: 128 beams about +21..-21.8 deg, 10 Hz, reflectivity 0..255."""
+        return cls.from_spec("os1_128")
+
+    @classmethod
+    def os2_32(cls) -> SensorConfig:
+        """Ouster OS2-32: 32 beams about +10.9..-10.5 deg, 10 Hz, reflectivity 0..255."""
+        return cls.from_spec("os2_32")
+
+    @classmethod
+    def os2_64(cls) -> SensorConfig:
+        """Ouster OS2-64: 64 beams +11.25..-11.25 deg, 10 Hz, reflectivity 0..255."""
+        return cls.from_spec("os2_64")
+
+    @classmethod
+    def os2_128(cls) -> SensorConfig:
+        """Ouster OS2-128: 128 beams about +10.8..-11.1 deg, 10 Hz, reflectivity 0..255."""
+        return cls.from_spec("os2_128")
+
+    @classmethod
+    def pandar_xt32(cls) -> SensorConfig:
+        """Hesai PandarXT-32: 32 beams +15..-16 deg every 1 deg, 10 Hz, intensity 0..255."""
+        return cls.from_spec("pandar_xt32")
+
+    @classmethod
+    def pandar64(cls) -> SensorConfig:
+        """Hesai Pandar64: 64 beams +14.9..-24.9 deg (dense near the horizon), 10 Hz, intensity 0..255."""
+        return cls.from_spec("pandar64")
+
+    @classmethod
+    def from_spec(cls, name: str) -> SensorConfig:
+        """The preset of a datasheet LiDAR of :data:`mptf_ros.lidar_specs.LIDAR_SPECS`: one row
+        per beam, the field of view of its beams widened by half a beam spacing (each evenly
+        spaced beam in the middle of its row), the presets' width and ranges."""
+        from mptf_ros.lidar_specs import LIDAR_SPECS
+
+        spec = LIDAR_SPECS[name]
+        fov_up, fov_down = spec.row_fov
+        return cls(name=name, height=spec.beams, fov_up=fov_up, fov_down=fov_down,
+                   intensity_max=spec.intensity_max, scan_rate_hz=spec.scan_rate_hz)
+
     @classmethod
     def preset(cls, name: str) -> SensorConfig:
-        """The preset called ``name`` (``nuscenes``, ``kitti`` or ``nclt``)."""
-        presets = {"nuscenes": cls.nuscenes, "kitti": cls.kitti, "nclt": cls.nclt}
-        if name not in presets:
-            raise ValueError(f"unknown sensor preset {name!r}; choose one of {sorted(presets)}")
-        return presets[name]()
+        """The preset called ``name``, one of :data:`SENSOR_PRESETS`."""
+        if name not in SENSOR_PRESETS:
+            raise ValueError(f"unknown sensor preset {name!r}; choose one of {', '.join(SENSOR_PRESETS)}")
+        return getattr(cls, name)()
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -100,6 +190,17 @@ class SensorConfig:
         if unknown:
             raise ValueError(f"unknown SensorConfig fields: {sorted(unknown)}")
         return cls(**data)
+
+
+
+#: Every sensor preset, the dataset presets first (each is ``SensorConfig.<name>()`` and
+#: ``sensor: <name>``); the datasheet ones are described in :mod:`mptf_ros.lidar_specs`.
+SENSOR_PRESETS: tuple[str, ...] = (
+    "nuscenes", "kitti", "nclt",
+    "vlp16", "vlp32c", "hdl32e", "hdl64e",
+    "os0_32", "os0_64", "os0_128", "os1_32", "os1_64", "os1_128", "os2_32", "os2_64", "os2_128",
+    "pandar_xt32", "pandar64",
+)
 
 
 def azimuth_columns(xyz: np.ndarray, width: int) -> np.ndarray:
@@ -322,7 +423,9 @@ class _Cells:
             wide = _scratch.get("cells_sum", self.n, np.float64)
             np.copyto(wide, weights)
             weights = wide
-        return np.bincount(self.cid, weights, self.size)
+        sums = np.bincount(self.cid, weights, self.size)
+        # numpy gives int64 zeros for empty weights (a cloud with no point in the grid)
+        return sums if sums.dtype == np.float64 else sums.astype(np.float64)
 
 
 # Fixed monotonic maps of the raw NDT statistics to [0, 1] (raw=False). Entropy bounds: the
@@ -479,3 +582,41 @@ def _check_points(xyz: np.ndarray, intensity: np.ndarray) -> tuple[np.ndarray, n
     if intensity.shape != (xyz.shape[0],):
         raise ValueError(f"intensity must be ({xyz.shape[0]},), got {intensity.shape}")
     return xyz, intensity
+
+
+def azimuth_signature(
+    xyz: np.ndarray, cfg: SensorConfig, width: int | None = None, statistic: str = "mean"
+) -> np.ndarray:
+    """One byte per azimuth column: the column's mean (or max) horizontal range, ``(W,) uint8``.
+
+    The compact view the yaw between two scans is found from (``verification``): columns as
+    both network views (``W = width``, default ``cfg.width``); points outside
+    ``[min_range, max_range)`` are ignored; an empty column is 0. The range is quantised
+    linearly, 255 = ``cfg.max_range``.
+    """
+    pts = np.asarray(xyz)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise ValueError(f"xyz must be an (N, 3) array of points, got shape {pts.shape}")
+    w = cfg.width if width is None else int(width)
+    if w <= 0:
+        raise ValueError(f"signature width must be positive, got {w}")
+    if statistic not in ("mean", "max"):
+        raise ValueError(f"statistic must be 'mean' or 'max', got {statistic!r}")
+    # float32 is ample for one byte per column, and numpy's float32 maths is vectorised.
+    x, y, z = (np.ascontiguousarray(pts[:, i], dtype=np.float32) for i in range(3))
+    rho2 = x * x
+    rho2 += y * y
+    r2 = z * z
+    r2 += rho2
+    with np.errstate(invalid="ignore"):
+        keep = (r2 >= np.float32(cfg.min_range) ** 2) & (rho2 < np.float32(cfg.max_range) ** 2)
+    keep = np.flatnonzero(keep)  # NaN coordinates fail both comparisons
+    rho = np.sqrt(rho2[keep]).astype(np.float64)
+    u = _columns(x[keep], y[keep], w).astype(np.intp)
+    if statistic == "mean":
+        count = np.bincount(u, minlength=w)
+        sig = np.bincount(u, weights=rho, minlength=w) / np.maximum(count, 1)
+    else:
+        sig = np.zeros(w)
+        np.maximum.at(sig, u, rho)
+    return np.clip(np.rint(sig * (255.0 / cfg.max_range)), 0, 255).astype(np.uint8)

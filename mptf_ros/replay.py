@@ -28,30 +28,20 @@ from typing import Any
 import numpy as np
 
 from mptf_ros.config import RecognizerConfig, render_yaml
+from mptf_ros.datasets.rosbag import POINTCLOUD2, pick_topic
 from mptf_ros.loop_candidates import FIELDS, LoopCandidate
 from mptf_ros.pointcloud import Cloud, cloud_from_msg
-from mptf_ros.poses import PoseBuffer, pose_from_xyzquat, pose_from_xyzrpy
-from mptf_ros.recognizer import PlaceRecognizer
+from mptf_ros.poses import PoseBuffer, pose_from_xyzrpy, pose_of_msg, stamp_ns
+from mptf_ros.recognizer import Keyframe, PlaceRecognizer
 
 __all__ = ["ReplayError", "BagClouds", "ReplayResult", "replay", "evaluate", "write_results", "CANDIDATES_TOPIC"]
 
-POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 ODOMETRY_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped")
 CANDIDATES_TOPIC = "/mptf/loop_candidates"
 
 
 class ReplayError(ValueError):
     """The bag cannot be replayed as asked (missing file, no or ambiguous cloud topic, ...)."""
-
-
-def _stamp_ns(header: Any) -> int:
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
-
-
-def _pose_of(msg: Any) -> np.ndarray:
-    p = msg.pose.pose if hasattr(msg.pose, "pose") else msg.pose
-    return pose_from_xyzquat(p.position.x, p.position.y, p.position.z,
-                             p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w)
 
 
 class BagClouds:
@@ -79,15 +69,12 @@ class BagClouds:
                     counts[c.topic] = counts.get(c.topic, 0) + int(c.msgcount)
         except (AnyReaderError, OSError, ValueError) as err:
             raise ReplayError(f"cannot read bag {self.path}: {err}") from err
-        clouds = sorted(t for t, m in topics.items() if m == POINTCLOUD2)
+        try:
+            topic = pick_topic(topics, POINTCLOUD2, topic, self.path)  # the dataset reader's rule
+        except ValueError as err:
+            raise ReplayError(f"{err} (--topic)") from err
         if topic is None:
-            if not clouds:
-                raise ReplayError(f"bag {self.path} has no {POINTCLOUD2} topic (topics: {sorted(topics)})")
-            if len(clouds) > 1:
-                raise ReplayError(f"bag {self.path} has several PointCloud2 topics, pick one with --topic: {', '.join(clouds)}")
-            topic = clouds[0]
-        elif topics.get(topic) != POINTCLOUD2:
-            raise ReplayError(f"topic {topic} is not a PointCloud2 topic of {self.path} (PointCloud2 topics: {clouds})")
+            raise ReplayError(f"bag {self.path} has no {POINTCLOUD2} topic (topics: {sorted(topics)})")
         for name, t in (("odometry", odom_topic), ("ground truth", gt_topic)):
             if t and topics.get(t) not in ODOMETRY_TYPES:
                 raise ReplayError(f"{name} topic {t} is not an Odometry/PoseStamped topic of {self.path} (topics: {sorted(topics)})")
@@ -100,6 +87,7 @@ class BagClouds:
         self.odom = PoseBuffer(tolerance_s)
         self.gt = PoseBuffer(tolerance_s)
         self.bad = 0
+        self.refused_poses = 0
         self.errors: list[str] = []
         self._read_poses()
 
@@ -114,7 +102,31 @@ class BagClouds:
             conns = [c for c in reader.connections if c.topic in wanted]
             for conn, _, raw in reader.messages(connections=conns):
                 msg = reader.deserialize(raw, conn.msgtype)
-                wanted[conn.topic].add(_stamp_ns(msg.header) * 1e-9, _pose_of(msg) @ self.lidar_to_base)
+                try:
+                    pose = pose_of_msg(msg) @ self.lidar_to_base
+                except ValueError:  # a quaternion without a direction (zeros, NaN)
+                    pose = None
+                if pose is None or not np.all(np.isfinite(pose)):
+                    self.refused_poses += 1  # like the node: refused, counted, never a keyframe pose
+                    continue
+                wanted[conn.topic].add(stamp_ns(msg.header) * 1e-9, pose)
+
+    def first_messages(self, n: int = 3) -> list[Any]:
+        """The first ``n`` PointCloud2 messages of the topic, deserialised (for sensor detection;
+        malformed ones are left out)."""
+        out: list[Any] = []
+        with self._reader_cls([self.path]) as reader:
+            conns = [c for c in reader.connections if c.topic == self.topic]
+            for conn, _, raw in reader.messages(connections=conns):
+                msg = reader.deserialize(raw, conn.msgtype)
+                try:
+                    cloud_from_msg(msg, self.intensity_field)
+                except ValueError:
+                    continue
+                out.append(msg)
+                if len(out) == n:
+                    break
+        return out
 
     def __iter__(self) -> Iterator[tuple[Cloud, np.ndarray | None, np.ndarray | None]]:
         """``(cloud, odometry LiDAR pose or None, ground-truth LiDAR pose or None)``; malformed
@@ -145,6 +157,37 @@ class ReplayResult:
     out_dir: Path | None = None
 
 
+class _Collector:
+    """Gathers what the recognizer produced, keyframe by keyframe (in keyframe order)."""
+
+    def __init__(self, base_from_lidar: np.ndarray) -> None:
+        self.result = ReplayResult()
+        self.frames: list[tuple[int, list[LoopCandidate]]] = []
+        self.odometry: list[tuple[float, np.ndarray]] = []  # base-frame poses, as the candidates are
+        self.critical_ms: list[float] = []
+        self.verify_ms: list[float] = []
+        self.base_from_lidar = base_from_lidar
+        self.gt_poses: dict[int, np.ndarray] = {}  # keyframe id -> ground-truth LiDAR pose
+
+    def __call__(self, keyframe: Keyframe, cands: list[LoopCandidate], verified: bool, poses: Any) -> None:
+        odom, gt = poses
+        where = gt if gt is not None else odom
+        self.result.keyframes.append((keyframe.id, keyframe.stamp_s, None if where is None else where[:3, 3].copy()))
+        if gt is not None:
+            self.gt_poses[keyframe.id] = gt
+        ms = keyframe.ms
+        self.critical_ms.append(sum(v for k, v in ms.items() if k != "verify"))
+        if "verify" in ms:
+            self.verify_ms.append(ms["verify"])
+        if cands:
+            self.result.candidates += cands
+            self.frames.append((keyframe.cloud.stamp_ns, cands))
+
+    def pose(self, stamp_s: float, odom: np.ndarray | None) -> None:
+        if odom is not None:
+            self.odometry.append((stamp_s, odom @ self.base_from_lidar))
+
+
 def replay(
     bag: str | Path,
     cfg: RecognizerConfig,
@@ -156,37 +199,50 @@ def replay(
     radius: float = 9.0,
     progress: bool = True,
     recognizer: PlaceRecognizer | None = None,
+    rate: float | None = None,
+    log: Callable[[str], Any] | None = None,
+    map_bag: str | Path | None = None,
 ) -> ReplayResult:
     """Replay ``bag`` through a recognizer built from ``cfg`` and write the results folder
     (when ``out_dir`` is given). Odometry poses feed the keyframe policy; ground truth (or the
-    odometry when there is none) grades the candidates."""
+    odometry when there is none) grades the candidates.
+
+    ``rate`` None: every cloud is processed in turn (describe, then verify). ``rate`` R > 0:
+    the clouds are handed over at R times the bag's pace to the node's own pipeline
+    (:class:`~mptf_ros.live.LivePipeline`: the newest cloud wins, verification in its own
+    thread with a bounded queue), so the dropped clouds and the candidate latency are what the
+    node would see live. A cloud that cannot be processed is skipped and counted
+    (``failed_clouds``); in mapping mode with ``database_path`` set the map is saved
+    atomically at the end. ``map_bag``: in localization mode, the bag the map was made from;
+    its ground truth grades the matches (precision, recall, pose errors).
+    """
+    if rate is not None and not (math.isfinite(rate) and rate > 0):
+        raise ReplayError(f"--rate must be a positive number, got {rate}")
     source = BagClouds(bag, topic, odom_topic or cfg.odom_topic or None, gt_topic, cfg.intensity_field or None,
                        cfg.odom_tolerance_s, cfg.lidar_to_base)
-    rec = recognizer or PlaceRecognizer.from_config(cfg)
-    result = ReplayResult()
-    frames: list[tuple[int, list[LoopCandidate]]] = []
-    odometry: list[tuple[float, np.ndarray]] = []  # base-frame poses, as the candidates are
-    base_from_lidar = np.linalg.inv(source.lidar_to_base)
-    total_ms: list[float] = []
-    started = time.perf_counter()
+    detection = None
+    if recognizer is None:
+        from mptf_ros.backends import resolve_sensor
+
+        cfg, detection = resolve_sensor(cfg, source.first_messages())  # sensor: auto -> the preset found
+        if log is not None:
+            log(detection)
+    rec = recognizer or PlaceRecognizer.from_config(cfg, log)
+    collect = _Collector(np.linalg.inv(source.lidar_to_base))
     iterator: Any = source
     if progress:
         from tqdm import tqdm
 
         iterator = tqdm(source, total=len(source), unit="cloud", desc="replay", dynamic_ncols=True)
-    for cloud, odom, gt in iterator:
-        t0 = time.perf_counter()
-        cands = rec.process(cloud, odom)
-        if odom is not None:
-            odometry.append((cloud.stamp_s, odom @ base_from_lidar))
-        if rec.last_keyframe_id is not None:
-            total_ms.append((time.perf_counter() - t0) * 1e3)
-            where = gt if gt is not None else odom
-            result.keyframes.append((rec.last_keyframe_id, cloud.stamp_s, None if where is None else where[:3, 3].copy()))
-        if cands:
-            result.candidates += cands
-            frames.append((cloud.stamp_ns, cands))
+    started = time.perf_counter()
+    live: dict[str, Any] = {}
+    failures: list[str] = []
+    if rate is None:
+        failed = _replay_in_turn(rec, iterator, collect, failures)
+    else:
+        failed, live = _replay_paced(rec, iterator, collect, cfg, rate, failures)
     elapsed = time.perf_counter() - started
+    result = collect.result
     stats = rec.stats.to_dict()
     stats.pop("last_ms", None)
     summary: dict[str, Any] = {
@@ -195,34 +251,104 @@ def replay(
         "odom_topic": source.odom_topic,
         "ground_truth_topic": source.gt_topic,
         "descriptor": rec.backend.name,
+        "sensor": cfg.sensor,
+        "projection_geometry": rec.backend.sensor.name,
+        "sensor_detection": detection,
         "model_sha256": rec.backend.model_sha256,
         "distance_threshold": rec.distance_threshold,
+        "rate": rate,
         "clouds_in_bag": len(source),
         "malformed_clouds": source.bad,
+        "failed_clouds": failed,
+        "refused_poses": source.refused_poses,
         **stats,
+        **live,
         "database_size": len(rec.database),
         "seconds": round(elapsed, 3),
-        "keyframe_ms_median": round(float(np.median(total_ms)), 3) if total_ms else None,
-        "keyframe_ms_p95": round(float(np.percentile(total_ms, 95)), 3) if total_ms else None,
+        **_percentiles("critical_path_ms", collect.critical_ms),
+        **_percentiles("verify_ms", collect.verify_ms),
+        **_percentiles("keyframe_ms", [a + b for a, b in zip(collect.critical_ms, collect.verify_ms)]
+                       if collect.verify_ms else collect.critical_ms),
     }
     if source.errors:
         summary["malformed_examples"] = source.errors
+    if failures:
+        summary["failure_examples"] = failures
     if rec.mode == "mapping":
         summary["evaluation"] = evaluate(result.keyframes, result.candidates, radius, cfg.exclude_recent_s,
                                          cfg.exclude_recent_frames, "ground_truth" if source.gt_topic else "odometry")
+    elif map_bag is not None and collect.gt_poses:
+        summary["evaluation"] = evaluate_localization(collect.gt_poses, result.keyframes, rec.database,
+                                                      BagClouds(map_bag, gt_topic=gt_topic), result.candidates,
+                                                      radius, base_from_lidar=collect.base_from_lidar)
     else:
-        summary["evaluation"] = None  # matches are in another session's map
+        summary["evaluation"] = None  # matches are in another session's map: give map_bag
+    if cfg.database_path and rec.mode == "mapping":
+        rec.save_database(cfg.database_path)  # atomic; a failure raises: a map is never lost silently
+        summary["database_saved"] = str(cfg.database_path)
     result.summary = summary
     if out_dir is not None:
-        result.out_dir = write_results(Path(out_dir), result, cfg)
-        if odometry and any(c.has_pose for c in result.candidates):
-            summary["optimized_trajectory"] = str(write_optimized_trajectory(result.out_dir, odometry, result.candidates))
-            (result.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        if collect.odometry and any(c.has_pose for c in result.candidates):
+            summary["optimized_trajectory"] = str(write_optimized_trajectory(out, collect.odometry, result.candidates))
         if output_bag:
-            write_candidates_bag(result.out_dir / "candidates_bag", frames)
-            summary["output_bag"] = str(result.out_dir / "candidates_bag")
-            (result.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+            write_candidates_bag(out / "candidates_bag", collect.frames)
+            summary["output_bag"] = str(out / "candidates_bag")
+        result.out_dir = write_results(out, result, cfg)
+    if recognizer is None:
+        rec.close()
     return result
+
+
+def _replay_in_turn(rec: PlaceRecognizer, clouds: Any, collect: _Collector, failures: list[str]) -> int:
+    """Every cloud through describe and verify, one after the other; returns the failures."""
+    failed = 0
+    for cloud, odom, gt in clouds:
+        collect.pose(cloud.stamp_s, odom)
+        try:
+            keyframe = rec.describe(cloud, odom)
+            if keyframe is not None:
+                collect(keyframe, rec.verify(keyframe), True, (odom, gt))
+        except Exception as err:  # noqa: BLE001 - skip and count the cloud, like the node
+            failed += 1
+            if len(failures) < 10:
+                failures.append(f"cloud at {cloud.stamp_s:.3f} s: {type(err).__name__}: {err}")
+    return failed
+
+
+def _replay_paced(rec: PlaceRecognizer, clouds: Any, collect: _Collector, cfg: RecognizerConfig, rate: float,
+                  failures: list[str]) -> tuple[int, dict[str, Any]]:
+    """The clouds handed to the node's pipeline at ``rate`` times the bag's pace."""
+    from mptf_ros.live import LivePipeline
+
+    def warn(text: str) -> None:
+        if text.startswith(("processing", "verifying")) and len(failures) < 10:
+            failures.append(text)
+
+    pipeline = LivePipeline(rec, lambda item: item, collect, queue_size=cfg.verification.queue_size,
+                            on_overflow=cfg.verification.on_overflow, warn=warn).start()
+    wall0 = stamp0 = None
+    for cloud, odom, gt in clouds:
+        collect.pose(cloud.stamp_s, odom)
+        if wall0 is None:
+            wall0, stamp0 = time.monotonic(), cloud.stamp_s
+        delay = wall0 + (cloud.stamp_s - stamp0) / rate - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        pipeline.submit((cloud, odom, (odom, gt)))
+    pipeline.stop(drain=True, timeout=600.0)
+    p = pipeline.counters.to_dict()
+    live = {"dropped_clouds": p["dropped"], "verification_dropped": p["verification_dropped"],
+            "published_unverified": p["published_unverified"], "verification_queue_peak": p["queue_peak"],
+            "latency_ms_median": p["latency_ms_median"], "latency_ms_p95": p["latency_ms_p95"]}
+    return p["failed"], live
+
+
+def _percentiles(name: str, values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {f"{name}_median": None, f"{name}_p95": None}
+    return {f"{name}_median": round(float(np.median(values)), 3), f"{name}_p95": round(float(np.percentile(values, 95)), 3)}
 
 
 def write_optimized_trajectory(out: Path, odometry: list[tuple[float, np.ndarray]], candidates: list[LoopCandidate]) -> Path:
@@ -283,6 +409,56 @@ def evaluate(keyframes: list[tuple[int, float, np.ndarray | None]], candidates: 
     }
 
 
+def evaluate_localization(query_gt: dict[int, np.ndarray], keyframes: list[tuple[int, float, np.ndarray | None]],
+                          database: Any, map_source: BagClouds, candidates: list[LoopCandidate], radius: float = 9.0,
+                          base_from_lidar: np.ndarray | None = None) -> dict[str, Any] | None:
+    """Top-1 precision and recall of a localisation run against a map, and the error of the
+    verified poses, from the ground truth of both sessions (the map's by the stamps of its
+    keyframes). A query *has a revisit* when a map keyframe lies within ``radius``."""
+    if map_source.gt_topic is None:
+        return None
+    map_ids = [int(k) for k in database.keyframe_ids]
+    map_gt = {k: map_source.gt.lookup(float(database.stamp(k))) for k in map_ids}
+    map_gt = {k: p for k, p in map_gt.items() if p is not None}
+    if not map_gt:
+        return None
+    map_xyz = np.stack([p[:3, 3] for p in map_gt.values()])
+    revisits = sum(bool((np.linalg.norm(map_xyz - query_gt[k][:3, 3], axis=1) <= radius).any()) for k in query_gt)
+    top1: dict[int, LoopCandidate] = {}
+    for c in candidates:
+        top1.setdefault(int(c.query_id), c)
+    lidar_from_base = np.linalg.inv(base_from_lidar) if base_from_lidar is not None else np.eye(4)
+    tp = fp = 0
+    t_err: list[float] = []
+    r_err: list[float] = []
+    for q, c in top1.items():
+        m = int(c.match_id)
+        if q not in query_gt or m not in map_gt:
+            continue
+        ok = float(np.linalg.norm(query_gt[q][:3, 3] - map_gt[m][:3, 3])) <= radius
+        tp += ok
+        fp += not ok
+        T = c.transform()
+        if T is not None and ok:
+            T_lidar = base_from_lidar @ T @ lidar_from_base if base_from_lidar is not None else T
+            E = np.linalg.inv(np.linalg.inv(map_gt[m]) @ query_gt[q]) @ T_lidar
+            t_err.append(float(np.linalg.norm(E[:3, 3])))
+            r_err.append(float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))))
+    return {
+        "poses_from": "ground_truth of both bags",
+        "radius_m": radius,
+        "queries_with_revisit": revisits,
+        "true_positives": tp,
+        "false_positives": fp,
+        "precision": tp / (tp + fp) if tp + fp else None,
+        "recall": tp / revisits if revisits else None,
+        "true_with_pose": len(t_err),
+        "translation_error_median_m": float(np.median(t_err)) if t_err else None,
+        "translation_error_p95_m": float(np.percentile(t_err, 95)) if t_err else None,
+        "rotation_error_median_deg": float(np.median(r_err)) if r_err else None,
+    }
+
+
 def write_results(out: Path, result: ReplayResult, cfg: RecognizerConfig) -> Path:
     """candidates.csv, summary.json, config.yaml and (with positions) trajectory.png."""
     out.mkdir(parents=True, exist_ok=True)
@@ -291,12 +467,11 @@ def write_results(out: Path, result: ReplayResult, cfg: RecognizerConfig) -> Pat
         w.writerow(FIELDS)
         for c in result.candidates:
             w.writerow([_csv_value(getattr(c, f)) for f in FIELDS])
-    (out / "summary.json").write_text(json.dumps(result.summary, indent=2) + "\n")
     (out / "config.yaml").write_text(render_yaml(cfg, ros=False))
     if result.keyframes and all(p is not None for _, _, p in result.keyframes):
         plot_trajectory(out / "trajectory.png", result, float((result.summary.get("evaluation") or {}).get("radius_m", 9.0)))
         result.summary["plot"] = str(out / "trajectory.png")
-        (out / "summary.json").write_text(json.dumps(result.summary, indent=2) + "\n")
+    (out / "summary.json").write_text(json.dumps(result.summary, indent=2) + "\n")
     return out
 
 
@@ -392,14 +567,29 @@ def print_summary(summary: dict[str, Any], echo: Callable[[str], Any] = print) -
     """The few lines a user reads after a replay."""
     echo(f"{summary['descriptor']}: {summary['clouds']} clouds, {summary['keyframes']} keyframes, "
          f"{summary['candidates']} candidates on {summary['keyframes_with_candidates']} keyframes "
-         f"(skipped: {summary['skipped_sparse']} sparse, {summary['malformed_clouds']} malformed)")
+         f"(skipped: {summary['skipped_sparse']} sparse, {summary['skipped_degenerate']} degenerate, "
+         f"{summary['malformed_clouds']} malformed, {summary['failed_clouds']} failed)")
     if summary.get("keyframe_ms_median") is not None:
-        echo(f"per keyframe: {summary['keyframe_ms_median']:.1f} ms median, {summary['keyframe_ms_p95']:.1f} ms p95")
+        echo(f"per keyframe: {summary['keyframe_ms_median']:.1f} ms median, {summary['keyframe_ms_p95']:.1f} ms p95 "
+             f"(critical path {summary['critical_path_ms_median']:.1f} / {summary['critical_path_ms_p95']:.1f} ms)")
+    if summary.get("rate") is not None:
+        lat = summary.get("latency_ms_median")
+        echo(f"at {summary['rate']:g}x the bag's pace: {summary['dropped_clouds']} clouds dropped, "
+             f"{summary['verification_dropped']} keyframes' candidates dropped unverified, "
+             f"{summary['published_unverified']} published unverified; candidate latency "
+             + ("n/a" if lat is None else f"{lat:.0f} ms median, {summary['latency_ms_p95']:.0f} ms p95"))
     ev = summary.get("evaluation")
     if ev:
         fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
+        revisits = ev.get("keyframes_with_revisit", ev.get("queries_with_revisit"))
         echo(f"against {ev['poses_from']} (true within {ev['radius_m']:g} m): top-1 precision {fmt(ev['precision'])}, "
              f"recall {fmt(ev['recall'])} ({ev['true_positives']} true, {ev['false_positives']} false, "
-             f"{ev['keyframes_with_revisit']} keyframes with a revisit)")
+             f"{revisits} keyframes with a revisit)")
+        if ev.get("translation_error_median_m") is not None:
+            echo(f"verified poses of the true matches ({ev['true_with_pose']}): translation error "
+                 f"{ev['translation_error_median_m']:.2f} m median, {ev['translation_error_p95_m']:.2f} m p95; rotation "
+                 f"{ev['rotation_error_median_deg']:.2f} deg median")
     elif ev is None and summary.get("ground_truth_topic") is None and summary.get("odom_topic") is None:
         echo("no poses in the bag (give --odom-topic or --gt-topic): precision and recall not computed")
+    if summary.get("database_saved"):
+        echo(f"map saved to {summary['database_saved']} ({summary['database_size']} keyframes)")

@@ -275,6 +275,9 @@ def slam(
     # every bag is checked (topics, odometry) before the model loads
     sources = [BagClouds(bag, topic, odom_topic or None, gt_topic, cfg.intensity_field or None,
                          cfg.odom_tolerance_s, cfg.lidar_to_base) for bag in bags]
+    from mptf_ros.backends import resolve_sensor
+
+    cfg, detection = resolve_sensor(cfg, sources[0].first_messages())  # sensor: auto -> the preset found
     rec = PlaceRecognizer.from_config(cfg)
     sensor = rec.backend.sensor
     lidar_to_base = pose_from_xyzrpy(cfg.lidar_to_base)
@@ -322,6 +325,7 @@ def slam(
     _grade_loops(graph, keyframes, loops, settings)
     result = SlamResult(sessions, keyframes, loops, edges, optimized, {})
     result.summary = _summary(result, cfg, settings, rec, time.perf_counter() - started)
+    result.summary["sensor"], result.summary["sensor_detection"] = cfg.sensor, detection
     result.summary["keyframe_edges"] = {"gaps": list(settings.keyframe_edges), "edges": len(edges),
                                         "rejected": local.rejected}
     if out_dir is not None:

@@ -17,6 +17,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     app.command(name="replay")(replay_cmd)
     app.command(name="demo")(demo_cmd)
     bench.command("pipeline")(bench_pipeline_cmd)
+    bench.command("live")(bench_live_cmd)
 
 
 def _config(config: Optional[Path], descriptor: Optional[str], model: Optional[Path], sensor: Optional[str]):  # noqa: ANN202
@@ -44,6 +45,10 @@ def replay_cmd(
     sensor: Optional[str] = typer.Option(None, "--sensor", help="sensor preset: nuscenes | kitti | nclt"),
     output_bag: bool = typer.Option(False, "--output-bag", help="also write OUT/candidates_bag with /mptf/loop_candidates"),
     radius: float = typer.Option(9.0, "--radius", help="metres: a top-1 match this close to the query is a true loop"),
+    map_bag: Optional[Path] = typer.Option(None, "--map-bag", help="localization mode: the bag the map was made from; "
+                                           "its ground truth grades the matches (precision, recall, pose error)"),
+    rate: Optional[float] = typer.Option(None, "--rate", help="hand the clouds over at this multiple of the bag's pace "
+                                         "through the node's live pipeline (drops, latency); default: every cloud in turn"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
 ) -> None:
     """Replay a bag through the place recognizer and write candidates.csv, summary.json,
@@ -54,14 +59,17 @@ def replay_cmd(
       mptf replay demo_out/demo_bag --descriptor scan_context --out replay_out
 
       mptf replay drive.mcap --model models/mptf_synthetic.pt --odom-topic /odom --output-bag
+
+      mptf replay drive.mcap --rate 1   # as the live node would see it: dropped clouds, latency
     """
     from mptf_ros.backends import BackendError
     from mptf_ros.replay import ReplayError, print_summary, replay
 
     try:
         cfg = _config(config, descriptor, model, sensor)
-        result = replay(bag, cfg, out, topic, odom_topic, gt_topic, output_bag, radius, progress)
-    except (BackendError, ReplayError, ValueError) as err:
+        result = replay(bag, cfg, out, topic, odom_topic, gt_topic, output_bag, radius, progress, rate=rate,
+                        log=typer.echo, map_bag=map_bag)
+    except (BackendError, ReplayError, ValueError, OSError) as err:
         typer.echo(f"error: {err}", err=True)
         raise typer.Exit(2) from err
     print_summary(result.summary, typer.echo)
@@ -147,7 +155,7 @@ def bench_pipeline_cmd(
     database: int = typer.Option(2000, "--database", help="entries in the database before timing"),
     descriptors: str = typer.Option("scan_context,mptf", "--descriptors", help="comma-separated back ends"),
     model: Optional[Path] = typer.Option(None, "--model", help="TorchScript model (default: the paper config, untrained, exported to a temp file)"),
-    device: str = typer.Option("cpu", "--device", help="torch device for mptf"),
+    device: str = typer.Option("cpu", "--device", help="torch device for mptf: cpu (numpy views) | cuda[:N] (the device pipeline: torch views, network, descriptor back)"),
     icp: bool = typer.Option(False, "--icp/--no-icp", help="include GICP verification of candidates"),
     network: str = typer.Option("paper", "--network", help="size of the untrained mptf network timed without --model: paper | shipped | small"),
     threads: int = typer.Option(0, "--threads", help="torch CPU threads (the node's cpu_threads; 0: torch's default)"),
@@ -158,9 +166,44 @@ def bench_pipeline_cmd(
     Example:
 
       mptf bench pipeline --keyframes 60
+
+      mptf bench pipeline --device cuda --descriptors mptf
     """
     from mptf_ros.bench.pipeline import run_pipeline_bench
+    from mptf_ros.bench.timing import cuda_missing
 
-    for row in run_pipeline_bench(keyframes, database, [d.strip() for d in descriptors.split(",") if d.strip()],
-                                  model, device, icp, echo=typer.echo, network=network, cpu_threads=threads):
-        pass
+    missing = cuda_missing(device)
+    if missing:
+        typer.echo(missing, err=True)
+        raise typer.Exit(1)
+    run_pipeline_bench(keyframes, database, [d.strip() for d in descriptors.split(",") if d.strip()],
+                       model, device, icp, echo=typer.echo, network=network, cpu_threads=threads)
+
+
+def bench_live_cmd(
+    bag: Path = typer.Argument(..., help="rosbag2 folder or file with /ground_truth (e.g. from mptf simulate --format rosbag)"),
+    rate: float = typer.Option(1.0, "--rate", help="multiple of the bag's pace the clouds are played at"),
+    model: Optional[Path] = typer.Option(None, "--model", help="TorchScript MPTF model (implies --descriptor mptf)"),
+    descriptor: Optional[str] = typer.Option(None, "--descriptor", help="mptf | scan_context (default: the config's)"),
+    config: Optional[Path] = typer.Option(None, "--config", help="YAML config of the node"),
+    sensor: Optional[str] = typer.Option(None, "--sensor", help="sensor preset"),
+    out: Optional[Path] = typer.Option(None, "--out", help="folder for live_summary.json and node.log"),
+    radius: float = typer.Option(9.0, "--radius", help="metres: a top-1 match this close to the query is a true loop"),
+) -> None:
+    """Start the place_recognizer node, play the bag's clouds to it at --rate over DDS, and
+    grade what it publishes against the bag's ground truth (dropped clouds count as misses).
+    Needs the ROS 2 wheels (make install); run it where DDS may talk (here: inside
+    `unshare -rn` with loopback up, as make test does).
+
+    Example:
+
+      mptf bench live /tmp/town/session_0 --rate 1 --out live_out
+    """
+    from mptf_ros.ros.live_bench import run_live_bench
+
+    try:
+        cfg = _config(config, descriptor, model, sensor)
+        run_live_bench(bag, cfg, rate=rate, radius=radius, out=out, echo=typer.echo)
+    except (ValueError, RuntimeError, OSError) as err:
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(2) from err
