@@ -109,6 +109,8 @@ class PoseGraph:
             threshold on the whitened loop residual.
         incremental: keep an iSAM2 instance and update it on ``optimize()`` (the node's mode).
         max_iterations: iterations of the batch optimiser / extra iSAM2 updates per ``optimize``.
+        chain_prior_sigmas: (translation m, rotation rad) of the weak prior on the first key
+            of a further odometry chain (``add_odometry(..., new_chain_at=...)``).
     """
 
     def __init__(
@@ -119,6 +121,7 @@ class PoseGraph:
         robust_param: float = 1.0,
         incremental: bool = False,
         max_iterations: int = 100,
+        chain_prior_sigmas: tuple[float, float] = (10.0, 0.3),
     ) -> None:
         import gtsam
 
@@ -129,7 +132,8 @@ class PoseGraph:
             raise ValueError("GNC is a batch method: use robust='gnc' with incremental=False")
         if robust_param <= 0 or max_iterations < 1:
             raise ValueError("robust_param must be positive and max_iterations >= 1")
-        for name, pair in (("odometry_sigmas", odometry_sigmas), ("loop_sigmas", loop_sigmas)):
+        for name, pair in (("odometry_sigmas", odometry_sigmas), ("loop_sigmas", loop_sigmas),
+                           ("chain_prior_sigmas", chain_prior_sigmas)):
             if len(pair) != 2 or min(pair) <= 0:
                 raise ValueError(f"{name} must be two positive numbers (translation m, rotation rad), got {pair}")
         self.robust = robust
@@ -139,6 +143,7 @@ class PoseGraph:
         self._odom_noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(*odometry_sigmas))
         self._loop_base = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(*loop_sigmas))
         self._prior_noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(1e-6, 1e-6))
+        self._chain_prior_noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(*chain_prior_sigmas))
         self._loop_noise = self._robust_noise()
         self._graph = gtsam.NonlinearFactorGraph()  # every factor (batch mode, GNC)
         self._pending = gtsam.NonlinearFactorGraph()  # not yet given to iSAM2
@@ -165,7 +170,7 @@ class PoseGraph:
         if unknown:
             raise ValueError(f"unknown pose graph settings {sorted(unknown)}; known: {sorted(known)}")
         args = dict(config)
-        for key in ("odometry_sigmas", "loop_sigmas"):
+        for key in ("odometry_sigmas", "loop_sigmas", "chain_prior_sigmas"):
             if key in args:
                 args[key] = tuple(args[key])
         return cls(**args)
@@ -206,8 +211,13 @@ class PoseGraph:
         """The absolute odometry pose given for ``key``."""
         return self._odometry[int(key)].copy()
 
-    def add_odometry(self, key: int, pose_4x4: np.ndarray) -> None:
-        """Add keyframe ``key`` at its absolute odometry pose; chain it to the previous keyframe."""
+    def add_odometry(self, key: int, pose_4x4: np.ndarray, new_chain_at: np.ndarray | None = None) -> None:
+        """Add keyframe ``key`` at its absolute odometry pose; chain it to the previous keyframe.
+
+        ``new_chain_at``: ``key`` starts a new odometry chain (another session, in its own
+        odometry frame) instead, its initial estimate this map pose under a weak prior
+        (``chain_prior_sigmas``); loop factors tie the chain to the others.
+        """
         import gtsam
 
         key = int(key)
@@ -217,8 +227,13 @@ class PoseGraph:
             raise ValueError(f"keyframe {key} was already added")
         T = _check_pose(pose_4x4, f"odometry pose of keyframe {key}")
         if not self._order:
+            if new_chain_at is not None:
+                raise ValueError("the first keyframe is fixed at its odometry pose: it cannot start a new chain")
             self._add_factor(gtsam.PriorFactorPose3(key, _pose3(T), self._prior_noise), inlier=True)
             guess = _pose3(T)
+        elif new_chain_at is not None:
+            guess = _pose3(_check_pose(new_chain_at, f"new chain start of keyframe {key}"))
+            self._add_factor(gtsam.PriorFactorPose3(key, guess, self._chain_prior_noise), inlier=True)
         else:
             prev = self._order[-1]
             rel = _pose3(np.linalg.inv(self._odometry[prev]) @ T)
@@ -242,6 +257,22 @@ class PoseGraph:
         T = _check_pose(T_match_query, "T_match_query")
         self._add_factor(gtsam.BetweenFactorPose3(km, kq, _pose3(T), self._loop_noise), inlier=False)
         self._loops.append(LoopFactor(kq, km, T.copy()))
+
+    def add_edge(self, key_from: int, key_to: int, T_from_to: np.ndarray, sigmas: tuple[float, float]) -> None:
+        """A Gaussian between-factor measured by registering two keyframes (nearby keyframes of
+        one chain, say): ``key_to``'s pose in ``key_from``'s frame, with its own (translation m,
+        rotation rad) standard deviation. Not a loop: no robust kernel, not in ``loops``."""
+        import gtsam
+
+        a, b = int(key_from), int(key_to)
+        for k in (a, b):
+            if k not in self._odometry:
+                raise ValueError(f"edge refers to keyframe {k}, which has no odometry pose yet")
+        if a == b or len(sigmas) != 2 or min(sigmas) <= 0:
+            raise ValueError(f"an edge needs two different keyframes and two positive sigmas, got {a}, {b}, {sigmas}")
+        T = _check_pose(T_from_to, "edge transform")
+        noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(*sigmas))
+        self._add_factor(gtsam.BetweenFactorPose3(a, b, _pose3(T), noise), inlier=True)
 
     def _add_factor(self, factor: Any, inlier: bool) -> None:
         if inlier:
@@ -574,8 +605,15 @@ class LoopClosureGraph:
         """The newest odometry pose corrected by the optimisation of the last keyframe."""
         if not self._kf_stamps:
             return None
+        return self.map_to_odom() @ self._recent[-1][1]
+
+    def map_to_odom(self) -> np.ndarray:
+        """The correction of the newest keyframe, its optimised pose times the inverse of its
+        odometry pose (identity before the first keyframe): map pose = this @ odometry pose."""
+        if not self._kf_stamps:
+            return np.eye(4)
         k = len(self._kf_stamps) - 1
-        return self.graph.pose(k) @ np.linalg.inv(self._kf_odom[k]) @ self._recent[-1][1]
+        return self.graph.pose(k) @ np.linalg.inv(self._kf_odom[k])
 
     def write_tum(self, path: str | Path) -> Path:
         """The optimised keyframe trajectory as TUM (stamps in seconds)."""

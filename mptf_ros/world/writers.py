@@ -7,7 +7,9 @@ since the first frame), ``calib.txt`` (``Tr`` identity, so the poses are already
 rosbag2: ``/points`` (PointCloud2 in the layout of the preset's ROS driver: nuScenes x y z
 intensity ring as float32; Velodyne XYZIRT for kitti and the Velodyne presets; Hesai XYZIRT
 with a float64 timestamp; the ouster-ros ``original`` layout for the Ouster presets, organized
-beams x columns with NaN for no return), ``/odom`` (nav_msgs/Odometry with drift) and
+beams x columns with NaN for no return; with motion distortion the per-point time fields carry
+each point's firing time, and the nuScenes layout gains a float32 ``time``; without it they are
+0 since the stamp: the points are exact at the stamp), ``/odom`` (nav_msgs/Odometry with drift) and
 ``/ground_truth`` (exact), all stamped with the scan time.
 """
 
@@ -143,13 +145,18 @@ def _cloud_fields(cfg: SensorConfig, f: SimFrame) -> tuple[list[tuple[str, int, 
     """(fields, point_step, data, height, width) of the preset's driver layout for one scan."""
     n = len(f.xyz)
     ring = f.ring if f.ring is not None else np.zeros(n, np.uint16)
-    time = f.time if f.time is not None else np.zeros(n, np.float32)
+    firing = f.time if f.time is not None else np.zeros(n, np.float32)
+    # Raw sweeps carry each point's firing time (s since the stamp) so odometry can deskew them;
+    # a compensated sweep's points are all exact at the stamp: time 0.
+    time = firing if f.motion_distortion else np.zeros(n, np.float32)
     layout = _layout(cfg)
     height, width = 1, n
     if layout == "nuscenes":
-        dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<f4")])
-        rec = np.empty(n, dt)
+        names = ["x", "y", "z", "intensity", "ring"] + (["time"] if f.motion_distortion else [])
+        rec = np.empty(n, np.dtype([(name, "<f4") for name in names]))
         rec["ring"] = ring
+        if f.motion_distortion:
+            rec["time"] = time
     elif layout == "ouster":
         # organized as ouster-ros publishes it: one row per beam (0 = top), one column per firing,
         # NaN where a beam had no return; `intensity` is the signal (photon counts, falling with
@@ -158,7 +165,7 @@ def _cloud_fields(cfg: SensorConfig, f: SimFrame) -> tuple[list[tuple[str, int, 
 
         model = LidarModel.preset(cfg.name)
         height, width = model.beams, model.azimuth_steps
-        col = np.rint(time.astype(np.float64) * model.azimuth_steps * model.scan_rate_hz).astype(np.int64)
+        col = np.rint(firing.astype(np.float64) * model.azimuth_steps * model.scan_rate_hz).astype(np.int64)
         rec = np.zeros(height * width, _OUSTER_DT)
         rec["x"] = rec["y"] = rec["z"] = rec["intensity"] = np.nan
         slot = ring.astype(np.int64) * width + col
