@@ -185,3 +185,57 @@ def test_two_argument_export_assumes_the_preset_of_the_row_count(tmp_path):
         assert load_model(path, "cpu").sensor == SensorConfig.preset(preset)
     with pytest.raises(ValueError, match="no preset has 16 rows"):
         export_torchscript(MPTFNet(ModelConfig.small(rows=16)).eval(), tmp_path / "m16.pt")
+
+
+def test_network_weights_of_a_whitened_fp16_file_and_of_a_checkpoint(model: MPTFNet, tmp_path: Path) -> None:
+    """The plain network comes back from an exported file (its fp16 weights, whitening left
+    out) and from a checkpoint; with the file's whitening put back it gives the file's
+    descriptors."""
+    from mptf_ros.model import network_weights
+    from mptf_ros.training.whitening import whiten_network
+
+    rng = np.random.default_rng(3)
+    mean = rng.normal(size=256).astype(np.float32) * 0.05
+    proj = (np.eye(256) + 0.3 * rng.normal(size=(256, 256))).astype(np.float32)
+    whitened = whiten_network(model, mean, proj).eval()
+    path = export_torchscript(whitened, tmp_path / "w.pt", SensorConfig.nuscenes(), half=True)
+    state, cfg, sensor = network_weights(path)
+    assert cfg == model.config and not cfg.whitening and sensor == SensorConfig.nuscenes()
+    assert not any(k.startswith("whiten_") for k in state) and all(v.dtype != torch.float16 for v in state.values())
+    ref = model.state_dict()
+    assert set(state) == set(ref)
+    for k, v in ref.items():  # the file's weights are the fp16 rounding of the network's
+        assert torch.equal(state[k], v.half().float() if v.is_floating_point() else v), k
+    rebuilt = whiten_network(MPTFNet(cfg), mean, proj)
+    rebuilt.load_state_dict({**state, "whiten_mean": torch.as_tensor(mean), "whiten_proj": torch.as_tensor(proj)})
+    riv, bev = _inputs(2, seed=8)
+    with torch.no_grad():
+        assert torch.allclose(rebuilt.eval()(riv, bev), load_model(path).descriptors(riv, bev), atol=1e-3)
+    ckpt = save_checkpoint(tmp_path / "c.pt", whitened, SensorConfig.nuscenes())
+    state2, cfg2, _ = network_weights(ckpt)
+    assert cfg2 == cfg and all(torch.equal(state2[k], v) for k, v in ref.items())
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"nope")
+    with pytest.raises(ValueError, match="neither an exported MPTF model file nor an MPTF checkpoint"):
+        network_weights(junk)
+
+
+def test_shipped_model_weights_rebuild_the_file(model: MPTFNet) -> None:
+    """Each shipped file's weights and whitening, put into an eager MPTFNet, give the file's
+    descriptors (how the shipped models are fine-tuned: mptf train --init-weights)."""
+    from mptf_ros.config import shipped_models
+    from mptf_ros.model import network_weights
+    from mptf_ros.training.whitening import whiten_network
+
+    files = shipped_models()
+    if not files:
+        pytest.skip("no shipped model installed")
+    for path in files:
+        loaded = load_model(path, freeze=False)
+        state, cfg, _ = network_weights(path)
+        buffers = dict(loaded.module.named_buffers())
+        net = whiten_network(MPTFNet(cfg), buffers["whiten_mean"].float().numpy(), buffers["whiten_proj"].float().numpy())
+        net.load_state_dict({**state, "whiten_mean": buffers["whiten_mean"].float(), "whiten_proj": buffers["whiten_proj"].float()})
+        riv, bev = _inputs(2, rows=cfg.rows, seed=9)
+        with torch.no_grad():
+            assert torch.allclose(net.eval()(riv, bev), loaded.descriptors(riv, bev), atol=1e-3), path.name

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -221,3 +222,47 @@ def test_mptf_train_runs_end_to_end(tiny_root: Path, tmp_path: Path) -> None:
     assert res2.exit_code == 0, res2.output
     assert "resumed from" in res2.output
     assert load_checkpoint(out / "last.pt")["extra"]["step"] == 2
+
+
+def test_mptf_train_starts_from_a_model_files_weights(tiny_root: Path, tmp_path: Path) -> None:
+    """--init-weights: training starts from an exported (whitened) file's plain weights, on
+    data with twice the file's rows (the network does not depend on them);
+    a network other than the one asked for is refused in one line."""
+    import yaml
+    from typer.testing import CliRunner
+
+    from mptf_ros.cli.main import app
+    from mptf_ros.model import export_torchscript
+    from mptf_ros.training.whitening import whiten_network
+
+    start = small_model(seed=7).eval()
+    dim = start.config.descriptor_dim
+    f = export_torchscript(whiten_network(start, np.zeros(dim, np.float32), np.eye(dim, dtype=np.float32)),
+                           tmp_path / "start.pt", NARROW)
+    rows64 = tmp_path / "town64"
+    for k in (0, 1):
+        dst = rows64 / f"session_{k}"
+        dst.mkdir(parents=True)
+        for name in ("velodyne", "poses.txt", "times.txt", "calib.txt"):
+            (dst / name).symlink_to(tiny_root / f"session_{k}" / name)
+        tall = dataclasses.replace(NARROW, name="narrow64", height=64)
+        (dst / "sensor.yaml").write_text(yaml.safe_dump({"preset": "kitti", **tall.to_dict()}))
+    for root, rows in ((rows64, 64),):  # the 32-row case is the same path with the file's rows
+        out = tmp_path / f"run{rows}"
+        args = ["train", "--dataset", "synthetic", "--root", str(root), "--out", str(out), "--cache", str(tmp_path / "cache"),
+                "--init-weights", str(f), "--epochs", "1", "--steps-per-epoch", "1", "--anchors", "2", "--positives", "1",
+                "--extra-negatives", "1", "--lr", "1e-9", "--no-progress", "--threads", "2"]
+        res = CliRunner().invoke(app, args)
+        assert res.exit_code == 0, res.output
+        assert f"initial weights from {f}" in res.output
+        ckpt = load_checkpoint(out / "last.pt")
+        assert ckpt["model_config"] == dataclasses.replace(start.config, rows=rows) and ckpt["extra"]["step"] == 1
+        params = dict(start.named_parameters())
+        assert all(torch.allclose(ckpt["state_dict"][k], v, atol=1e-6) for k, v in params.items())
+        fresh = small_model(seed=0).state_dict()
+        assert not all(torch.allclose(ckpt["state_dict"][k], fresh[k]) for k in params)
+    res = CliRunner().invoke(app, args + ["--model-config", "small", "--model-arg", "clusters=4"])
+    said = re.sub(r"[\s│╭╮╰╯─]+", " ", res.output)  # typer's error box wraps the line
+    assert res.exit_code == 2 and "holds another network" in said and "clusters 4 vs 8" in said
+    res = CliRunner().invoke(app, args[:-2] + ["--init-weights", str(tmp_path / "none.pt")])
+    assert res.exit_code != 0 and "does not exist" in res.output

@@ -88,6 +88,29 @@ def _training_sequences(dataset: str, roots: list[Path], dataset_args: dict[str,
     return pairs
 
 
+def _initial_weights(path: Path, sensor: Any, requested: Any) -> tuple[dict[str, Any], Any]:
+    """``mptf train --init-weights``: the file's plain weights and the network config to train,
+    the file's with the training sensor's rows and width. ``requested`` (from --model-config /
+    --model-arg, or None) must describe the same network apart from the rows."""
+    from dataclasses import replace
+
+    from mptf_ros.model import ModelFileError, network_weights
+
+    try:
+        state, cfg, _ = network_weights(path)
+    except ModelFileError as err:
+        typer.echo(f"error: --init-weights: {err}", err=True)
+        raise typer.Exit(2) from err
+    try:
+        cfg = replace(cfg, rows=sensor.height, width=sensor.width)
+    except ValueError as err:
+        raise typer.BadParameter(f"--init-weights {path}: its network does not take {sensor.height}x{sensor.width} inputs: {err}") from err
+    if requested is not None and requested != cfg:
+        diffs = ", ".join(f"{k} {v} vs {getattr(cfg, k)}" for k, v in requested.to_dict().items() if v != cfg.to_dict()[k])
+        raise typer.BadParameter(f"--init-weights {path} holds another network than --model-config/--model-arg ask for ({diffs})")
+    return state, cfg
+
+
 def _evaluate_route_drive(drive_path: Path, out: Path, config: Path | None, model: Path | None, descriptor: str | None,
                           sensor: str | None, device: str, closures: Path | None, threads: int, progress: bool) -> None:
     """``mptf evaluate --route-drive``: run (or read) the closures of one drive and grade them."""
@@ -148,7 +171,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
         dataset: str = typer.Option("synthetic", "--dataset", help=f"Training data: {', '.join(DATASET_NAMES)}."),
         root: list[Path] = typer.Option(..., "--root", help="Dataset root; repeat for several (synthetic: a town folder with session_<k>/, or a folder of towns)."),
         out: Path = typer.Option(..., "--out", help="Run folder: last.pt, best.pt, train_config.json, tb/ (TensorBoard)."),
-        model_config: str = typer.Option("paper", "--model-config", help="Network size: paper (35.8M parameters), shipped (the CPU-trained mid-size one) or small (tests)."),
+        model_config: str | None = typer.Option(None, "--model-config", help="Network size: paper (35.8M parameters, the default), shipped (the CPU-trained mid-size one) or small (tests); with --init-weights, the file's network."),
         model_arg: list[str] | None = typer.Option(None, "--model-arg", help="key=value override of the ModelConfig (e.g. clusters=32, bev=standard, fusion_scales=2); repeatable."),
         cache: Path | None = typer.Option(None, "--cache", help="Input cache folder (default OUT/../cache): range images and BEVs computed once."),
         val_root: Path | None = typer.Option(None, "--val-root", help="Synthetic town held out for validation (session 0 database, session 1 queries); best.pt keeps the best epoch."),
@@ -173,6 +196,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
         device: str = typer.Option("auto", "--device", help="auto, cpu, cuda or cuda:N (torchrun sets one GPU per process)."),
         threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch default)."),
         seed: int = typer.Option(0, "--seed", help="Random seed (weights, batches, augmentation)."),
+        init_weights: Path | None = typer.Option(None, "--init-weights", help="Start from the weights of this model file (mptf export, e.g. a shipped model) or checkpoint instead of random ones: its network (its whitening left out; learn a new one with mptf whiten), with the training data's rows (convolutions and attention do not depend on them); a fresh optimiser and schedule. --resume wins when its checkpoint exists."),
         resume: str | None = typer.Option(None, "--resume", help="Checkpoint to continue from, or 'auto' for OUT/last.pt when it exists."),
         new_schedule: bool = typer.Option(False, "--new-schedule", help="With --resume: apply --lr/--lr-step/--lr-gamma from the resumed epoch on instead of the checkpoint's schedule."),
         max_minutes: float = typer.Option(0.0, "--max-minutes", help="Stop (and checkpoint) after this many minutes; 0 = no limit."),
@@ -199,7 +223,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
 
         if dataset not in DATASET_NAMES:
             raise typer.BadParameter(f"--dataset must be one of {DATASET_NAMES}, got {dataset!r}")
-        if model_config not in MODEL_CONFIGS:
+        if model_config is not None and model_config not in MODEL_CONFIGS:
             raise typer.BadParameter(f"--model-config must be one of {MODEL_CONFIGS}, got {model_config!r}")
         if positive_rule not in ("auto", "distance", "overlap"):
             raise typer.BadParameter(f"--positive-rule must be auto, distance or overlap, got {positive_rule!r}")
@@ -220,9 +244,13 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
             raise typer.Exit(2)
         sensor = seqs[0][0].sensor
         try:
-            cfg = getattr(ModelConfig, model_config)(rows=sensor.height, width=sensor.width, **_parse_kv(model_arg))
+            cfg = getattr(ModelConfig, model_config or "paper")(rows=sensor.height, width=sensor.width, **_parse_kv(model_arg))
         except (TypeError, ValueError) as err:
             raise typer.BadParameter(f"--model-arg: {err}") from err
+        init_state = None
+        if init_weights is not None:
+            init_state, cfg = _initial_weights(init_weights, sensor, cfg if model_config or model_arg else None)
+            model_config = model_config or "from --init-weights"
         cache_root = cache or (out.parent / "cache")
         # Under torchrun, rank 0 builds the caches and the other ranks wait for them.
         rank = int(os.environ.get("RANK", "0"))
@@ -259,6 +287,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
                 return cache_recall_at_1(net, vdb, vq, radius=pos_radius, db_step=val_step, q_step=val_step, device=str(dev))
 
         model = MPTFNet(cfg)
+        if init_state is not None:
+            model.load_state_dict(init_state)
+            typer.echo(f"initial weights from {init_weights}")
         try:
             trainer = Trainer(model, sensor, caches, out, train_cfg, mining, device=device, validate=validate,
                               positive_lists=positive_lists, progress=progress)

@@ -13,6 +13,7 @@ from .export import (
     load_checkpoint,
     load_model,
     model_from_checkpoint,
+    network_weights,
     save_checkpoint,
 )
 from .network import MPTFNet
@@ -27,4 +28,5 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "model_from_checkpoint",
+    "network_weights",
 ]

@@ -17,6 +17,7 @@ import os
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +37,7 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "model_from_checkpoint",
+    "network_weights",
     "META_NAME",
     "SENSOR_GEOMETRY_FIELDS",
     "sensor_mismatch",
@@ -329,3 +331,41 @@ def model_from_checkpoint(path: str | Path) -> tuple[MPTFNet, SensorConfig]:
     except RuntimeError as err:
         raise ModelFileError(f"{path}: weights do not match its model config: {err}") from err
     return model.eval(), ckpt["sensor"]
+
+
+def network_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], ModelConfig, SensorConfig]:
+    """The trainable network of a model file (``export_torchscript``) or a checkpoint
+    (``save_checkpoint``), to start training from: ``(state_dict, config, sensor)``, fp32,
+    without the learned whitening (``config.whitening`` False), so it loads into
+    ``MPTFNet(config)`` and can be whitened again after training. An exported file's weights
+    are its stored ones (fp16 in a ``--half`` file, cast to fp32)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFileError(f"weights file {path} does not exist")
+    try:
+        read_model_sensor(path)
+        exported = True
+    except ModelFileError:
+        exported = False
+    if exported:
+        loaded = load_model(path, "cpu", freeze=False)
+        config, sensor, state = loaded.config, loaded.sensor, loaded.module.state_dict()
+    else:
+        try:
+            ckpt = load_checkpoint(path)
+        except ModelFileError as err:
+            raise ModelFileError(f"{path} is neither an exported MPTF model file nor an MPTF checkpoint") from err
+        config, sensor, state = ckpt["model_config"], ckpt["sensor"], ckpt["state_dict"]
+    plain = MPTFNet(replace(config, whitening=False))
+    wanted = plain.state_dict()
+    # A scripted module's state_dict also lists the non-persistent buffers (the blur kernels,
+    # which the network rebuilds) and the whitening; keep exactly what MPTFNet saves.
+    missing = sorted(set(wanted) - set(state))
+    if missing:
+        raise ModelFileError(f"{path}: weights do not match its model config (missing {missing[:3]})")
+    out = {k: (state[k].float() if state[k].is_floating_point() else state[k]).clone() for k in wanted}
+    try:
+        plain.load_state_dict(out)
+    except RuntimeError as err:
+        raise ModelFileError(f"{path}: weights do not match its model config: {err}") from err
+    return out, plain.config, sensor
