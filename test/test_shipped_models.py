@@ -1,0 +1,74 @@
+"""Which shipped model a replay runs: the one whose geometry fits the detected sensor (a tiny
+nuScenes-preset and a tiny KITTI-preset file in a models folder of their own), and the real
+shipped files when they are installed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from mptf_ros import config as config_module  # noqa: E402
+from mptf_ros.config import RecognizerConfig  # noqa: E402
+from mptf_ros.model import ModelConfig, MPTFNet, export_torchscript, load_model  # noqa: E402
+from mptf_ros.projection import SensorConfig  # noqa: E402
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+@pytest.fixture(scope="module")
+def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    folder = tmp_path_factory.mktemp("models")
+    for rows, name, preset in ((32, "mptf_synthetic.pt", "nuscenes"), (64, "mptf_synthetic_kitti.pt", "kitti")):
+        torch.manual_seed(rows)
+        export_torchscript(MPTFNet(ModelConfig.small(rows=rows)).eval(), folder / name, SensorConfig.preset(preset), half=True)
+    return folder
+
+
+def test_the_model_that_fits_the_sensor_is_picked(tiny_models: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from mptf_ros.backends import _shipped_model_for
+
+    monkeypatch.setattr(config_module, "_model_folders", lambda: [tiny_models])
+    assert _shipped_model_for(None).name == "mptf_synthetic.pt"
+    for preset, name in (("nuscenes", "mptf_synthetic.pt"), ("hdl32e", "mptf_synthetic.pt"),
+                         ("kitti", "mptf_synthetic_kitti.pt"), ("hdl64e", "mptf_synthetic_kitti.pt")):
+        assert _shipped_model_for(SensorConfig.preset(preset)).name == name, preset
+    from mptf_ros.backends import BackendError
+
+    with pytest.raises(BackendError, match="no shipped model fits sensor vlp16"):
+        _shipped_model_for(SensorConfig.preset("vlp16"))
+
+
+def test_replay_of_a_kitti_preset_bag_without_a_sensor_runs_the_kitti_model(
+        tiny_models: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from mptf_ros.replay import replay
+    from mptf_ros.world import Town, simulate_drive, write_rosbag
+
+    monkeypatch.setattr(config_module, "_model_folders", lambda: [tiny_models])
+    frames = simulate_drive(Town.generate(11), "kitti", frames=3, stride=5, traffic=False)
+    bag = write_rosbag(tmp_path / "bag", frames, "kitti")
+    cfg = RecognizerConfig(verification={"icp": False}, device="cpu")
+    assert cfg.sensor == "auto" and cfg.descriptor == "mptf" and not cfg.model_path
+    summary = replay(bag, cfg, tmp_path / "out", progress=False).summary
+    kitti_file = load_model(tiny_models / "mptf_synthetic_kitti.pt")
+    assert summary["sensor"] == "kitti" and summary["projection_geometry"] == "kitti"
+    assert summary["model_sha256"] == kitti_file.sha256 and summary["keyframes"] == 3
+
+
+def test_each_shipped_file_serves_its_preset() -> None:
+    """The real files: models/mptf_synthetic.pt for the nuScenes preset (32 rows) and
+    models/mptf_synthetic_kitti.pt for the KITTI preset (64 rows), each under 25 MB."""
+    from mptf_ros.backends import _shipped_model_for
+    from mptf_ros.config import shipped_models
+
+    files = {p.name: p for p in shipped_models()}
+    if "mptf_synthetic_kitti.pt" not in files or "mptf_synthetic.pt" not in files:
+        pytest.skip(f"the shipped models are not installed (found {sorted(files)})")
+    for name, preset, rows in (("mptf_synthetic.pt", "nuscenes", 32), ("mptf_synthetic_kitti.pt", "kitti", 64)):
+        path = files[name]
+        assert path.stat().st_size < 25 * 2**20, name
+        model = load_model(path, sensor=SensorConfig.preset(preset))
+        assert model.config.rows == rows and model.config.whitening and model.file_dtype == "float16"
+        assert _shipped_model_for(SensorConfig.preset(preset)) == path
