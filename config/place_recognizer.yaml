@@ -70,8 +70,8 @@
       voxel_size: 0.5
       # weakest translation direction of the GICP Hessian per inlier needed to accept: refuses registrations that slide (a straight street of walls, a tunnel); 0: fitness only
       min_constraint: 8.0
-      # GICP iterations at most on clouds of twice voxel_size, before the fine registration (0: fine only)
-      coarse_iterations: 20
+      # GICP iterations at most on clouds of 3x voxel_size, before the fine registration (0: fine only)
+      coarse_iterations: 15
       # fitness a candidate needs after the coarse registration (inliers within twice inlier_distance) to be refined; below, it is rejected early
       coarse_min_fitness: 0.5
       # GICP iterations at most on the voxel_size clouds

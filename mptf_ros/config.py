@@ -44,7 +44,7 @@ SENSORS = ("auto", "nuscenes", "kitti", "nclt", "vlp16", "vlp32c", "hdl32e", "hd
 OVERFLOW_POLICIES = ("drop", "publish_unverified")
 SHIPPED_MODEL_NAME = "mptf_synthetic.pt"
 # Verification defaults chosen on the synthetic drives (README, "Verification").
-COARSE_ITERATIONS = 20
+COARSE_ITERATIONS = 15
 COARSE_MIN_FITNESS = 0.5
 FINE_ITERATIONS = 10
 MIN_CONSTRAINT = 8.0
@@ -84,7 +84,7 @@ class VerificationConfig:
         "weakest translation direction of the GICP Hessian per inlier needed to accept: refuses registrations "
         "that slide (a straight street of walls, a tunnel); 0: fitness only", low=0.0, high=1e6,
     )
-    coarse_iterations: int = _f(COARSE_ITERATIONS, "GICP iterations at most on clouds of twice voxel_size, before the "
+    coarse_iterations: int = _f(COARSE_ITERATIONS, "GICP iterations at most on clouds of 3x voxel_size, before the "
                                 "fine registration (0: fine only)", low=0, high=1000)
     coarse_min_fitness: float = _f(COARSE_MIN_FITNESS, "fitness a candidate needs after the coarse registration (inliers "
                                    "within twice inlier_distance) to be refined; below, it is rejected early", low=0.0, high=1.0)

@@ -17,7 +17,7 @@ graph it is checked here:
 
 Every keyframe cloud is prepared once (downsampled, covariances, KD-trees at two resolutions:
 most of the cost of a check) when it is added, and the prepared clouds are cached by memory
-size. A check runs coarse to fine: GICP on clouds of twice the voxel size first (it converges
+size. A check runs coarse to fine: GICP on clouds of three times the voxel size first (it converges
 from further away, at a third of the cost), where a wrong candidate is rejected early when
 its fitness stays low, then a few fine iterations.
 
@@ -150,6 +150,10 @@ def relative_yaw(
 #: factor, and half the iterations of small_gicp's defaults (1 mm, 0.1 degrees).
 TRANSLATION_EPSILON = 0.01
 ROTATION_EPSILON = math.radians(0.2)
+#: The coarse level: voxels, correspondence and inlier distances this many times the fine ones.
+COARSE_SCALE = 3.0
+#: Points of the source cloud the fitness is measured on, at least (every n-th point).
+FITNESS_SAMPLE = 1500
 
 
 class _Level:
@@ -166,7 +170,7 @@ class _Level:
 
 class PreparedCloud:
     """A keyframe cloud ready for GICP at two resolutions: ``fine`` (the voxel size) and
-    ``coarse`` (twice it), each with covariances and a KD-tree."""
+    ``coarse`` (three times it), each with covariances and a KD-tree."""
 
     __slots__ = ("fine", "coarse")
 
@@ -195,7 +199,7 @@ class Verifier:
     up to ``max_clouds_on_disk`` spilled under ``cache_root``); the prepared ones in an LRU of
     at most ``prepared_cache_mb``.
 
-    A check is coarse to fine: GICP on clouds of twice the voxel size (correspondences and
+    A check is coarse to fine: GICP on clouds of three times the voxel size (correspondences and
     inliers twice as far) for at most ``coarse_iterations``, which converges from a few metres
     further than the fine clouds alone and at a third of the cost; a pair whose coarse
     fitness is under ``coarse_min_fitness`` is rejected there (``early_reject``); otherwise
@@ -308,7 +312,7 @@ class Verifier:
         fine = np.ascontiguousarray(points, dtype=np.float64)
         coarse = fine
         if len(fine):
-            coarse = np.asarray(small_gicp.voxelgrid_sampling(fine, 2.0 * self.voxel_size).points())[:, :3]
+            coarse = np.asarray(small_gicp.voxelgrid_sampling(fine, COARSE_SCALE * self.voxel_size).points())[:, :3]
         return PreparedCloud(self._level(fine), self._level(np.ascontiguousarray(coarse)))
 
     def _level(self, pts: np.ndarray) -> _Level:
@@ -407,11 +411,11 @@ class Verifier:
         if coarse and self.search_radius > 0:
             init = self._search_start(source.coarse, target.coarse, init)
         if coarse and self.coarse_iterations > 0:
-            result = self._gicp(source.coarse, target.coarse, init, 2.0, self.coarse_iterations)
+            result = self._gicp(source.coarse, target.coarse, init, COARSE_SCALE, self.coarse_iterations)
             iterations += int(result.iterations)
             T = np.asarray(result.T_target_source, dtype=np.float64)
             if np.all(np.isfinite(T)):
-                fitness = self._fitness(source.coarse, target.coarse, T, 2.0)
+                fitness = self._fitness(source.coarse, target.coarse, T, COARSE_SCALE)
                 if reject and fitness < self.coarse_min_fitness:
                     return VerificationResult(T, fitness, False, "early_reject", iterations)
                 init = T
@@ -449,7 +453,12 @@ class Verifier:
 
     def _fitness(self, source: _Level, target: _Level, T: np.ndarray, scale: float) -> float:
         """Share of ``source`` points within ``inlier_distance * scale`` of a target point."""
-        moved = source.points @ T[:3, :3].T + T[:3, 3]
+        points = source.points
+        if len(points) >= 2 * FITNESS_SAMPLE:
+            # Every n-th point: a share estimated from thousands of points is as good, at a
+            # fraction of the nearest-neighbour searches.
+            points = points[:: len(points) // FITNESS_SAMPLE]
+        moved = points @ T[:3, :3].T + T[:3, 3]
         _, sq_dist = target.tree.batch_nearest_neighbor_search(moved, num_threads=self.num_threads)
         return float(np.mean(np.asarray(sq_dist) <= (self.inlier_distance * scale) ** 2))
 
@@ -467,11 +476,11 @@ class Verifier:
         for dx, dy in offsets:
             start = init.copy()
             start[:2, 3] += (dx, dy)
-            result = self._gicp(source, target, start, 2.0, max(self.coarse_iterations, 1))
+            result = self._gicp(source, target, start, COARSE_SCALE, max(self.coarse_iterations, 1))
             T = np.asarray(result.T_target_source, dtype=np.float64)
             if not np.all(np.isfinite(T)):
                 continue
-            fitness = self._fitness(source, target, T, 2.0)
+            fitness = self._fitness(source, target, T, COARSE_SCALE)
             if fitness > best_fitness:
                 best, best_fitness = T, fitness
         return best

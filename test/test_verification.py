@@ -165,10 +165,14 @@ def test_translation_search_registers_a_pair_8_metres_apart() -> None:
     T_gt = np.linalg.inv(_kitti_lidar_pose(15)) @ _kitti_lidar_pose(5)
     assert np.linalg.norm(T_gt[:3, 3]) > 8.0
     yaw0 = relative_yaw(query, match, SensorConfig.kitti())
-    # From zero translation GICP stops short; the fitness test rejects it rather than accept it.
+    # From zero translation the coarse level (3x voxels) may reach it or stop short; stopped
+    # short, the fitness test rejects it rather than accept a wrong pose.
     plain = Verifier()
     plain.add_cloud(15, match)
-    assert not plain.verify(query, 15, yaw0).accepted
+    result = plain.verify(query, 15, yaw0)
+    if result.accepted:
+        assert np.linalg.norm(result.T[:3, 3] - T_gt[:3, 3]) < 1.0
+        assert _rotation_error_deg(result.T, T_gt) < 2.0
     searching = Verifier(search_radius=8.0)
     searching.add_cloud(15, match)
     result = searching.verify(query, 15, yaw0)
