@@ -152,8 +152,21 @@ TRANSLATION_EPSILON = 0.01
 ROTATION_EPSILON = math.radians(0.2)
 #: The coarse level: voxels, correspondence and inlier distances this many times the fine ones.
 COARSE_SCALE = 3.0
+#: GICP iterations per call into small_gicp (it keeps the GIL for the whole call).
+GIL_CHUNK_ITERATIONS = int(__import__('os').environ.get('MPTF_GIL_CHUNK', 1))
 #: Points of the source cloud the fitness is measured on, at least (every n-th point).
 FITNESS_SAMPLE = 1500
+
+
+@dataclass(frozen=True)
+class _Registration:
+    """What a GICP run gives: ``T_target_source``, the iterations it took, the Hessian and
+    the inlier count of its last linearisation."""
+
+    T_target_source: np.ndarray
+    iterations: int
+    H: np.ndarray
+    num_inliers: int
 
 
 class _Level:
@@ -433,23 +446,33 @@ class Verifier:
         return VerificationResult(T, fitness, True, "accepted", iterations, constraint)
 
     def _gicp(self, source: _Level, target: _Level, init: np.ndarray, scale: float, iterations: int) -> Any:
+        """GICP for at most ``iterations``, run in short calls from where the last one stopped:
+        small_gicp holds the GIL while it aligns, and the node's describe thread and executor
+        must not wait a whole registration for it (the GIL passes on between calls)."""
         import small_gicp
 
-        try:
-            return small_gicp.align(
-                target.cloud,
-                source.cloud,
-                target.tree,
-                init_T_target_source=init,
-                registration_type="GICP",
-                max_correspondence_distance=self.max_correspondence_distance * scale,
-                num_threads=self.num_threads,
-                max_iterations=iterations,
-                translation_epsilon=TRANSLATION_EPSILON,
-                rotation_epsilon=ROTATION_EPSILON,
-            )
-        except RuntimeError as err:
-            raise VerificationError(f"GICP failed: {err}") from err
+        done, T = 0, init
+        while True:
+            step = min(GIL_CHUNK_ITERATIONS, iterations - done)
+            try:
+                result = small_gicp.align(
+                    target.cloud,
+                    source.cloud,
+                    target.tree,
+                    init_T_target_source=T,
+                    registration_type="GICP",
+                    max_correspondence_distance=self.max_correspondence_distance * scale,
+                    num_threads=self.num_threads,
+                    max_iterations=step,
+                    translation_epsilon=TRANSLATION_EPSILON,
+                    rotation_epsilon=ROTATION_EPSILON,
+                )
+            except RuntimeError as err:
+                raise VerificationError(f"GICP failed: {err}") from err
+            done += int(result.iterations) if result.converged else step
+            T = np.asarray(result.T_target_source, dtype=np.float64)
+            if result.converged or done >= iterations or not np.all(np.isfinite(T)):
+                return _Registration(T, done, np.asarray(result.H), int(result.num_inliers))
 
     def _fitness(self, source: _Level, target: _Level, T: np.ndarray, scale: float) -> float:
         """Share of ``source`` points within ``inlier_distance * scale`` of a target point."""
