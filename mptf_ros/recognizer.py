@@ -33,7 +33,7 @@ from mptf_ros.gate import DEGENERATE, SPARSE, CloudGate, GateResult
 from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.pointcloud import Cloud
 from mptf_ros.poses import invert, pose_from_xyzrpy, quat_from_matrix
-from mptf_ros.verification import VerificationError
+from mptf_ros.verification import VerificationError, VerificationResult
 
 __all__ = ["PlaceRecognizer", "RecognizerStats", "RecognizerError", "Keyframe", "KeyframePolicy"]
 
@@ -161,13 +161,17 @@ class PlaceRecognizer:
         self.last_keyframe_id: int | None = None
         #: the gate's verdict on the last cloud
         self.last_gate: GateResult | None = None
+        #: why verification last failed as a whole (its worker process gone), None while it works
+        self.verification_failure: str | None = None
         self._local_id = int(database.next_keyframe_id)
 
     @classmethod
-    def from_config(cls, cfg: Any, log: Any = None) -> PlaceRecognizer:
+    def from_config(cls, cfg: Any, log: Any = None, verifier_process: bool = False) -> PlaceRecognizer:
         """Build from a ``config.RecognizerConfig``: the back end, the database (loaded from
         ``database_path`` when that file exists; ``log(line)`` hears how the config changed a
-        loaded map), the verifier and the gate."""
+        loaded map), the verifier and the gate. ``verifier_process``: GICP runs in a worker
+        process (:class:`~mptf_ros.verify_worker.VerifierProcess`), as the live node needs it,
+        so verification never holds the describe thread's GIL."""
         from mptf_ros.backends import make_backend
         from mptf_ros.database import open_database
 
@@ -175,12 +179,16 @@ class PlaceRecognizer:
         database = open_database(cfg, backend, log)
         verifier = None
         if cfg.verification.icp:
-            from mptf_ros.cloud_store import MapClouds
             from mptf_ros.verification import Verifier
 
-            verifier = Verifier.from_config(cfg.verification, backend.sensor)
+            if verifier_process:
+                from mptf_ros.verify_worker import VerifierProcess
+
+                verifier = VerifierProcess.from_config(cfg.verification, backend.sensor)
+            else:
+                verifier = Verifier.from_config(cfg.verification, backend.sensor)
             if cfg.database_path and len(database):
-                verifier.store.archive = MapClouds.open(cfg.database_path)  # a saved map's clouds: verifiable
+                verifier.open_archive(cfg.database_path)  # a saved map's clouds: verifiable
         gate = CloudGate(cfg.min_points, cfg.min_extent, cfg.min_occupied_cells,
                          backend.sensor.min_range, backend.sensor.max_range)
         return cls(
@@ -258,27 +266,23 @@ class PlaceRecognizer:
         """Store the keyframe's cloud and check its matches: the candidates that pass."""
         t0 = time.perf_counter()
         out: list[LoopCandidate] = []
-        query = None
+        results: list[Any] = [None] * len(keyframe.matches)
         if self.verifier is not None:
-            if keyframe.inserted:
-                query = self.verifier.add_cloud(keyframe.id, keyframe.cloud.xyz)
-            elif keyframe.matches:
-                query = self.verifier.prepare(self.verifier.downsample(keyframe.cloud.xyz))
-        for match, distance, yaw in keyframe.matches:
+            pairs = [(int(match.keyframe_id), float(yaw)) for match, _, yaw in keyframe.matches]
+            try:
+                results = self.verifier.check_keyframe(keyframe.id if keyframe.inserted else None,
+                                                       keyframe.cloud.xyz, pairs)
+            except VerificationError as err:  # the verification worker is gone: nothing checked
+                self.verification_failure = str(err)
+        for (match, distance, yaw), result in zip(keyframe.matches, results):
             T, fitness = None, NAN
-            if query is not None and match.keyframe_id in self.verifier:
-                try:
-                    result = self.verifier.check(query, match.keyframe_id, yaw if math.isfinite(yaw) else 0.0)
-                except VerificationError:  # its stored cloud is unreadable or corrupt: cannot be checked
-                    self.stats.unverified += 1
-                    out.append(self._candidate(keyframe, match, distance, yaw, None, NAN))
-                    continue
+            if isinstance(result, VerificationResult):
                 if not result.accepted:
                     self.stats.rejected_by_verification += 1
                     self.stats.rejected_degenerate_registration += result.reason == "degenerate"
                     continue
                 T, fitness, yaw = result.T, result.fitness, result.yaw
-            elif self.verifier is not None:
+            elif self.verifier is not None:  # no stored cloud, an unreadable one, no worker
                 self.stats.unverified += 1
             out.append(self._candidate(keyframe, match, distance, yaw, T, fitness))
         keyframe.ms["verify"] = (time.perf_counter() - t0) * 1e3
@@ -288,8 +292,7 @@ class PlaceRecognizer:
     def unverified(self, keyframe: Keyframe) -> list[LoopCandidate]:
         """The keyframe's matches as candidates without a check (NaN pose and fitness); its
         cloud is still stored (not prepared) so later keyframes can be checked against it."""
-        if self.verifier is not None and keyframe.inserted:
-            self.verifier.store_cloud(keyframe.id, keyframe.cloud.xyz)
+        self._store(keyframe)
         out = [self._candidate(keyframe, m, d, y, None, NAN) for m, d, y in keyframe.matches]
         self.stats.unverified += len(out)
         self._count(out)
@@ -297,8 +300,14 @@ class PlaceRecognizer:
 
     def store_only(self, keyframe: Keyframe) -> None:
         """Drop the keyframe's matches unpublished, but store its cloud for later checks."""
+        self._store(keyframe)
+
+    def _store(self, keyframe: Keyframe) -> None:
         if self.verifier is not None and keyframe.inserted:
-            self.verifier.store_cloud(keyframe.id, keyframe.cloud.xyz)
+            try:
+                self.verifier.store_cloud(keyframe.id, keyframe.cloud.xyz)
+            except VerificationError as err:  # the worker is gone; later checks see no cloud
+                self.verification_failure = str(err)
 
     def _count(self, candidates: list[LoopCandidate]) -> None:
         if candidates:
@@ -325,7 +334,7 @@ class PlaceRecognizer:
         localisation in this map can verify its candidates."""
         self.database.save(path)
         if self.verifier is not None:
-            self.verifier.store.save_map(path, self.verifier.voxel_size)
+            self.verifier.save_map(path)
         return Path(path)
 
     def close(self) -> None:

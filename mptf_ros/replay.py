@@ -228,7 +228,8 @@ def replay(
         cfg, detection = resolve_sensor(cfg, source.first_messages())  # sensor: auto -> the preset found
         if log is not None:
             log(detection)
-    rec = recognizer or PlaceRecognizer.from_config(cfg, log)
+    # Paced like the node, verification runs in a worker process as the node's does.
+    rec = recognizer or PlaceRecognizer.from_config(cfg, log, verifier_process=rate is not None)
     collect = _Collector(np.linalg.inv(source.lidar_to_base))
     iterator: Any = source
     if progress:

@@ -283,7 +283,12 @@ class Verifier:
     @classmethod
     def from_config(cls, cfg: VerificationConfigT, sensor: SensorConfig) -> Verifier:
         """From the ``verification`` section of the config and the sensor's range limits."""
-        return cls(
+        return cls(**cls.config_kwargs(cfg, sensor))
+
+    @staticmethod
+    def config_kwargs(cfg: VerificationConfigT, sensor: SensorConfig) -> dict[str, Any]:
+        """The constructor's arguments for a config section and a sensor."""
+        return dict(
             inlier_distance=cfg.inlier_distance, min_fitness=cfg.min_fitness, voxel_size=cfg.voxel_size,
             min_constraint=cfg.min_constraint, coarse_iterations=cfg.coarse_iterations,
             coarse_min_fitness=cfg.coarse_min_fitness, fine_iterations=cfg.fine_iterations,
@@ -390,7 +395,45 @@ class Verifier:
         self._prepared_bytes = 0
         self.store.close()
 
+    def stats(self) -> dict[str, int]:
+        """Clouds stored, in memory, evicted from the store, prepared again after leaving the
+        prepared cache."""
+        return {"clouds_stored": len(self.store), "clouds_in_memory": self.store.in_memory,
+                "clouds_evicted": self.store.evicted, "prepared_misses": self.prepared_misses}
+
+    def open_archive(self, map_path: str | Path) -> None:
+        """Read clouds the store does not hold from a saved map's ``<map>.clouds/``."""
+        from mptf_ros.cloud_store import MapClouds
+
+        self.store.archive = MapClouds.open(map_path)
+
+    def save_map(self, map_path: str | Path) -> None:
+        """Write the stored clouds beside a saved map (``<map>.clouds/``)."""
+        self.store.save_map(map_path, self.voxel_size)
+
     # -- checks ---------------------------------------------------------------------------
+
+    def check_keyframe(
+        self, keyframe_id: int | None, xyz: np.ndarray, matches: list[tuple[int, float]]
+    ) -> list[VerificationResult | VerificationError | None]:
+        """A keyframe's whole verification: store and prepare its cloud (``keyframe_id`` None:
+        a query that is not stored, prepared only when it has matches), then check it against
+        each ``(match_id, yaw0)``. Per match: the result, ``None`` when no cloud of the match
+        is stored, or the ``VerificationError`` when its cloud cannot be read."""
+        if keyframe_id is not None:
+            query = self.add_cloud(keyframe_id, xyz)
+        elif matches:
+            query = self.prepare(self.downsample(xyz))
+        out: list[VerificationResult | VerificationError | None] = []
+        for match_id, yaw0 in matches:
+            if match_id not in self:
+                out.append(None)
+                continue
+            try:
+                out.append(self.check(query, match_id, yaw0 if math.isfinite(yaw0) else 0.0))
+            except VerificationError as err:
+                out.append(err)
+        return out
 
     def check(self, query: PreparedCloud, match_id: int, yaw0: float = 0.0) -> VerificationResult:
         """Register a prepared query onto stored keyframe ``match_id`` from ``Rz(yaw0)``."""

@@ -35,6 +35,7 @@ from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.pointcloud import Cloud, cloud_from_msg
 from mptf_ros.poses import PoseBuffer, pose_from_xyzrpy, pose_of_msg, stamp_ns
 from mptf_ros.recognizer import Keyframe, PlaceRecognizer
+from mptf_ros.verification import VerificationError
 from mptf_ros import sensor_detect
 from mptf_ros.ros import conversions as conv
 
@@ -59,7 +60,7 @@ class PlaceRecognizerNode(Node):
         super().__init__("place_recognizer", **kwargs)
         self.cfg = self._read_parameters()
         self._warn_unknown_parameters()
-        self.recognizer = PlaceRecognizer.from_config(self.cfg, log=self.get_logger().info)
+        self.recognizer = PlaceRecognizer.from_config(self.cfg, log=self.get_logger().info, verifier_process=True)
         sensor_detect.preload()  # the first cloud's sensor check must not wait for imports
         self.lidar_to_base = pose_from_xyzrpy(self.cfg.lidar_to_base)
         self.counters = {"odom_refused": 0, "no_pose": 0, "published": 0, "saves": 0, "save_failures": 0}
@@ -154,7 +155,7 @@ class PlaceRecognizerNode(Node):
             raise
         self.get_logger().info(note)
         if backend_differs(self.recognizer.backend, cfg):
-            rebuilt = PlaceRecognizer.from_config(cfg, log=self.get_logger().info)
+            rebuilt = PlaceRecognizer.from_config(cfg, log=self.get_logger().info, verifier_process=True)
             old, self.recognizer, self.pipeline.recognizer = self.recognizer, rebuilt, rebuilt
             old.close()
             self.get_logger().info(f"sensor {cfg.sensor}: {rebuilt.backend.name} back end with the "
@@ -273,8 +274,13 @@ class PlaceRecognizerNode(Node):
         }
         verifier = self.recognizer.verifier
         if verifier is not None:
-            values["clouds_evicted"] = verifier.store.evicted
-            values["prepared_misses"] = verifier.prepared_misses
+            try:
+                stats = verifier.stats()
+            except VerificationError:
+                stats = {}
+            for key in ("clouds_evicted", "prepared_misses"):
+                if key in stats:
+                    values[key] = stats[key]
         for key, ms in p.latency_summary().items():
             values[key] = math.nan if ms is None else float(ms)
         for step, ms in s.last_ms.items():
@@ -286,6 +292,8 @@ class PlaceRecognizerNode(Node):
         counter that grew in the last ``WARN_WINDOW_S`` seconds."""
         if self._save_error is not None:
             return self._save_error
+        if self.recognizer.verification_failure is not None:  # sticky: no check can run any more
+            return f"verification unavailable, candidates go out unverified: {self.recognizer.verification_failure}"
         now = time.monotonic()
         for key in ("malformed", "failed", "skipped_sparse", "skipped_degenerate", "odom_refused", "no_pose",
                     "dropped", "verification_dropped", "published_unverified"):

@@ -1,0 +1,113 @@
+"""GICP verification in a worker process (mptf_ros.verify_worker): the same results as the
+in-process Verifier, the recognizer's candidates unchanged, and a dead worker shows."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mptf_ros.config import RecognizerConfig
+from mptf_ros.projection import SensorConfig
+from mptf_ros.recognizer import PlaceRecognizer
+from mptf_ros.verification import VerificationError, VerificationResult, Verifier
+from mptf_ros.verify_worker import VerifierProcess
+from test_recognizer import drive_clouds
+
+
+@pytest.fixture(scope="module")
+def drive():  # noqa: ANN201
+    return drive_clouds()
+
+
+def _results(results: list) -> list:
+    out = []
+    for r in results:
+        if isinstance(r, VerificationResult):
+            out.append((r.accepted, r.reason, round(r.fitness, 9), np.round(r.T, 9).tolist()))
+        else:
+            out.append(r if r is None else type(r).__name__)
+    return out
+
+
+def test_the_worker_checks_like_the_verifier(drive, tmp_path: Path) -> None:  # noqa: ANN001
+    clouds, _ = drive
+    kwargs = Verifier.config_kwargs(RecognizerConfig().verification, SensorConfig.nuscenes())
+    kwargs["cache_root"] = tmp_path
+    here, there = Verifier(**kwargs), VerifierProcess(**kwargs)
+    try:
+        lap = len(clouds) // 2
+        for i in range(6):
+            here.store_cloud(i, clouds[i].xyz)
+            there.store_cloud(i, clouds[i].xyz)
+        # The first lap's keyframes 0..5 seen again, one far off, one never stored.
+        matches = [(0, 0.0), (3, 0.2), (5, -0.1), (42, 0.0)]
+        for query in (lap, lap + 3):
+            a = here.check_keyframe(query, clouds[query].xyz, matches)
+            b = there.check_keyframe(query, clouds[query].xyz, matches)
+            assert _results(a) == _results(b)
+            assert a[-1] is None and any(isinstance(r, VerificationResult) and r.accepted for r in a)
+        assert there.stats() == here.stats()
+        assert len(there) == 8
+    finally:
+        here.close()
+        there.close()
+
+
+def test_bad_settings_are_refused_at_start() -> None:
+    with pytest.raises(ValueError, match="inlier_distance"):
+        VerifierProcess(inlier_distance=-1.0)
+
+
+def test_close_removes_the_workers_spill_folder(drive, tmp_path: Path) -> None:  # noqa: ANN001
+    clouds, _ = drive
+    worker = VerifierProcess(max_clouds_in_memory=1, max_clouds_on_disk=10, cache_root=tmp_path)
+    for i in range(4):
+        worker.store_cloud(i, clouds[i].xyz)
+    assert worker.stats()["clouds_stored"] == 4
+    assert any(tmp_path.iterdir()), "nothing spilled"
+    worker.close()
+    worker.close()  # idempotent
+    assert not worker._process.is_alive()
+    assert not any(p.is_dir() and any(p.iterdir()) for p in tmp_path.iterdir())
+
+
+def test_the_recognizer_publishes_the_same_candidates_with_a_worker(drive) -> None:  # noqa: ANN001
+    clouds, _ = drive
+    cfg = RecognizerConfig(descriptor="scan_context", exclude_recent_s=20.0, exclude_recent_frames=10)
+    runs = []
+    for in_process in (True, False):
+        rec = PlaceRecognizer.from_config(cfg, verifier_process=not in_process)
+        try:
+            runs.append([(c.query_id, c.match_id, round(c.fitness, 9), round(c.x, 6), round(c.y, 6))
+                         for cloud in clouds for c in rec.process(cloud)])
+        finally:
+            rec.close()
+    assert runs[0], "no candidate"
+    assert runs[0] == runs[1]
+
+
+def test_a_dead_worker_leaves_candidates_unverified_and_says_why(drive) -> None:  # noqa: ANN001
+    clouds, _ = drive
+    cfg = RecognizerConfig(descriptor="scan_context", exclude_recent_s=20.0, exclude_recent_frames=10)
+    rec = PlaceRecognizer.from_config(cfg, verifier_process=True)
+    try:
+        lap = len(clouds) // 2
+        for cloud in clouds[:lap]:
+            rec.process(cloud)
+        assert rec.verification_failure is None
+        rec.verifier._process.kill()
+        rec.verifier._process.join(10)
+        out = []
+        for cloud in clouds[lap: lap + 10]:
+            out += rec.process(cloud)
+        assert out, "the revisits were not even described"
+        assert all(math.isnan(c.fitness) and math.isnan(c.x) for c in out)  # never a pose unchecked
+        assert rec.stats.unverified == len(out)
+        assert "gone" in rec.verification_failure
+        with pytest.raises(VerificationError):
+            rec.verifier.stats()
+    finally:
+        rec.close()
