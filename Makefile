@@ -11,7 +11,7 @@ PYTEST_ARGS ?=
 # The real ros2 command line and launch, for the CLI tests (SPEC: ../shared/ros2cli/README.md).
 ROS2CLI := ../shared/ros2cli
 
-.PHONY: install test demo bench clean
+.PHONY: install test lint demo bench clean
 
 install: $(STAMP)
 
@@ -24,7 +24,11 @@ $(STAMP): requirements.txt requirements-dev.txt requirements-ros2cli.txt setup.p
 	touch $(STAMP)
 
 test: install
+	$(BIN)/ruff check --quiet mptf_ros test bench
 	$(NETNS) 'ip link set lo up && $(ROS_ENV) $(BIN)/python -m pytest -q -p no:cacheprovider $(PYTEST_ARGS) test'
+
+lint: install
+	$(BIN)/ruff check mptf_ros test bench
 
 demo: install
 	$(BIN)/mptf demo --out demo_out

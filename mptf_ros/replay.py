@@ -356,7 +356,7 @@ def _percentiles(name: str, values: list[float]) -> dict[str, float | None]:
 def write_optimized_trajectory(out: Path, odometry: list[tuple[float, np.ndarray]], candidates: list[LoopCandidate]) -> Path:
     """Run the pose graph offline (odometry between-factors, robust loop factors from the
     verified candidates) and write the optimised keyframe trajectory as TUM (evo reads it)."""
-    from mptf_ros.pose_graph import optimise_trajectory
+    from mptf_ros.loop_closure_graph import optimise_trajectory
 
     return optimise_trajectory(odometry, candidates).write_tum(out / "optimized_trajectory.tum")
 
@@ -402,14 +402,14 @@ def write_candidates_bag(path: Path, frames: list[tuple[int, list[LoopCandidate]
         shutil.rmtree(path)
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
         conn = writer.add_connection(CANDIDATES_TOPIC, msgtype, typestore=ts)
-        for stamp_ns, cands in frames:
+        for frame_ns, cands in frames:
             rows = to_rows(cands)
             k, nf = rows.shape
             dims = [T["std_msgs/msg/MultiArrayDimension"](label=ROWS_LABEL, size=k, stride=k * nf),
                     T["std_msgs/msg/MultiArrayDimension"](label=LABEL, size=nf, stride=nf)]
             msg = T[msgtype](layout=T["std_msgs/msg/MultiArrayLayout"](dim=dims, data_offset=0),
                              data=rows.reshape(-1).astype(np.float64))
-            writer.write(conn, int(stamp_ns), ts.serialize_cdr(msg, msgtype))
+            writer.write(conn, int(frame_ns), ts.serialize_cdr(msg, msgtype))
 
 
 def read_candidates_bag(path: str | Path) -> list[LoopCandidate]:

@@ -17,7 +17,7 @@ for the session, and the offset that most loops agree on (``session_loops`` at l
 robust kernel take over. A session that no offset fits well enough stays out of the map, and
 the summary says so.
 
-Outputs (``write_results``): ``odometry.tum`` / ``optimized.tum`` (TUM ``stamp x y z qx qy qz
+Outputs (``mptf_ros.slam_files.write_results``): ``odometry.tum`` / ``optimized.tum`` (TUM ``stamp x y z qx qy qz
 qw``, every cloud's LiDAR pose; the optimised pose of a cloud is its odometry pose corrected
 like the keyframes around it), the same as ``*.kitti`` (3x4 row major), ``loops.csv``,
 ``map.ply`` (the keyframe clouds in the optimised frame, voxelised), ``trajectory.png`` and
@@ -27,8 +27,6 @@ import.
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import time
 from collections.abc import Iterator, Sequence
@@ -38,14 +36,15 @@ from typing import Any
 
 import numpy as np
 
-from mptf_ros.config import RecognizerConfig, render_yaml
+from mptf_ros.config import RecognizerConfig
 from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.pointcloud import Cloud, cloud_from_msg
-from mptf_ros.pose_graph import PoseGraph, interpolate_pose
-from mptf_ros.poses import invert, pose_from_xyzrpy
+from mptf_ros.pose_graph import PoseGraph
+from mptf_ros.poses import interpolate_pose, invert, pose_from_xyzrpy
 from mptf_ros.replay import BagClouds
+from mptf_ros.slam_files import voxelise, write_results
 
-__all__ = ["SlamSettings", "SlamResult", "SlamError", "slam", "write_results", "trajectory_metrics"]
+__all__ = ["SlamSettings", "SlamResult", "SlamError", "slam", "trajectory_metrics"]
 
 
 class SlamError(ValueError):
@@ -236,15 +235,6 @@ def _scans_with_times(source: BagClouds) -> Iterator[tuple[Cloud, np.ndarray | N
             yield cloud, times, source.gt.lookup(cloud.stamp_s) if source.gt_topic else None
 
 
-def _voxelise(xyz: np.ndarray, voxel: float) -> np.ndarray:
-    import small_gicp
-
-    if len(xyz) == 0:
-        return np.zeros((0, 3), dtype=np.float32)
-    down = small_gicp.voxelgrid_sampling(np.ascontiguousarray(xyz, dtype=np.float64), float(voxel))
-    return np.asarray(down.points())[:, :3].astype(np.float32)
-
-
 def _angle(R: np.ndarray) -> float:
     return math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
 
@@ -307,7 +297,7 @@ def slam(
                     key = int(rec.last_keyframe_id)
                     r = np.linalg.norm(cloud.xyz, axis=1)
                     near = cloud.xyz[(r >= sensor.min_range) & (r < sensor.max_range)]
-                    keyframes[key] = Keyframe(key, s, index, cloud.stamp_s, pose, gt, _voxelise(near, settings.map_voxel))
+                    keyframes[key] = Keyframe(key, s, index, cloud.stamp_s, pose, gt, voxelise(near, settings.map_voxel))
                     edges += local.add(key, pose, keyframes[key].cloud)
                     sess.keyframes.append(key)
                     sess.counts["keyframes"] += 1
@@ -532,154 +522,3 @@ def _summary(result: SlamResult, cfg: RecognizerConfig, settings: SlamSettings, 
         })
     summary["evaluation"] = _evaluation(result)
     return summary
-
-
-# --------------------------------------------------------------------------- files
-
-
-def _write_trajectory(stem: Path, stamps: Sequence[float], poses: Sequence[np.ndarray]) -> None:
-    """``stem.tum`` and ``stem.kitti`` with evo's own writers (what ``evo_ape`` reads)."""
-    from evo.tools import file_interface
-    from evo.core.trajectory import PoseTrajectory3D
-
-    tum, kitti = stem.with_suffix(".tum"), stem.with_suffix(".kitti")
-    if not poses:
-        tum.write_text("")
-        kitti.write_text("")
-        return
-    traj = PoseTrajectory3D(poses_se3=[np.asarray(T, dtype=np.float64) for T in poses],
-                            timestamps=np.asarray(stamps, dtype=np.float64))
-    file_interface.write_tum_trajectory_file(str(tum), traj)
-    file_interface.write_kitti_poses_file(str(kitti), traj)
-
-
-def write_ply(path: Path, xyz: np.ndarray) -> Path:
-    """A binary little-endian PLY of float32 x, y, z (MeshLab, CloudCompare, Open3D, RViz tools)."""
-    pts = np.ascontiguousarray(xyz, dtype="<f4")
-    header = ("ply\nformat binary_little_endian 1.0\n"
-              f"element vertex {len(pts)}\nproperty float x\nproperty float y\nproperty float z\nend_header\n")
-    with path.open("wb") as fh:
-        fh.write(header.encode("ascii"))
-        fh.write(pts.tobytes())
-    return path
-
-
-def write_results(out: Path, result: SlamResult, cfg: RecognizerConfig, settings: SlamSettings) -> Path:
-    """Every output file; ``summary.json`` last, listing them."""
-    out.mkdir(parents=True, exist_ok=True)
-    _write_trajectory(out / "odometry", [t for s in result.sessions for t in s.stamps],
-                      [T for s in result.sessions for T in s.odom])
-    opt_stamps, opt_poses = [], []
-    for s, sess in enumerate(result.sessions):
-        traj = result.optimized_trajectory(s)
-        if traj is not None:
-            opt_stamps += sess.stamps
-            opt_poses += traj
-    _write_trajectory(out / "optimized", opt_stamps, opt_poses)
-    if any(g is not None for s in result.sessions for g in s.gt):
-        rows = [(t, g) for s in result.sessions for t, g in zip(s.stamps, s.gt) if g is not None]
-        _write_trajectory(out / "ground_truth", [t for t, _ in rows], [g for _, g in rows])
-    with (out / "loops.csv").open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["query_id", "match_id", "query_session", "match_session", "query_stamp", "match_stamp",
-                    "distance", "fitness", "residual_m", "residual_rad", "kept", "gt_distance_m"])
-        for lp in result.loops:
-            c = lp.candidate
-            w.writerow([lp.key_query, lp.key_match, result.keyframes[lp.key_query].session,
-                        result.keyframes[lp.key_match].session, f"{c.query_stamp:.9f}", f"{c.match_stamp:.9f}",
-                        f"{c.distance:.6g}", f"{c.fitness:.4f}", f"{lp.residual_m:.4f}", f"{lp.residual_rad:.5f}",
-                        int(lp.kept), f"{lp.gt_distance_m:.3f}"])
-    clouds = [kf.cloud @ result.optimized[k][:3, :3].T.astype(np.float32) + result.optimized[k][:3, 3].astype(np.float32)
-              for k, kf in result.keyframes.items() if k in result.optimized]
-    world = _voxelise(np.concatenate(clouds), settings.map_voxel) if clouds else np.zeros((0, 3), np.float32)
-    write_ply(out / "map.ply", world)
-    result.summary["map_points"] = int(len(world))
-    (out / "config.yaml").write_text(render_yaml(cfg, ros=False))
-    plot_trajectories(out / "trajectory.png", result)
-    result.summary["files"] = sorted(p.name for p in out.iterdir() if p.is_file()) + ["summary.json"]
-    (out / "summary.json").write_text(json.dumps(result.summary, indent=2, default=_json_default) + "\n")
-    return out
-
-
-def _json_default(v: Any) -> Any:
-    if isinstance(v, (np.integer, np.floating)):
-        return v.item()
-    raise TypeError(f"{type(v).__name__} is not JSON serialisable")
-
-
-def _aligned_xy(poses: Sequence[np.ndarray], truth: Sequence[np.ndarray | None]) -> np.ndarray:
-    """Positions after the rigid fit onto the ground truth (evo's Umeyama, as APE), or as they
-    are without it."""
-    from evo.core.geometry import umeyama_alignment
-
-    xyz = np.array([T[:3, 3] for T in poses])
-    rows = [i for i, g in enumerate(truth) if g is not None]
-    if len(rows) < 3:
-        return xyz
-    ref = np.array([truth[i][:3, 3] for i in rows])  # type: ignore[index]
-    R, t, _ = umeyama_alignment(xyz[rows].T, ref.T, with_scale=False)
-    return xyz @ R.T + t
-
-
-def plot_trajectories(path: Path, result: SlamResult) -> Path:
-    """Odometry, optimised trajectory and ground truth (x, y), with the loops: kept (green),
-    overruled by the robust kernel (grey), kept but false in the ground truth (red)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
-    has_gt = False
-    all_opt_truth: list[np.ndarray | None] = []
-    all_opt: list[np.ndarray] = []
-    for s, sess in enumerate(result.sessions):
-        suffix = "" if len(result.sessions) == 1 else f" {s}"
-        if any(g is not None for g in sess.gt):
-            has_gt = True
-            gt = np.array([g[:3, 3] for g in sess.gt if g is not None])
-            ax.plot(gt[:, 0], gt[:, 1], "-", color="black", lw=2.2, alpha=0.35, label="ground truth" if s == 0 else None)
-        odo = _aligned_xy(sess.odom, sess.gt)
-        ax.plot(odo[:, 0], odo[:, 1], "-", color="tab:orange", lw=1.0, label=f"odometry{suffix}" + (" (aligned)" if has_gt else ""))
-        traj = result.optimized_trajectory(s)
-        if traj is not None:
-            all_opt += traj
-            all_opt_truth += sess.gt
-    if all_opt:
-        opt = _aligned_xy(all_opt, all_opt_truth) if has_gt else np.array([T[:3, 3] for T in all_opt])
-        ax.plot(opt[:, 0], opt[:, 1], "-", color="tab:blue", lw=1.2, label="optimised" + (" (aligned)" if has_gt else ""))
-        # the loops on the optimised keyframes, in the plotted frame
-        key_row: dict[int, int] = {}
-        row = 0
-        for s, sess in enumerate(result.sessions):
-            if result.optimized_trajectory(s) is None:
-                continue
-            for k in sess.keyframes:
-                key_row[k] = row + result.keyframes[k].index
-            row += len(sess.stamps)
-        styles = {"kept": ("tab:green", 0.9, "kept loops"), "overruled": ("0.6", 0.6, "overruled by the robust kernel"),
-                  "false": ("tab:red", 2.0, "kept, false in the ground truth")}
-        used: set[str] = set()
-        for lp in result.loops:
-            if lp.key_query not in key_row or lp.key_match not in key_row:
-                continue
-            kind = "kept" if lp.kept else "overruled"
-            if lp.kept and lp.gt_distance_m > 9.0:
-                kind = "false"
-            colour, lw, label = styles[kind]
-            a, b = opt[key_row[lp.key_query]], opt[key_row[lp.key_match]]
-            ax.plot([a[0], b[0]], [a[1], b[1]], "-", color=colour, lw=lw, label=None if kind in used else label)
-            used.add(kind)
-    ev = result.summary.get("evaluation") or {}
-    title = "mptf slam"
-    if len(result.sessions) == 1 and "optimized" in ev:
-        title += f": APE {ev['odometry']['ape_rmse_m']:.2f} m (odometry) -> {ev['optimized']['ape_rmse_m']:.2f} m"
-    ax.set_title(title)
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path

@@ -9,7 +9,8 @@ from test_pointcloud import LAYOUTS, pack, random_points, rclpy_msg, rosbags_msg
 
 from mptf_ros.odometry import LidarOdometry, point_times
 from mptf_ros.pointcloud import cloud_from_msg
-from mptf_ros.pose_graph import ate_rmse, interpolate_pose
+from mptf_ros.pose_graph import ate_rmse
+from mptf_ros.poses import interpolate_pose
 from mptf_ros.projection import SensorConfig
 from mptf_ros.world import Town, drive, simulate_drive
 

@@ -9,20 +9,15 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point
-from nav_msgs.msg import Odometry
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Float64MultiArray, Header, MultiArrayDimension
 from visualization_msgs.msg import Marker, MarkerArray
 
 from mptf_ros.loop_candidates import LoopCandidate, encode
-from mptf_ros.poses import pose_of_msg as pose_of_odometry  # noqa: F401 - re-exported
-from mptf_ros.poses import stamp_ns  # noqa: F401 - re-exported
 
 __all__ = [
-    "stamp_ns",
     "time_msg",
     "cloud_to_msg",
-    "pose_of_odometry",
     "candidates_msg",
     "lio_sam_msg",
     "markers_msg",

@@ -1,6 +1,6 @@
 """The ``pose_graph`` node: odometry + ``/mptf/loop_candidates`` in, an optimised path out.
 
-A thin rclpy shell around ``mptf_ros.pose_graph.LoopClosureGraph`` (the same core that offline
+A thin rclpy shell around ``mptf_ros.loop_closure_graph.LoopClosureGraph`` (the same core that offline
 replay uses): odometry messages become keyframes by travelled distance, candidates are matched
 to keyframes by stamp and added as robust loop factors, iSAM2 optimises incrementally, and the
 keyframe trajectory is published as ``nav_msgs/Path`` with the loops as a
@@ -33,7 +33,8 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 from mptf_ros.loop_candidates import decode
-from mptf_ros.pose_graph import ROBUST_KERNELS, LoopClosureGraph, PoseGraph
+from mptf_ros.loop_closure_graph import LoopClosureGraph
+from mptf_ros.pose_graph import ROBUST_KERNELS, PoseGraph
 from mptf_ros.poses import pose_from_xyzquat, quat_from_matrix
 from mptf_ros.ros.conversions import cloud_to_msg
 
@@ -175,7 +176,7 @@ class PoseGraphNode(Node):
         """Write the optimised keyframe centres to ``map_path`` (binary PLY)."""
         from pathlib import Path as FilePath
 
-        from mptf_ros.slam import write_ply
+        from mptf_ros.slam_files import write_ply
 
         trajectory = self.driver.trajectory()
         if not trajectory:

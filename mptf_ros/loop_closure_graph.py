@@ -1,0 +1,257 @@
+"""A stamped odometry stream and loop candidates in, an optimised keyframe trajectory out:
+:class:`LoopClosureGraph` drives a :class:`~mptf_ros.pose_graph.PoseGraph` for the
+``pose_graph`` node and for offline replay (:func:`optimise_trajectory`)."""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections import deque
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mptf_ros.pose_graph import PoseGraph, _check_pose
+from mptf_ros.poses import interpolate_pose
+
+__all__ = ["LoopClosureGraph", "optimise_trajectory"]
+
+
+def _rotation_angle(R: np.ndarray) -> float:
+    return math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+class LoopClosureGraph:
+    """A stamped odometry stream and loop candidates in, an optimised keyframe trajectory out.
+
+    The transport-free core of the ``pose_graph`` node and of offline replay. Odometry samples
+    become graph keyframes every ``keyframe_distance`` metres or ``keyframe_angle`` radians
+    (or ``keyframe_interval`` seconds when > 0). A candidate's query and match stamps are
+    matched to the nearest keyframes by stamp, and its ``T_match_query`` (between the two
+    clouds, base frame) is carried over to those keyframes with the odometry between each
+    cloud stamp and its keyframe (interpolated), so sparse keyframes lose no accuracy.
+    Candidates need a pose and, when ``min_fitness > 0``, a fitness of at least that (NaN
+    fails); at most ``max_loops_per_query`` of a message's candidates (best first) are used.
+    A candidate newer than the newest odometry waits until odometry catches up (at most
+    ``max_pending`` wait, the oldest is dropped first).
+    """
+
+    def __init__(
+        self,
+        graph: PoseGraph | None = None,
+        keyframe_distance: float = 1.0,
+        keyframe_angle: float = 0.2,
+        keyframe_interval: float = 0.0,
+        min_fitness: float = 0.3,
+        max_loops_per_query: int = 1,
+        max_pending: int = 1000,
+        recent_odometry: int = 2000,
+    ) -> None:
+        if keyframe_distance <= 0 or keyframe_angle <= 0 or keyframe_interval < 0:
+            raise ValueError("keyframe_distance and keyframe_angle must be positive, keyframe_interval >= 0")
+        if not 0.0 <= min_fitness <= 1.0 or max_loops_per_query < 1 or max_pending < 1 or recent_odometry < 2:
+            raise ValueError("need min_fitness in [0, 1], max_loops_per_query >= 1, max_pending >= 1, recent_odometry >= 2")
+        self.graph = graph if graph is not None else PoseGraph(incremental=True)
+        self.keyframe_distance = float(keyframe_distance)
+        self.keyframe_angle = float(keyframe_angle)
+        self.keyframe_interval = float(keyframe_interval)
+        self.min_fitness = float(min_fitness)
+        self.max_loops_per_query = int(max_loops_per_query)
+        self.max_pending = int(max_pending)
+        self._recent: deque[tuple[float, np.ndarray]] = deque(maxlen=int(recent_odometry))
+        self._kf_stamps: list[float] = []
+        self._kf_odom: list[np.ndarray] = []
+        self._pending: list[tuple[float, float, np.ndarray]] = []
+        self.counts: dict[str, int] = dict.fromkeys(
+            ("odometry", "out_of_order", "keyframes", "candidates", "loops", "no_pose", "low_fitness",
+             "no_odometry", "same_keyframe", "expired"),
+            0,
+        )
+
+    # -- input -----------------------------------------------------------------------------
+
+    @property
+    def newest_stamp(self) -> float | None:
+        return self._recent[-1][0] if self._recent else None
+
+    @property
+    def waiting(self) -> int:
+        """Candidates waiting for odometry to reach their query stamp."""
+        return len(self._pending)
+
+    @property
+    def keyframe_stamps(self) -> list[float]:
+        return list(self._kf_stamps)
+
+    def add_odometry(self, stamp: float, pose: np.ndarray) -> int | None:
+        """Add one odometry sample; returns the new keyframe's key when it became one."""
+        stamp = float(stamp)
+        T = _check_pose(pose, "odometry pose")
+        if not math.isfinite(stamp):
+            raise ValueError(f"odometry stamp must be finite, got {stamp}")
+        if self._recent and stamp <= self._recent[-1][0]:
+            self.counts["out_of_order"] += 1
+            return None
+        self._recent.append((stamp, T))
+        self.counts["odometry"] += 1
+        key = None
+        if self._is_keyframe(stamp, T):
+            key = len(self._kf_stamps)
+            self.graph.add_odometry(key, T)
+            self._kf_stamps.append(stamp)
+            self._kf_odom.append(T)
+            self.counts["keyframes"] += 1
+        self._retry_pending(stamp)
+        return key
+
+    def _is_keyframe(self, stamp: float, T: np.ndarray) -> bool:
+        if not self._kf_stamps:
+            return True
+        rel = np.linalg.inv(self._kf_odom[-1]) @ T
+        if np.linalg.norm(rel[:3, 3]) >= self.keyframe_distance or _rotation_angle(rel[:3, :3]) >= self.keyframe_angle:
+            return True
+        return self.keyframe_interval > 0 and stamp - self._kf_stamps[-1] >= self.keyframe_interval
+
+    def add_candidates(self, candidates: Sequence[Any]) -> int:
+        """Add the candidates of one message (``LoopCandidate``s, best first); returns loops added.
+
+        Candidates whose query stamp is newer than the newest odometry wait (see the class).
+        """
+        usable = []
+        for c in candidates:
+            self.counts["candidates"] += 1
+            T = c.transform()
+            if T is None:
+                self.counts["no_pose"] += 1
+            elif self.min_fitness > 0 and not (c.fitness >= self.min_fitness):  # NaN fails
+                self.counts["low_fitness"] += 1
+            else:
+                usable.append((float(c.query_stamp), float(c.match_stamp), T))
+            if len(usable) == self.max_loops_per_query:
+                break
+        added = 0
+        newest = self.newest_stamp
+        for tq, tm, T in usable:
+            if newest is None or tq > newest:
+                self._pending.append((tq, tm, T))
+                if len(self._pending) > self.max_pending:  # odometry stopped or a clock problem
+                    del self._pending[0]
+                    self.counts["expired"] += 1
+            else:
+                added += self._add_loop(tq, tm, T)
+        return added
+
+    def _retry_pending(self, newest: float) -> None:
+        waiting = []
+        for item in self._pending:
+            if item[0] <= newest:
+                self._add_loop(*item)
+            else:
+                waiting.append(item)
+        self._pending = waiting
+
+    def _add_loop(self, tq: float, tm: float, T_mq: np.ndarray) -> int:
+        oq, om = self.odometry_at(tq), self.odometry_at(tm)
+        if oq is None or om is None or not self._kf_stamps:
+            self.counts["no_odometry"] += 1
+            return 0
+        kq, km = self.nearest_keyframe(tq), self.nearest_keyframe(tm)
+        if kq == km:
+            self.counts["same_keyframe"] += 1
+            return 0
+        T = np.linalg.inv(self._kf_odom[km]) @ om @ T_mq @ np.linalg.inv(oq) @ self._kf_odom[kq]
+        self.graph.add_loop(kq, km, T)
+        self.counts["loops"] += 1
+        return 1
+
+    # -- lookups ---------------------------------------------------------------------------
+
+    def nearest_keyframe(self, stamp: float) -> int:
+        """Key of the keyframe nearest in stamp to ``stamp``."""
+        if not self._kf_stamps:
+            raise ValueError("no keyframes yet")
+        i = bisect.bisect_left(self._kf_stamps, stamp)
+        options = [j for j in (i - 1, i) if 0 <= j < len(self._kf_stamps)]
+        return min(options, key=lambda j: abs(self._kf_stamps[j] - stamp))
+
+    def odometry_at(self, stamp: float) -> np.ndarray | None:
+        """Odometry pose at ``stamp``, interpolated (recent samples, else keyframes).
+
+        None outside the odometry, or when the two samples around ``stamp`` are too far apart
+        to interpolate (dropped messages in a turn): turned more than ``keyframe_angle`` or
+        travelled more than ten ``keyframe_distance``.
+        """
+        for stamps, poses in self._sources():
+            if stamps and stamps[0] <= stamp <= stamps[-1]:
+                i = bisect.bisect_left(stamps, stamp)
+                if stamps[i] == stamp:
+                    return poses[i].copy()
+                rel = np.linalg.inv(poses[i - 1]) @ poses[i]
+                if (
+                    np.linalg.norm(rel[:3, 3]) > 10.0 * self.keyframe_distance
+                    or _rotation_angle(rel[:3, :3]) > self.keyframe_angle
+                ):
+                    continue  # a gap here; the keyframes may still cover it
+                return interpolate_pose(stamp, stamps[i - 1], poses[i - 1], stamps[i], poses[i])
+        return None
+
+    def _sources(self) -> list[tuple[list[float], list[np.ndarray]]]:
+        recent_stamps = [s for s, _ in self._recent]
+        recent_poses = [p for _, p in self._recent]
+        newest = ([recent_stamps[-1]], [recent_poses[-1]]) if recent_stamps else ([], [])
+        # Keyframes plus the newest sample cover everything from the first keyframe on.
+        return [(recent_stamps, recent_poses), (self._kf_stamps + newest[0], self._kf_odom + newest[1])]
+
+    # -- output ----------------------------------------------------------------------------
+
+    def optimize(self) -> None:
+        self.graph.optimize()
+
+    def trajectory(self) -> list[tuple[float, np.ndarray]]:
+        """(stamp, optimised pose) of every keyframe, oldest first."""
+        poses = self.graph.poses()
+        return [(self._kf_stamps[k], poses[k]) for k in range(len(self._kf_stamps))]
+
+    def current_pose(self) -> np.ndarray | None:
+        """The newest odometry pose corrected by the optimisation of the last keyframe."""
+        if not self._kf_stamps:
+            return None
+        return self.map_to_odom() @ self._recent[-1][1]
+
+    def map_to_odom(self) -> np.ndarray:
+        """The correction of the newest keyframe, its optimised pose times the inverse of its
+        odometry pose (identity before the first keyframe): map pose = this @ odometry pose."""
+        if not self._kf_stamps:
+            return np.eye(4)
+        k = len(self._kf_stamps) - 1
+        return self.graph.pose(k) @ np.linalg.inv(self._kf_odom[k])
+
+    def write_tum(self, path: str | Path) -> Path:
+        """The optimised keyframe trajectory as TUM (stamps in seconds)."""
+        return self.graph.write_tum(path, self._kf_stamps)
+
+    def write_kitti(self, path: str | Path) -> Path:
+        return self.graph.write_kitti(path)
+
+
+def optimise_trajectory(
+    odometry: Sequence[tuple[float, np.ndarray]], candidates: Sequence[Any], **settings: Any
+) -> LoopClosureGraph:
+    """Offline: all odometry ``(stamp, 4x4)``, then all candidates, then one batch optimisation.
+
+    ``settings`` go to ``LoopClosureGraph`` (``graph=PoseGraph(...)`` included); the default
+    graph here is a batch Cauchy graph.
+    """
+    settings.setdefault("graph", PoseGraph(robust="cauchy", incremental=False))
+    driver = LoopClosureGraph(**settings)
+    for stamp, pose in sorted(odometry, key=lambda sp: sp[0]):
+        driver.add_odometry(stamp, pose)
+    by_query: dict[float, list[Any]] = {}
+    for c in candidates:
+        by_query.setdefault(float(c.query_stamp), []).append(c)
+    for _, group in sorted(by_query.items()):
+        driver.add_candidates(group)
+    driver.optimize()
+    return driver
