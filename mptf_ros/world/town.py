@@ -9,6 +9,9 @@ undulations; its paint (lane lines, stop lines, crosswalks) lives in a 10 cm mat
 
 Sessions (revisits on other days) change only cars (moved, gone, new), trees and signs
 (some removed). Everything else, and every random draw, is a pure function of the seed.
+
+Split by what they hold: buildings, parks and parking lots in town_lots.py, street furniture
+in town_furniture.py, parked and moving cars in town_cars.py, shared mesh pieces in town_parts.py.
 """
 
 from __future__ import annotations
@@ -19,12 +22,15 @@ from typing import Any
 
 import numpy as np
 
-from .materials import PAINTS, Kind, Mat
-from .mesh import MeshBuilder, box, ellipsoid, grid, prism
+from .materials import Kind, Mat
+from .mesh import MeshBuilder, grid
+from .town_cars import add_car, car_states, traffic_cars, traffic_mesh
+from .town_furniture import furnish_streets
+from .town_lots import fill_lots
+from .town_parts import CURB_HEIGHT, _Part, _Removable
 
 __all__ = ["Town", "Scene", "Road", "WorldError"]
 
-CURB_HEIGHT = 0.15
 LANES_PER_DIR = 2
 RASTER_RES = 0.1
 MARGIN = 45.0  # metres of town beyond the outer streets
@@ -54,13 +60,6 @@ class Road:
     def half_corridor(self) -> float:
         """Centre line to the back of the sidewalk."""
         return self.half_carriage + self.sidewalk
-
-
-@dataclass
-class _Part:
-    tris: np.ndarray
-    mat: np.ndarray
-    obj: np.ndarray
 
 
 @dataclass
@@ -104,12 +103,6 @@ class Scene:
         tri[~hit] = -1
         t = np.where(hit, res["tfar"], np.inf).astype(np.float32)
         return t, tri
-
-
-@dataclass
-class _Removable:
-    part: _Part
-    removed_from: int  # first session without it
 
 
 @dataclass
@@ -179,7 +172,7 @@ class Town:
         the town's edge; they are the same for every sensor, drawn from (seed, session).
         """
         if session not in self._traffic:
-            self._traffic[session] = _traffic_cars(self, session)
+            self._traffic[session] = traffic_cars(self, session)
         cars = self._traffic[session]
         if len(cars) == 0:
             return None
@@ -192,14 +185,15 @@ class Town:
         near = np.nonzero((d < radius) & (d > clear))[0]
         if len(near) == 0:
             return None
-        return _traffic_scene(cars[near], x[near], y[near], self.ground_height)
+        tris, mat, obj = traffic_mesh(cars[near], x[near], y[near], self.ground_height)
+        return Scene(tris, mat, obj, np.full(len(near), Kind.CAR, np.int8), np.zeros((len(near), 5), np.float32))
 
     def changes(self, session: int) -> dict[str, int]:
         """How session ``session`` differs from session 0 (counts), for reports and tests."""
         trees = sum(1 for t in self.trees if t.removed_from <= session)
         signs = sum(1 for s in self.signs if s.removed_from <= session)
-        c0 = {i: p for i, p in enumerate(_car_states(self.seed, self.car_spots, 0)) if p is not None}
-        ck = {i: p for i, p in enumerate(_car_states(self.seed, self.car_spots, session)) if p is not None}
+        c0 = {i: p for i, p in enumerate(car_states(self.seed, self.car_spots, 0)) if p is not None}
+        ck = {i: p for i, p in enumerate(car_states(self.seed, self.car_spots, session)) if p is not None}
         moved = sum(1 for i in c0.keys() & ck.keys() if c0[i] != ck[i])
         return {
             "trees_removed": trees,
@@ -227,10 +221,10 @@ class Town:
         mb = MeshBuilder()
         base = len(self.obj_kind)
         n_cars = 0
-        for state in _car_states(self.seed, self.car_spots, session):
+        for state in car_states(self.seed, self.car_spots, session):
             if state is None:
                 continue
-            _add_car(mb, state, self.ground_height, base + n_cars)
+            add_car(mb, state, self.ground_height, base + n_cars)
             n_cars += 1
         if n_cars:
             t, _, m, o = mb.build()
@@ -246,125 +240,13 @@ class Town:
         )
 
 
-# --------------------------------------------------------------------- cars
-_CarState = tuple[float, float, float, float, float, float, int, int]
-
-
-def _car_states(seed: int, spots: np.ndarray, session: int) -> list[_CarState | None]:
-    """Per spot: the parked car of this session (x, y, yaw, length, width, height, paint, van) or None.
-
-    Session 0 draws from (seed, spot); a later session keeps that car with probability 0.55 and
-    otherwise draws again (the car moved, left, or a new one arrived), so changes are
-    independent per spot and never shift other objects.
-    """
-    out: list[_CarState | None] = []
-    for i, (x, y, yaw, kind) in enumerate(spots):
-        rng = np.random.default_rng([seed, 101, i])
-        if session > 0:
-            rk = np.random.default_rng([seed, 101, i, session])
-            if rk.random() >= 0.55:
-                rng = rk
-        p_occ = 0.88 if kind == 0 else 0.7
-        if rng.random() >= p_occ:
-            out.append(None)
-            continue
-        van = int(rng.random() < 0.12)
-        length = rng.uniform(5.0, 5.6) if van else rng.uniform(3.9, 4.9)
-        width = rng.uniform(1.95, 2.05) if van else rng.uniform(1.7, 1.92)
-        height = rng.uniform(2.0, 2.4) if van else rng.uniform(1.4, 1.7)
-        shift = rng.uniform(-0.5, 0.5)
-        flip = math.pi if rng.random() < (0.5 if kind == 1 else 0.0) else 0.0
-        paint = int(PAINTS[int(rng.integers(len(PAINTS)))])
-        cx = x + shift * math.cos(yaw)
-        cy = y + shift * math.sin(yaw)
-        out.append((round(cx, 4), round(cy, 4), yaw + flip, length, width, height, paint, van))
-    return out
-
-
-def _traffic_cars(town: Town, session: int) -> np.ndarray:
-    """(K, 13): axis (0 x-road), coord, direction (+-1), lane offset, s0, speed, lo, length,
-    car length, width, height, paint, van; about one car per 32 m of lane."""
-    rng = np.random.default_rng([town.seed, 909, session])
-    x0, x1, y0, y1 = town.extent
-    rows = []
-    for axis, roads, lo, hi in ((0, town.x_roads, y0 - 20, y1 + 20), (1, town.y_roads, x0 - 20, x1 + 20)):
-        for road in roads:
-            for direction in (1.0, -1.0):
-                for lane in range(road.lanes):
-                    off = (road.lanes - 0.5 - lane) * road.lane_width
-                    for _ in range(int(rng.poisson((hi - lo) / 32.0))):
-                        van = rng.random() < 0.12
-                        rows.append([
-                            axis, road.coord, direction, off + rng.uniform(-0.25, 0.25), rng.uniform(0, hi - lo),
-                            rng.uniform(6.0, 11.0), lo, hi - lo,
-                            rng.uniform(5.0, 5.6) if van else rng.uniform(3.9, 4.9),
-                            rng.uniform(1.95, 2.05) if van else rng.uniform(1.7, 1.92),
-                            rng.uniform(2.0, 2.4) if van else rng.uniform(1.4, 1.7),
-                            int(PAINTS[int(rng.integers(len(PAINTS)))]), int(van),
-                        ])
-    return np.array(rows, dtype=np.float64).reshape(-1, 13)
-
-
-_UNIT_BOX = np.array([[-0.5, -0.5, 0], [0.5, -0.5, 0], [0.5, 0.5, 0], [-0.5, 0.5, 0],
-                      [-0.5, -0.5, 1], [0.5, -0.5, 1], [0.5, 0.5, 1], [-0.5, 0.5, 1]], dtype=np.float64)
-
-
-def _traffic_scene(cars: np.ndarray, x: np.ndarray, y: np.ndarray, height_fn: Any) -> Scene:
-    """Moving cars as two boxes each (body, glass cabin; vans one box), built vectorised."""
-    from .mesh import _BOX_FACES
-
-    k = len(cars)
-    axis, direction = cars[:, 0], cars[:, 2]
-    ln, w, hgt, paint, van = (cars[:, 8 + j] for j in range(5))
-    yaw = np.where(axis == 0, np.pi / 2, 0.0) + np.where(direction > 0, 0.0, np.pi)
-    z0 = height_fn(x, y)
-    # (k, 2, 4): centre offset along, size along, size across, z bottom, z top per box
-    body_top = np.where(van > 0, hgt, 0.95)
-    boxes = np.stack([
-        np.stack([np.zeros(k), ln, w, np.full(k, 0.3), body_top], 1),
-        np.stack([-0.08 * ln, 0.5 * ln, w - 0.14, np.full(k, 0.95), np.where(van > 0, 0.96, hgt)], 1),
-    ], 1)
-    u = _UNIT_BOX[None, None]
-    lx = boxes[..., 0, None] + u[..., 0] * boxes[..., 1, None]
-    ly = u[..., 1] * boxes[..., 2, None]
-    lz = boxes[..., 3, None] + u[..., 2] * (boxes[..., 4, None] - boxes[..., 3, None])
-    c, s = np.cos(yaw)[:, None, None], np.sin(yaw)[:, None, None]
-    verts = np.stack([x[:, None, None] + c * lx - s * ly, y[:, None, None] + s * lx + c * ly,
-                      z0[:, None, None] + lz], -1).reshape(-1, 3)
-    faces = (_BOX_FACES[None] + 8 * np.arange(2 * k)[:, None, None]).reshape(-1, 3)
-    mat = np.stack([paint, np.full(k, float(Mat.CAR_GLASS))], 1)
-    mat = np.repeat(mat.reshape(-1), 12).astype(np.int16)
-    obj = np.repeat(np.arange(k, dtype=np.int32), 24)
-    return Scene(verts[faces].astype(np.float32), mat, obj, np.full(k, Kind.CAR, np.int8), np.zeros((k, 5), np.float32))
-
-
-def _add_car(mb: MeshBuilder, state: _CarState, height_fn: Any, obj: int) -> None:
-    x, y, yaw, length, width, height, paint, van = state
-    z0 = float(height_fn(x, y))
-    c, s = math.cos(yaw), math.sin(yaw)
-
-    def at(dx: float, dy: float) -> tuple[float, float]:
-        return x + c * dx - s * dy, y + s * dx + c * dy
-
-    for sx in (-1, 1):
-        for sy in (-1, 1):
-            wx, wy = at(sx * (0.5 * length - 0.75), sy * (0.5 * width - 0.12))
-            mb.add(box((wx, wy, z0 + 0.32), (0.64, 0.22, 0.64), yaw), Mat.TYRE, obj)
-    if van:
-        mb.add(box((x, y, z0 + 0.35 + 0.5 * (height - 0.35)), (length, width, height - 0.35), yaw), paint, obj)
-        return
-    belt = z0 + 0.95
-    mb.add(box((x, y, 0.5 * (z0 + 0.3 + belt)), (length, width, belt - z0 - 0.3), yaw), paint, obj)
-    cab_len = 0.5 * length
-    cx, cy = at(-0.08 * length, 0.0)
-    top = z0 + height
-    mb.add(box((cx, cy, 0.5 * (belt + top - 0.06)), (cab_len, width - 0.14, top - 0.06 - belt), yaw), Mat.CAR_GLASS, obj)
-    mb.add(box((cx, cy, top - 0.03), (cab_len - 0.2, width - 0.2, 0.06), yaw), paint, obj)
-
-
 # --------------------------------------------------------------------- generator
 class _Generator:
-    """Builds a :class:`Town`; separate random streams per feature keep features independent."""
+    """Builds a :class:`Town`; separate random streams per feature keep features independent.
+
+    The grid, ground and paint are built here; lots (town_lots.py) and street furniture
+    (town_furniture.py) are functions taking this generator.
+    """
 
     def __init__(self, seed: int, nx: int, ny: int) -> None:
         self.seed = seed
@@ -409,7 +291,7 @@ class _Generator:
         self._raster()
         self._ground()
         self._blocks()
-        self._streets()
+        furnish_streets(self)
         t, _, m, o = self.static.build()
         self.town.static = _Part(t, m, o)
         self.town.raster = self.raster
@@ -511,8 +393,8 @@ class _Generator:
                     rect(-nl * lw, nl * lw, min(end - sgn * 0.8, end - sgn * 3.4), max(end - sgn * 0.8, end - sgn * 3.4),
                          Mat.MARKING, lambda u, v: np.mod(u, 1.0) < 0.5)
 
-    # ------------------------------------------------------------- blocks and buildings
-    def _bounds(self, roads: list[Road], lo: float, hi: float) -> list[tuple[float, float, Road | None, Road | None]]:
+    # ------------------------------------------------------------- blocks (lots: town_lots.py)
+    def bounds(self, roads: list[Road], lo: float, hi: float) -> list[tuple[float, float, Road | None, Road | None]]:
         """Slab intervals between consecutive roads (curb to curb), with the roads on each side."""
         out = []
         prev_edge, prev_road = lo, None
@@ -524,8 +406,8 @@ class _Generator:
 
     def _blocks(self) -> None:
         ext = self.extent
-        for bx0, bx1, left, right in self._bounds(self.x_roads, ext[0], ext[1]):
-            for by0, by1, below, above in self._bounds(self.y_roads, ext[2], ext[3]):
+        for bx0, bx1, left, right in self.bounds(self.x_roads, ext[0], ext[1]):
+            for by0, by1, below, above in self.bounds(self.y_roads, ext[2], ext[3]):
                 self._slab(bx0, bx1, by0, by1)
                 ix0 = bx0 + (left.sidewalk if left else 0.0)
                 ix1 = bx1 - (right.sidewalk if right else 0.0)
@@ -533,7 +415,7 @@ class _Generator:
                 iy1 = by1 - (above.sidewalk if above else 0.0)
                 self.paint(bx0, bx1, by0, by1, Mat.SIDEWALK)
                 self.paint(ix0, ix1, iy0, iy1, Mat.PAVING)
-                self._lots(ix0, ix1, iy0, iy1, below is not None, above is not None)
+                fill_lots(self, ix0, ix1, iy0, iy1, below is not None, above is not None)
 
     def _slab(self, x0: float, x1: float, y0: float, y1: float) -> None:
         """The raised sidewalk/lot area of a block with its curb faces."""
@@ -551,272 +433,3 @@ class _Generator:
             i = np.arange(n - 1)
             f = np.concatenate([np.stack([i, i + 1, i + 1 + n], 1), np.stack([i, i + 1 + n, i + n], 1)])
             self.static.add((v, f), Mat.CURB, obj)
-
-    def _lots(self, x0: float, x1: float, y0: float, y1: float, south: bool, north: bool) -> None:
-        r = self.rngs["lots"]
-        depth = y1 - y0
-        if depth < 6 or x1 - x0 < 6:
-            return
-        rows = []
-        if south and north and depth > 20:
-            mid = y0 + depth * r.uniform(0.42, 0.58)
-            rows = [(y0, mid, 1), (mid, y1, -1)]
-        elif north and not south:
-            rows = [(y0, y1, -1)]
-        else:
-            rows = [(y0, y1, 1)]
-        for ra, rb, facing in rows:
-            xa = x0
-            while xa < x1 - 1:
-                w = r.uniform(8.0, 22.0)
-                xb = x1 if x1 - (xa + w) < 8.0 else xa + w
-                u = r.random()
-                if u < 0.15:
-                    self._park(xa, xb, ra, rb, facing)
-                elif u < 0.23:
-                    self._parking_lot(xa, xb, ra, rb, facing)
-                else:
-                    self._building(xa, xb, ra, rb, facing)
-                xa = xb
-
-    def _building(self, x0: float, x1: float, y0: float, y1: float, facing: int) -> None:
-        r = self.rngs["buildings"]
-        setback = 0.0 if r.random() < 0.65 else r.uniform(0.5, 4.0)
-        gl = 0.0 if r.random() < 0.7 else r.uniform(1.0, 3.0)
-        gr = 0.0 if r.random() < 0.7 else r.uniform(1.0, 3.0)
-        bx0, bx1 = x0 + gl, x1 - gr
-        if bx1 - bx0 < 5:
-            bx0, bx1 = x0, x1
-        avail = (y1 - y0) - setback
-        if avail < 5:
-            setback, avail = 0.0, y1 - y0
-        depth = min(avail, r.uniform(8.0, 18.0))
-        front = y0 + setback if facing == 1 else y1 - setback
-        fy0, fy1 = (front, front + depth) if facing == 1 else (front - depth, front)
-        floors = int(r.choice([1, 2, 2, 3, 3, 4, 4, 5, 6, 8, 10]))
-        fh = r.uniform(2.9, 3.6)
-        corners_x = np.array([bx0, bx1, bx1, bx0])
-        corners_y = np.array([fy0, fy0, fy1, fy1])
-        zg = self.h(corners_x, corners_y) + CURB_HEIGHT
-        base, top = float(zg.min()) - 0.3, float(zg.max()) + floors * fh
-        glassy = r.random() < 0.15
-        facade = Mat.CONCRETE if glassy else int(r.choice([Mat.CONCRETE, Mat.BRICK, Mat.PLASTER]))
-        bay = r.uniform(2.4, 4.0)
-        wh, wv = (0.85, 0.8) if glassy else (r.uniform(0.35, 0.7), r.uniform(0.4, 0.65))
-        obj = self.new_object(Kind.BUILDING, (float(zg.min()), fh, bay, wh, wv))
-        add = self.static.add
-
-        def block(xa: float, xb: float, ya: float, yb: float, za: float, zb: float, mat: int = facade) -> None:
-            add(box((0.5 * (xa + xb), 0.5 * (ya + yb), 0.5 * (za + zb)), (xb - xa, yb - ya, zb - za)), mat, obj)
-
-        if r.random() < 0.3 and depth > 10:
-            d1 = depth * r.uniform(0.45, 0.7)
-            wf = r.uniform(0.4, 0.7) * (bx1 - bx0)
-            left = r.random() < 0.5
-            wx0, wx1 = (bx0, bx0 + wf) if left else (bx1 - wf, bx1)
-            if facing == 1:
-                block(bx0, bx1, fy0, fy0 + d1, base, top)
-                block(wx0, wx1, fy0 + d1 - 0.1, fy1, base, top - fh * r.integers(0, 2))
-            else:
-                block(bx0, bx1, fy1 - d1, fy1, base, top)
-                block(wx0, wx1, fy0, fy1 - d1 + 0.1, base, top - fh * r.integers(0, 2))
-        else:
-            block(bx0, bx1, fy0, fy1, base, top)
-        if floors >= 4 and r.random() < 0.25:
-            inset = r.uniform(2.0, 4.0)
-            extra = fh * r.integers(1, 3)
-            iy0, iy1 = (fy0 + inset, fy1) if facing == 1 else (fy0, fy1 - inset)
-            if iy1 - iy0 > 3:
-                block(bx0 + 1.0, bx1 - 1.0, iy0, iy1, top - 0.1, top + extra)
-        if r.random() < 0.5:
-            block(bx0 - 0.3, bx1 + 0.3, fy0 - 0.3, fy1 + 0.3, top - 0.45, top - 0.05, Mat.CONCRETE)
-        if r.random() < 0.4:
-            sx, sy = r.uniform(1.5, 3.0), r.uniform(1.5, 3.0)
-            cx = r.uniform(bx0 + sx, max(bx1 - sx, bx0 + sx + 0.1))
-            cy = r.uniform(fy0 + sy, max(fy1 - sy, fy0 + sy + 0.1))
-            block(cx - sx / 2, cx + sx / 2, cy - sy / 2, cy + sy / 2, top - 0.1, top + r.uniform(1.0, 2.2), Mat.METAL)
-        if setback > 1.5:  # front yard: bushes and now and then a tree
-            ry = (y0, fy0) if facing == 1 else (fy1, y1)
-            rv = self.rngs["trees"]
-            for _ in range(int(rv.integers(0, 4))):
-                bx, by = rv.uniform(bx0, bx1), rv.uniform(ry[0] + 0.5, max(ry[1] - 0.5, ry[0] + 0.6))
-                rad = rv.uniform(0.5, min(1.3, 0.5 * setback + 0.3))
-                bz = float(self.h(bx, by)) + CURB_HEIGHT
-                veg = self.new_object(Kind.VEGETATION)
-                self.static.add(ellipsoid((bx, by, bz + rad * 0.7), (rad, rad, rad * rv.uniform(0.7, 1.1)), rv, 0.2, 1),
-                                Mat.FOLIAGE, veg)
-            if rv.random() < 0.3:
-                self._tree(rv.uniform(bx0 + 1, max(bx1 - 1, bx0 + 1.1)), 0.5 * (ry[0] + ry[1]), rv)
-        add(box((0.5 * (bx0 + bx1), 0.5 * (fy0 + fy1), top - 0.02), (bx1 - bx0 - 0.2, fy1 - fy0 - 0.2, 0.06)), Mat.ROOF, obj)
-        if floors >= 2 and r.random() < 0.35:
-            out = r.uniform(0.9, 1.4)
-            frac = r.uniform(0.5, 0.9)
-            cx, half = 0.5 * (bx0 + bx1), 0.5 * frac * (bx1 - bx0)
-            fy = fy0 if facing == 1 else fy1
-            for k in range(1, floors):
-                z = float(zg.min()) + k * fh
-                ya, yb = (fy - out, fy) if facing == 1 else (fy, fy + out)
-                block(cx - half, cx + half, ya, yb, z - 0.18, z, Mat.CONCRETE)
-                ye = ya if facing == 1 else yb - 0.05
-                block(cx - half, cx + half, ye, ye + 0.05, z, z + 1.0, Mat.METAL)
-
-    def _park(self, x0: float, x1: float, y0: float, y1: float, facing: int) -> None:
-        self.paint(x0, x1, y0, y1, Mat.GRASS)
-        r = self.rngs["trees"]
-        for _ in range(int(r.integers(1, 5))):
-            self._tree(r.uniform(x0 + 2, max(x1 - 2, x0 + 2.1)), r.uniform(y0 + 2, max(y1 - 2, y0 + 2.1)), r)
-        if r.random() < 0.5:
-            fy = y0 + 0.2 if facing == 1 else y1 - 0.2
-            self._fence(x0 + 0.3, fy, x1 - 0.3, fy)
-
-    def _parking_lot(self, x0: float, x1: float, y0: float, y1: float, facing: int) -> None:
-        self.paint(x0, x1, y0, y1, Mat.ASPHALT)
-        n = int((x1 - x0 - 1.0) / 2.6)
-        for k in range(n):
-            x = x0 + 1.3 + (k + 0.5) * (x1 - x0 - 1.0) / max(n, 1)
-            for y in (y0 + 3.0, y1 - 3.0) if y1 - y0 > 11 else (0.5 * (y0 + y1),):
-                self.spots.append((x, y, math.pi / 2, 1))
-                self.paint(x - 1.3, x - 1.2, y - 2.4, y + 2.4, Mat.MARKING)
-
-    # ------------------------------------------------------------- street furniture
-    def _streets(self) -> None:
-        ext = self.extent
-        for road in self.x_roads:
-            self._furnish(road, self._bounds(self.y_roads, ext[2], ext[3]))
-        for road in self.y_roads:
-            self._furnish(road, self._bounds(self.x_roads, ext[0], ext[1]))
-
-    def _furnish(self, road: Road, pieces: list[tuple[float, float, Road | None, Road | None]]) -> None:
-        """Lights, trees, signs, parking spots and fences along both sides of each street piece."""
-        rf, rt, rs = self.rngs["furniture"], self.rngs["trees"], self.rngs["signs"]
-        for s0, s1, before, after in pieces:
-            # keep clear of the crossing sidewalks
-            a0 = s0 + (before.sidewalk if before else 0.0) + 1.0
-            a1 = s1 - (after.sidewalk if after else 0.0) - 1.0
-            if a1 - a0 < 6:
-                continue
-            for side in (-1, 1):
-                curb = road.coord + side * road.half_carriage
-
-                def at(across: float, along: float) -> tuple[float, float]:
-                    return (curb + side * across, along) if road.axis == "x" else (along, curb + side * across)
-
-                heading_along = (math.pi / 2) if road.axis == "x" else 0.0
-                # street lights
-                lights: list[float] = []
-                if rf.random() < 0.85:
-                    pos = a0 + rf.uniform(2, 10)
-                    while pos < a1 - 2:
-                        lights.append(pos)
-                        x, y = at(0.5, pos)
-                        self._light(x, y, road, side)
-                        pos += rf.uniform(24, 34)
-                # avenue trees
-                if rt.random() < 0.85:
-                    pos = a0 + rt.uniform(2, 6)
-                    while pos < a1 - 2:
-                        if all(abs(pos - q) > 3 for q in lights):
-                            x, y = at(1.3, pos)
-                            self._tree(x, y, rt)
-                        pos += rt.uniform(5, 9)
-                # signs near the ends (facing approaching traffic) and mid-block
-                for end_pos, p in ((a1 - 1.0, 0.6), (a0 + 1.0, 0.6), (0.5 * (a0 + a1), 0.25)):
-                    if rs.random() < p:
-                        x, y = at(0.35, end_pos)
-                        self._sign(x, y, road.axis, rs)
-                # parking
-                if road.parking:
-                    pos = a0 + 5.0
-                    while pos < a1 - 5.5:
-                        x, y = at(-1.1, pos)
-                        self.spots.append((x, y, heading_along, 0))
-                        pos += rf.uniform(5.6, 6.6)
-                # fences at the back of the sidewalk
-                if rf.random() < 0.2:
-                    fa = rf.uniform(a0, 0.5 * (a0 + a1))
-                    fb = min(fa + rf.uniform(8, 25), a1)
-                    xa, ya = at(road.sidewalk - 0.15, fa)
-                    xb, yb = at(road.sidewalk - 0.15, fb)
-                    self._fence(xa, ya, xb, yb)
-                # hedges at the back of the sidewalk
-                if rf.random() < 0.25:
-                    fa = rf.uniform(a0, 0.5 * (a0 + a1))
-                    fb = min(fa + rf.uniform(6, 30), a1)
-                    depth = rf.uniform(0.6, 1.1)
-                    xa, ya = at(road.sidewalk - depth / 2, fa)
-                    xb, yb = at(road.sidewalk - depth / 2, fb)
-                    self._hedge(xa, ya, xb, yb, depth, rf.uniform(0.9, 1.9))
-
-    def _light(self, x: float, y: float, road: Road, side: int) -> None:
-        r = self.rngs["furniture"]
-        z = float(self.h(x, y)) + CURB_HEIGHT
-        hgt = r.uniform(6.5, 9.0)
-        obj = self.new_object(Kind.POLE)
-        self.static.add(prism((x, y, z - 0.1), 0.11, hgt + 0.1, 8), Mat.METAL, obj)
-        arm = 1.8
-        if road.axis == "x":
-            cx, cy, size = x - side * arm / 2, y, (arm, 0.1, 0.1)
-            hx, hy = x - side * arm, y
-        else:
-            cx, cy, size = x, y - side * arm / 2, (0.1, arm, 0.1)
-            hx, hy = x, y - side * arm
-        self.static.add(box((cx, cy, z + hgt - 0.1), size), Mat.METAL, obj)
-        self.static.add(box((hx, hy, z + hgt - 0.25), (0.6, 0.6, 0.18)), Mat.METAL, obj)
-
-    def _tree(self, x: float, y: float, r: np.random.Generator) -> None:
-        z = float(self.h(x, y)) + CURB_HEIGHT
-        trunk_h = r.uniform(1.8, 3.5)
-        rad = r.uniform(0.12, 0.3)
-        crown_r = r.uniform(1.6, 3.6)
-        crown_z = r.uniform(1.2, 3.0)
-        obj = self.new_object(Kind.TREE)
-        mb = MeshBuilder()
-        mb.add(prism((x, y, z - 0.1), rad, trunk_h + crown_z * 0.6, 7), Mat.BARK, obj)
-        mb.add(ellipsoid((x, y, z + trunk_h + crown_z * 0.8), (crown_r, crown_r * r.uniform(0.8, 1.2), crown_z), r, 0.18, 2),
-               Mat.FOLIAGE, obj)
-        t, _, m, o = mb.build()
-        removed = int(np.random.default_rng([self.seed, 202, obj]).geometric(0.12))
-        self.trees.append(_Removable(_Part(t, m, o), removed))
-
-    def _sign(self, x: float, y: float, axis: str, r: np.random.Generator) -> None:
-        z = float(self.h(x, y)) + CURB_HEIGHT
-        hgt = r.uniform(2.1, 2.8)
-        w, hh = (0.7, 0.7) if r.random() < 0.6 else (r.uniform(0.8, 1.2), r.uniform(0.5, 0.8))
-        obj = self.new_object(Kind.SIGN)
-        mb = MeshBuilder()
-        mb.add(prism((x, y, z - 0.1), 0.035, hgt + 0.1, 6), Mat.METAL, obj)
-        size = (w, 0.03, hh) if axis == "x" else (0.03, w, hh)
-        mb.add(box((x, y, z + hgt + hh / 2 - 0.1), size), Mat.SIGN, obj)
-        t, _, m, o = mb.build()
-        removed = int(np.random.default_rng([self.seed, 303, obj]).geometric(0.15))
-        self.signs.append(_Removable(_Part(t, m, o), removed))
-
-    def _hedge(self, xa: float, ya: float, xb: float, yb: float, depth: float, hgt: float) -> None:
-        cx, cy = 0.5 * (xa + xb), 0.5 * (ya + yb)
-        length = math.hypot(xb - xa, yb - ya)
-        if length < 2:
-            return
-        obj = self.new_object(Kind.VEGETATION)
-        z = float(self.h(cx, cy)) + CURB_HEIGHT
-        self.static.add(box((cx, cy, z + hgt / 2 - 0.05), (length, depth, hgt), math.atan2(yb - ya, xb - xa)), Mat.FOLIAGE, obj)
-
-    def _fence(self, xa: float, ya: float, xb: float, yb: float) -> None:
-        r = self.rngs["fences"]
-        length = math.hypot(xb - xa, yb - ya)
-        if length < 2:
-            return
-        obj = self.new_object(Kind.FENCE)
-        yaw = math.atan2(yb - ya, xb - xa)
-        hgt = r.uniform(0.9, 1.6)
-        n = int(length / 2.4) + 1
-        for k in range(n + 1):
-            t = k / n
-            x, y = xa + (xb - xa) * t, ya + (yb - ya) * t
-            self.static.add(prism((x, y, float(self.h(x, y)) + CURB_HEIGHT - 0.1), 0.04, hgt + 0.1, 4), Mat.METAL, obj)
-        cx, cy = 0.5 * (xa + xb), 0.5 * (ya + yb)
-        zc = float(self.h(cx, cy)) + CURB_HEIGHT
-        if r.random() < 0.5:  # solid panels
-            self.static.add(box((cx, cy, zc + 0.5 * hgt), (length, 0.04, hgt - 0.1), yaw), Mat.FENCE, obj)
-        else:  # two rails
-            for zr in (0.35 * hgt, 0.9 * hgt):
-                self.static.add(box((cx, cy, zc + zr), (length, 0.05, 0.06), yaw), Mat.FENCE, obj)
