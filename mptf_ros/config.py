@@ -1,10 +1,13 @@
-"""The one configuration schema of the place recognizer, shared by the ROS node and replay.
+"""The configuration schemas of the nodes: the place recognizer's (shared by its ROS node and
+replay) and the pose_graph node's (:class:`PoseGraphConfig`).
 
 Every setting is a dataclass field with its default and a help line written here once. The
 node declares one ROS parameter per field with the same name (``verification.icp`` for the
 nested section) and type; ``mptf replay`` reads the same YAML (plain, or the node's
 ``ros__parameters`` form) and writes the config it used next to its results.
-``config/place_recognizer.yaml`` holds exactly these defaults (a test checks it).
+``config/place_recognizer.yaml`` holds exactly these defaults (a test checks it), as
+``config/pose_graph.yaml`` holds :class:`PoseGraphConfig`'s; ``python -m mptf_ros.config``
+writes both and the README's parameter tables. One set of rules checks both schemas.
 """
 
 from __future__ import annotations
@@ -19,12 +22,14 @@ from typing import Any
 __all__ = [
     "VerificationConfig",
     "RecognizerConfig",
+    "PoseGraphConfig",
     "load_config",
     "config_from_dict",
     "flatten",
     "render_yaml",
     "parameter_help",
     "parameter_table",
+    "unknown_parameters",
     "launch_overrides",
     "shipped_model_path",
     "shipped_model_candidates",
@@ -32,6 +37,8 @@ __all__ = [
     "SHIPPED_MODEL_NAME",
     "DESCRIPTORS",
     "MODES",
+    "POSE_GRAPH_KERNELS",
+    "ROS_PARAMETERS",
 ]
 
 DESCRIPTORS = ("mptf", "scan_context")
@@ -42,7 +49,16 @@ INDEXES = ("flat", "ivf", "hnsw")
 SENSORS = ("auto", "nuscenes", "kitti", "nclt", "vlp16", "vlp32c", "hdl32e", "hdl64e", "os0_32", "os0_64", "os0_128",
            "os1_32", "os1_64", "os1_128", "os2_32", "os2_64", "os2_128", "pandar_xt32", "pandar64")
 OVERFLOW_POLICIES = ("drop", "publish_unverified")
+#: Loop kernels of the pose_graph node: ``pose_graph.ROBUST_KERNELS`` but ``gnc`` (batch only;
+#: names kept here: the schema imports nothing heavy; a test checks both lists agree).
+POSE_GRAPH_KERNELS = ("cauchy", "huber", "geman_mcclure", "tukey", "none")
+#: Parameters every rclpy node may be given besides its schema's.
+ROS_PARAMETERS = ("use_sim_time", "start_type_description_service")
 SHIPPED_MODEL_NAME = "mptf_synthetic.pt"
+#: The first line of every README parameter table.
+TABLE_HEADER = "| parameter | type | default | accepted | meaning |"
+#: The README line just above the pose_graph node's parameter table.
+POSE_GRAPH_TABLE_MARK = "<!-- generated: pose_graph parameters (python -m mptf_ros.config) -->"
 # Verification defaults chosen on the synthetic drives (README, "Verification").
 COARSE_ITERATIONS = 15
 COARSE_MIN_FITNESS = 0.5
@@ -54,11 +70,14 @@ _TOPIC_RE = re.compile(r"^(~/|/)?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)
 
 
 def _f(default: Any, help: str, node_only: bool = False, *, low: float | None = None,  # noqa: A002 - field help
-       high: float | None = None, choices: tuple[str, ...] | None = None, check: str | None = None) -> Any:
+       high: float | None = None, choices: tuple[str, ...] | None = None, check: str | None = None,
+       refused: dict[str, str] | None = None) -> Any:
     """A setting: its default, its help line and what values it accepts (``low``/``high``
     bounds for numbers, ``choices`` for strings, ``check``: ``topic``, ``topic_or_empty``,
-    ``device``, ``pose6``). :meth:`RecognizerConfig.validate` enforces them."""
-    meta = {"help": help, "node_only": node_only, "low": low, "high": high, "choices": choices, "check": check}
+    ``device``, ``pose6``, ``sigmas2``; ``refused``: value -> the reason given when it is
+    refused). :func:`_validate` enforces them for every schema."""
+    meta = {"help": help, "node_only": node_only, "low": low, "high": high, "choices": choices, "check": check,
+            "refused": refused}
     if isinstance(default, list):
         return field(default_factory=lambda: list(default), metadata=meta)
     return field(default=default, metadata=meta)
@@ -179,12 +198,7 @@ class RecognizerConfig:
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first bad setting (one line, the same for the node,
         ``mptf replay`` and the Python API)."""
-        for prefix, section in (("", self), ("verification.", self.verification)):
-            for f in fields(section):
-                if f.name == "verification":
-                    continue
-                setattr(section, f.name, _check_value(prefix + f.name, getattr(section, f.name), f.default
-                                                      if f.default is not MISSING else f.default_factory(), f.metadata))
+        _validate(self)
 
     @property
     def threshold(self) -> float | None:
@@ -205,10 +219,89 @@ class RecognizerConfig:
         return config_from_dict(data)
 
 
+@dataclass
+class PoseGraphConfig:
+    """Settings of the ``pose_graph`` node (names = its ROS parameters)."""
+
+    odom_topic: str = _f("/odom", "nav_msgs/Odometry input (best-effort subscription: takes reliable and best-effort "
+                         "publishers)", check="topic")
+    candidates_topic: str = _f("/mptf/loop_candidates", "std_msgs/Float64MultiArray loop candidates (SPEC 6 layout)",
+                               check="topic")
+    path_topic: str = _f("/mptf/optimized_path", "nav_msgs/Path of the optimised keyframes (transient local)",
+                         check="topic")
+    markers_topic: str = _f("/mptf/pose_graph_markers", "visualization_msgs/MarkerArray: loop closures on the "
+                            "optimised path", check="topic")
+    frame_id: str = _f("", "frame of the published path, markers and map; empty: map_frame")
+    min_fitness: float = _f(0.3, "candidates need a registration fitness of at least this (NaN fails); 0: any "
+                            "candidate with a pose", low=0.0, high=1.0)
+    max_loops_per_query: int = _f(1, "loop factors taken from one candidate message at most, best first", low=1, high=100)
+    robust_kernel: str = _f("cauchy", f"loop factor kernel: {' | '.join(POSE_GRAPH_KERNELS)}", choices=POSE_GRAPH_KERNELS,
+                            refused={"gnc": "is a batch method; the node runs iSAM2: use cauchy, huber, ..."})
+    robust_param: float = _f(1.0, "kernel width in sigmas of the loop noise", low=0.001, high=1000.0)
+    odometry_sigmas: list[float] = _f([0.1, 0.01], "standard deviation of one odometry step between keyframes: "
+                                      "metres, radians", check="sigmas2")
+    loop_sigmas: list[float] = _f([0.2, 0.02], "standard deviation of a loop closure: metres, radians", check="sigmas2")
+    keyframe_distance: float = _f(1.0, "metres travelled between graph keyframes", low=0.01, high=10_000.0)
+    keyframe_angle: float = _f(0.2, "radians turned between graph keyframes", low=0.001, high=math.pi)
+    publish_every_n_keyframes: int = _f(10, "publish the path every n new keyframes (always after a loop)",
+                                        low=1, high=1_000_000_000)
+    trajectory_path: str = _f("", "write the optimised trajectory here (TUM format) on shutdown; empty: do not")
+    map_frame: str = _f("map", "frame of the corrected odometry and parent of the map-to-odom correction")
+    map_to_odom_topic: str = _f("/mptf/map_to_odom", "geometry_msgs/TransformStamped map -> odometry frame, one per "
+                                "odometry message", check="topic")
+    corrected_odom_topic: str = _f("/mptf/odometry", "nav_msgs/Odometry: every odometry message corrected by the "
+                                   "newest map-to-odom", check="topic")
+    publish_tf: bool = _f(True, "also broadcast map -> odometry frame on TF (when tf2_ros is importable)")
+    map_topic: str = _f("/mptf/map", "sensor_msgs/PointCloud2 of the optimised keyframe centres (transient local)",
+                        check="topic")
+    map_path: str = _f("map.ply", "PLY file the ~/save_map service writes (optimised keyframe centres)")
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+#: The schemas, by what their YAML file is for (the first comment line of :func:`render_yaml`).
+_TITLES = {
+    RecognizerConfig: "the mptf_ros place_recognizer node and of `mptf replay --config`",
+    PoseGraphConfig: "the mptf_ros pose_graph node (`ros2 launch mptf_ros pose_graph.launch.py`)",
+}
+
+
+def _validate(section: Any, prefix: str = "") -> None:
+    """Check (and normalise) every setting of a schema instance, nested sections with a dotted
+    prefix; ``ValueError`` naming the first bad one."""
+    for f in fields(section):
+        value = getattr(section, f.name)
+        if is_dataclass(value):
+            continue
+        default = f.default if f.default is not MISSING else f.default_factory()  # type: ignore[misc]
+        setattr(section, f.name, _check_value(prefix + f.name, value, default, f.metadata))
+    for f in fields(section):
+        value = getattr(section, f.name)
+        if is_dataclass(value):
+            _validate(value, f"{prefix}{f.name}.")
+
+
+def _sections(cfg: Any, prefix: str = "") -> list[tuple[Any, str]]:
+    """``(section, dotted prefix)`` of a schema instance and its nested sections, outer first."""
+    out = [(cfg, prefix)]
+    for f in fields(cfg):
+        value = getattr(cfg, f.name)
+        if is_dataclass(value):
+            out += _sections(value, f"{prefix}{f.name}.")
+    return out
+
+
 def _check_value(name: str, value: Any, default: Any, meta: Any) -> Any:
     """``value`` checked against its field's type and constraints; returns it normalised."""
     value = _coerce(value, default, name)
     low, high, choices, check = meta.get("low"), meta.get("high"), meta.get("choices"), meta.get("check")
+    refused = meta.get("refused") or {}
+    if isinstance(value, str) and value in refused:
+        raise ValueError(f"{name} {value} {refused[value]}")
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         if isinstance(value, float) and not math.isfinite(value):
             raise ValueError(f"{name} must be a finite number, got {value}")
@@ -224,6 +317,8 @@ def _check_value(name: str, value: Any, default: Any, meta: Any) -> Any:
         raise ValueError(f"{name} must be auto, cpu or cuda[:N], got {value!r}")
     if check == "pose6" and (len(value) != 6 or not all(math.isfinite(v) for v in value)):
         raise ValueError(f"{name} must be 6 finite numbers x, y, z, roll, pitch, yaw, got {value}")
+    if check == "sigmas2" and (len(value) != 2 or not all(math.isfinite(v) and v > 0 for v in value)):
+        raise ValueError(f"{name} must be 2 positive finite numbers (metres, radians), got {value}")
     return value
 
 
@@ -269,9 +364,10 @@ def _coerce(value: Any, default: Any, name: str) -> Any:
     return value
 
 
-def config_from_dict(data: dict[str, Any]) -> RecognizerConfig:
-    """Build from a mapping (plain or ROS ``<node>: ros__parameters:`` form); dotted keys
-    (``verification.icp``) are nested. Unknown names raise ``ValueError``."""
+def config_from_dict(data: dict[str, Any], schema: type = RecognizerConfig) -> Any:
+    """Build a ``schema`` (:class:`RecognizerConfig`, :class:`PoseGraphConfig`) from a mapping
+    (plain or ROS ``<node>: ros__parameters:`` form); dotted keys (``verification.icp``) are
+    nested. Unknown names and bad values raise ``ValueError`` (one line)."""
     data = _unwrap_ros(dict(data))
     nested: dict[str, Any] = {}
     for key, value in data.items():
@@ -282,7 +378,7 @@ def config_from_dict(data: dict[str, Any]) -> RecognizerConfig:
             nested.setdefault(key, {}).update(value)
         else:
             nested[key] = value
-    return _build(RecognizerConfig, nested, "")
+    return _build(schema, nested, "")
 
 
 def _unwrap_ros(data: dict[str, Any]) -> dict[str, Any]:
@@ -310,7 +406,7 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> RecognizerC
     return cfg.replace(**overrides) if overrides else cfg
 
 
-def flatten(cfg: RecognizerConfig) -> dict[str, Any]:
+def flatten(cfg: Any) -> dict[str, Any]:
     """``{parameter name: value}`` with dotted names for the nested section (ROS parameters)."""
     out: dict[str, Any] = {}
     for f in fields(cfg):
@@ -323,19 +419,25 @@ def flatten(cfg: RecognizerConfig) -> dict[str, Any]:
     return out
 
 
-def parameter_help() -> dict[str, str]:
-    """``{parameter name: help line}`` for every setting (dotted for the nested section)."""
+def parameter_help(schema: type = RecognizerConfig) -> dict[str, str]:
+    """``{parameter name: help line}`` for every setting of ``schema`` (dotted for a nested
+    section)."""
     out: dict[str, str] = {}
-    for f in fields(RecognizerConfig):
-        if f.name == "verification":
-            for g in fields(VerificationConfig):
-                out[f"verification.{g.name}"] = g.metadata["help"]
-        else:
-            out[f.name] = f.metadata["help"]
+    for section, prefix in _sections(schema()):
+        for f in fields(section):
+            if not is_dataclass(getattr(section, f.name)):
+                out[prefix + f.name] = f.metadata["help"]
     return out
 
 
-def launch_overrides(defaults: RecognizerConfig, given: Any) -> dict[str, Any]:
+def unknown_parameters(given: Any, schema: type = RecognizerConfig) -> list[str]:
+    """The names in ``given`` (the parameters a node was started with) that are neither
+    ``schema``'s nor every rclpy node's (:data:`ROS_PARAMETERS`, ``qos_overrides.*``), sorted."""
+    known = set(flatten(schema())) | set(ROS_PARAMETERS)
+    return sorted(n for n in set(given) - known if not n.startswith("qos_overrides."))
+
+
+def launch_overrides(defaults: Any, given: Any) -> dict[str, Any]:
     """The parameters a launch file forwards: those of ``defaults`` (flattened names) found in
     ``given`` (``context.launch_configurations``: the strings given on the command line),
     typed like their defaults. Parameters not given are left to the params file."""
@@ -358,21 +460,21 @@ def launch_overrides(defaults: RecognizerConfig, given: Any) -> dict[str, Any]:
         if isinstance(default, list) and isinstance(value, list):
             value = [float(v) if isinstance(v, int) and not isinstance(v, bool) else v for v in value]
         out[name] = value
-    config_from_dict({**flatten(defaults), **out})  # refused here with the schema's one line
+    config_from_dict({**flatten(defaults), **out}, type(defaults))  # refused here with the schema's one line
     return out
 
 
-def parameter_table() -> str:
-    """The README's parameter table (markdown): name, type, default, accepted values, meaning,
-    generated from the schema so the README cannot drift from it (a test compares them)."""
-    rows = ["| parameter | type | default | accepted | meaning |", "| --- | --- | --- | --- | --- |"]
-    for section, prefix in ((RecognizerConfig(), ""), (RecognizerConfig().verification, "verification.")):
+def parameter_table(schema: type = RecognizerConfig) -> str:
+    """A README parameter table (markdown) of ``schema``: name, type, default, accepted values,
+    meaning, generated from the schema so the README cannot drift from it (a test compares them)."""
+    rows = [TABLE_HEADER, "| --- | --- | --- | --- | --- |"]
+    for section, prefix in _sections(schema()):
         for f in fields(section):
             value = getattr(section, f.name)
             if is_dataclass(value):
                 continue
             kind = ("bool" if isinstance(value, bool) else "int" if isinstance(value, int) else "double"
-                    if isinstance(value, float) else "double[6]" if isinstance(value, list) else "string")
+                    if isinstance(value, float) else f"double[{len(value)}]" if isinstance(value, list) else "string")
             meta = f.metadata
             if meta.get("choices"):
                 accepted = " \\| ".join(meta["choices"])
@@ -380,7 +482,7 @@ def parameter_table() -> str:
                 accepted = f"{meta['low']:g} .. {meta['high']:g}"
             else:
                 accepted = {"topic": "a topic name", "topic_or_empty": "a topic name or empty", "device": "auto, cpu, cuda[:N]",
-                            "pose6": "6 finite numbers"}.get(meta.get("check") or "", "")
+                            "pose6": "6 finite numbers", "sigmas2": "2 positive numbers"}.get(meta.get("check") or "", "")
             default = _yaml_value(value) if not isinstance(value, str) or value else '""'
             help_text = meta["help"].replace("|", "\\|") + (" (node only)" if meta.get("node_only") else "")
             rows.append(f"| `{prefix}{f.name}` | {kind} | `{default}` | {accepted} | {help_text} |")
@@ -444,13 +546,14 @@ def _yaml_value(value: Any) -> str:
     return str(value)
 
 
-def render_yaml(cfg: RecognizerConfig | None = None, ros: bool = True) -> str:
-    """The config as commented YAML: the node's parameter file (``ros``, under
-    ``/**: ros__parameters:``) or a plain mapping (the ``config.yaml`` written by replay)."""
+def render_yaml(cfg: Any = None, ros: bool = True) -> str:
+    """The config (:class:`RecognizerConfig` when none, or a :class:`PoseGraphConfig`) as
+    commented YAML: the node's parameter file (``ros``, under ``/**: ros__parameters:``) or a
+    plain mapping (the ``config.yaml`` written by replay)."""
     cfg = cfg or RecognizerConfig()
     indent = "    " if ros else ""
     lines = [
-        "# Parameters of the mptf_ros place_recognizer node and of `mptf replay --config`.",
+        f"# Parameters of {_TITLES[type(cfg)]}.",
         "# Every setting with its default; generated from mptf_ros/config.py (one schema).",
     ]
     if ros:
@@ -470,18 +573,29 @@ def render_yaml(cfg: RecognizerConfig | None = None, ros: bool = True) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _replace_table(text: str, table: str, after: str | None = None) -> str:
+    """``text`` with the parameter table that comes first (after the line ``after``, when
+    given) replaced by ``table``; a table ends at the first blank line."""
+    start = text.index(TABLE_HEADER, text.index(after) + len(after) if after else 0)
+    end = text.index("\n\n", start)
+    return text[:start] + table.rstrip("\n") + text[end:]
+
+
 def write_generated_files(repo: Path | None = None) -> list[Path]:
-    """Write what is generated from this schema: ``config/place_recognizer.yaml`` and the
-    README's parameter table (``python -m mptf_ros.config`` after changing a setting)."""
+    """Write what is generated from the schemas: ``config/place_recognizer.yaml``,
+    ``config/pose_graph.yaml`` and the README's parameter tables (the place_recognizer's is the
+    README's first; the pose_graph node's follows :data:`POSE_GRAPH_TABLE_MARK`).
+    ``python -m mptf_ros.config`` after changing a setting."""
     repo = repo or Path(__file__).resolve().parents[1]
     yaml_path = repo / "config" / "place_recognizer.yaml"
     yaml_path.write_text(render_yaml())
+    pose_graph_yaml = repo / "config" / "pose_graph.yaml"
+    pose_graph_yaml.write_text(render_yaml(PoseGraphConfig()))
     readme = repo / "README.md"
-    text = readme.read_text()
-    start = text.index("| parameter | type | default | accepted | meaning |")
-    end = text.index("\n\n", start)
-    readme.write_text(text[:start] + parameter_table().rstrip("\n") + text[end:])
-    return [yaml_path, readme]
+    text = _replace_table(readme.read_text(), parameter_table())
+    text = _replace_table(text, parameter_table(PoseGraphConfig), after=POSE_GRAPH_TABLE_MARK)
+    readme.write_text(text)
+    return [yaml_path, pose_graph_yaml, readme]
 
 
 if __name__ == "__main__":

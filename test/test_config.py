@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from mptf_ros.config import RecognizerConfig, config_from_dict, flatten, load_config
+from mptf_ros.config import PoseGraphConfig, RecognizerConfig, config_from_dict, flatten, load_config
 
 # Each of these once reached the node: a segfault, every candidate rejected or accepted, a
 # 12x slowdown, or a 20-line traceback (issue: hardening, item 4).
@@ -76,10 +76,123 @@ def test_good_values_pass_and_keep_their_types() -> None:
 def test_the_readme_parameter_table_is_the_schema() -> None:
     from pathlib import Path
 
-    from mptf_ros.config import parameter_table
+    from mptf_ros.config import POSE_GRAPH_TABLE_MARK, parameter_table
 
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert parameter_table() in readme, "README parameter table out of date: run python -m mptf_ros.config"
+    assert POSE_GRAPH_TABLE_MARK + "\n" + parameter_table(PoseGraphConfig) in readme, \
+        "README pose_graph parameter table out of date: run python -m mptf_ros.config"
+
+
+def test_the_committed_generated_files_are_what_the_schemas_generate(tmp_path) -> None:  # noqa: ANN001
+    """``python -m mptf_ros.config`` on a copy of the README and config/ changes nothing: both
+    YAML files and both README tables are the schemas' (and neither table overwrites the other)."""
+    import shutil
+    from pathlib import Path
+
+    from mptf_ros.config import write_generated_files
+
+    repo = Path(__file__).resolve().parents[1]
+    shutil.copy(repo / "README.md", tmp_path / "README.md")
+    (tmp_path / "config").mkdir()
+    written = write_generated_files(tmp_path)
+    assert {p.relative_to(tmp_path).as_posix() for p in written} == {
+        "README.md", "config/place_recognizer.yaml", "config/pose_graph.yaml"}
+    for path in written:
+        rel = path.relative_to(tmp_path)
+        assert path.read_text() == (repo / rel).read_text(), f"{rel} out of date: run python -m mptf_ros.config"
+
+
+# -- the pose_graph node's schema ---------------------------------------------------------
+
+POSE_GRAPH_REFUSED = [
+    ({"robust_kernel": "gnc"}, "robust_kernel gnc is a batch method; the node runs iSAM2: use cauchy, huber"),
+    ({"robust_kernel": "welsch"}, "robust_kernel must be one of cauchy, huber, geman_mcclure, tukey, none"),
+    ({"min_fitness": 1.5}, r"min_fitness must lie in \[0, 1\]"),
+    ({"min_fitness": -0.1}, "min_fitness must lie in"),
+    ({"min_fitness": math.nan}, "min_fitness must be a finite number"),
+    ({"odometry_sigmas": [0.1]}, "odometry_sigmas must be 2 positive finite numbers"),
+    ({"odometry_sigmas": [0.1, 0.01, 0.1]}, "odometry_sigmas must be 2 positive finite numbers"),
+    ({"loop_sigmas": [0.2, 0.0]}, "loop_sigmas must be 2 positive finite numbers"),
+    ({"loop_sigmas": [-0.2, 0.02]}, "loop_sigmas must be 2 positive finite numbers"),
+    ({"loop_sigmas": [math.inf, 0.02]}, "loop_sigmas must be 2 positive finite numbers"),
+    ({"loop_sigmas": [math.nan, 0.02]}, "loop_sigmas must be 2 positive finite numbers"),
+    ({"loop_sigmas": ["a", 0.02]}, "loop_sigmas must be a list of numbers"),
+    ({"keyframe_distance": 0.0}, "keyframe_distance must lie in"),
+    ({"keyframe_distance": -1.0}, "keyframe_distance must lie in"),
+    ({"keyframe_angle": 0.0}, "keyframe_angle must lie in"),
+    ({"robust_param": 0.0}, "robust_param must lie in"),
+    ({"max_loops_per_query": 0}, "max_loops_per_query must lie in"),
+    ({"publish_every_n_keyframes": 0}, "publish_every_n_keyframes must lie in"),
+    ({"publish_every_n_keyframes": 2.5}, "publish_every_n_keyframes must be an integer"),
+    ({"publish_tf": "yes"}, "publish_tf must be true or false"),
+    ({"odom_topic": ""}, "odom_topic '' is not a valid ROS topic name"),
+    ({"candidates_topic": "/mptf//loop_candidates"}, "candidates_topic .* is not a valid ROS topic name"),
+    ({"path_topic": "bad topic!"}, "path_topic 'bad topic!' is not a valid ROS topic name"),
+    ({"markers_topic": "/3d/markers"}, "markers_topic .* is not a valid ROS topic name"),
+    ({"map_to_odom_topic": "a b"}, "map_to_odom_topic .* is not a valid ROS topic name"),
+    ({"corrected_odom_topic": "/x-y"}, "corrected_odom_topic .* is not a valid ROS topic name"),
+    ({"map_topic": "/map "}, "map_topic .* is not a valid ROS topic name"),
+    ({"keyframe_distanse": 2.0}, "unknown settings \\[.keyframe_distanse.\\]"),
+]
+
+
+@pytest.mark.parametrize("settings,message", POSE_GRAPH_REFUSED,
+                         ids=[m.split(" ")[0] + "-" + str(i) for i, (_, m) in enumerate(POSE_GRAPH_REFUSED)])
+def test_bad_pose_graph_settings_are_refused_with_one_line(settings: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message) as err:
+        config_from_dict(settings, PoseGraphConfig)
+    assert "\n" not in str(err.value)
+    if not message.startswith("unknown"):  # the constructor: the same rules
+        with pytest.raises(ValueError, match=message):
+            PoseGraphConfig(**settings)  # type: ignore[arg-type]
+
+
+def test_pose_graph_defaults_and_good_values() -> None:
+    cfg = PoseGraphConfig()
+    assert (cfg.odom_topic, cfg.min_fitness, cfg.max_loops_per_query, cfg.robust_kernel) == ("/odom", 0.3, 1, "cauchy")
+    assert cfg.odometry_sigmas == [0.1, 0.01] and cfg.loop_sigmas == [0.2, 0.02] and cfg.publish_tf is True
+    good = config_from_dict({"/**": {"ros__parameters": {"keyframe_distance": 2, "loop_sigmas": [1, 2],
+                                                          "robust_kernel": "huber", "odom_topic": "kiss/odometry"}}},
+                            PoseGraphConfig)
+    assert good.keyframe_distance == 2.0 and isinstance(good.keyframe_distance, float)
+    assert good.loop_sigmas == [1.0, 2.0] and good.robust_kernel == "huber"
+    assert config_from_dict(flatten(good), PoseGraphConfig) == good
+
+
+def test_pose_graph_kernels_are_the_graphs_but_gnc() -> None:
+    from mptf_ros.config import POSE_GRAPH_KERNELS
+    from mptf_ros.pose_graph import ROBUST_KERNELS
+
+    assert POSE_GRAPH_KERNELS == tuple(k for k in ROBUST_KERNELS if k != "gnc")
+
+
+def test_the_pose_graph_yaml_loads_as_the_defaults() -> None:
+    from pathlib import Path
+
+    import yaml
+
+    from mptf_ros.config import parameter_help
+
+    text = (Path(__file__).resolve().parents[1] / "config" / "pose_graph.yaml").read_text()
+    assert config_from_dict(yaml.safe_load(text), PoseGraphConfig) == PoseGraphConfig()
+    lines = text.splitlines()
+    for name, help_line in parameter_help(PoseGraphConfig).items():
+        idx = next(i for i, ln in enumerate(lines) if ln.strip().startswith(f"{name}:"))
+        assert lines[idx - 1].strip() == f"# {help_line}", name
+
+
+def test_launch_overrides_and_unknown_parameters_follow_the_pose_graph_schema() -> None:
+    from mptf_ros.config import launch_overrides, unknown_parameters
+
+    given = {"params_file": "/x.yaml", "keyframe_distance": "2", "loop_sigmas": "[0.3, 0.03]", "robust_kernel": "huber"}
+    assert launch_overrides(PoseGraphConfig(), given) == {"robust_kernel": "huber", "loop_sigmas": [0.3, 0.03],
+                                                          "keyframe_distance": 2.0}
+    with pytest.raises(ValueError, match="robust_kernel gnc is a batch method"):
+        launch_overrides(PoseGraphConfig(), {"robust_kernel": "gnc"})
+    assert unknown_parameters({"keyframe_distanse": 1, "use_sim_time": True, "qos_overrides./odom.depth": 5,
+                               "min_fitness": 0.5}, PoseGraphConfig) == ["keyframe_distanse"]
+    assert unknown_parameters({"min_fitness": 0.5}) == ["min_fitness"]  # not a place_recognizer parameter
 
 
 def test_the_schema_knows_every_sensor_preset() -> None:

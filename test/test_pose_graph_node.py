@@ -89,8 +89,10 @@ def test_pose_graph_node_optimises_a_drifting_drive(ros_env: dict[str, str], tmp
     map_file = tmp_path / "map.ply"
     log = tmp_path / "pose_graph.log"
     node_proc = start(
-        [str(BIN / "pose_graph"), "--ros-args", "-p", "keyframe_distance:=2.0", "-p", "max_loops_per_query:=2",
-         "-p", "publish_every_n_keyframes:=100000", "-p", f"trajectory_path:={trajectory}", "-p", f"map_path:={map_file}"],
+        # keyframe_distance as an integer (a double parameter takes one), a misspelt parameter (named once)
+        [str(BIN / "pose_graph"), "--ros-args", "-p", "keyframe_distance:=2", "-p", "max_loops_per_query:=2",
+         "-p", "publish_every_n_keyframes:=100000", "-p", f"trajectory_path:={trajectory}", "-p", f"map_path:={map_file}",
+         "-p", "min_fitnes:=0.9"],
         ros_env, log,
     )
     rclpy.init()
@@ -181,6 +183,7 @@ def test_pose_graph_node_optimises_a_drifting_drive(ros_env: dict[str, str], tmp
     tum = np.loadtxt(trajectory)
     assert tum.ndim == 2 and tum.shape[1] == 8 and len(tum) >= len(path.poses)
     assert "loops of" in log.read_text()
+    assert log.read_text().count("ignoring unknown parameters min_fitnes (not parameters of pose_graph") == 1
     ply_header = map_file.read_bytes().split(b"end_header", 1)[0].decode()
     assert f"element vertex {saved}" in ply_header and len(path.poses) <= saved <= len(tum)
     # /mptf/map_to_odom against the optimised graph: newest keyframe's pose times the inverse
@@ -296,9 +299,17 @@ def test_pose_graph_node_fed_by_a_running_place_recognizer(ros_env: dict[str, st
     assert rc_recognizer == 0, recognizer_log.read_text()
 
 
-def test_a_bad_parameter_stops_the_node_with_one_line(ros_env: dict[str, str], tmp_path: Path) -> None:
+@pytest.mark.parametrize("param,message", [
+    ("robust_kernel:=gnc", "robust_kernel gnc is a batch method"),
+    ("odometry_sigmas:=[0.1]", "odometry_sigmas must be 2 positive finite numbers"),
+    ("min_fitness:=1.5", "min_fitness must lie in [0, 1], got 1.5"),
+    ("odom_topic:='bad topic'", "odom_topic 'bad topic' is not a valid ROS topic name"),
+    ("publish_tf:=maybe", "expecting type 'BOOL'"),  # refused by rclpy itself: the same one line
+])
+def test_a_bad_parameter_stops_the_node_with_one_line(ros_env: dict[str, str], tmp_path: Path, param: str,
+                                                      message: str) -> None:
     log = tmp_path / "pose_graph.log"
-    proc = start([str(BIN / "pose_graph"), "--ros-args", "-p", "robust_kernel:=gnc"], ros_env, log)
-    assert proc.wait(timeout=60) == 2
-    lines = [line for line in log.read_text().splitlines() if line.startswith("pose_graph:")]
-    assert len(lines) == 1 and "batch method" in lines[0], log.read_text()
+    proc = start([str(BIN / "pose_graph"), "--ros-args", "-p", param], ros_env, log)
+    assert proc.wait(timeout=60) == 1, log.read_text()
+    lines = [line for line in log.read_text().splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("pose_graph: ") and message in lines[0], log.read_text()

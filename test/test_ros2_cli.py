@@ -56,12 +56,12 @@ def ros2(env: dict[str, str], *args: str, timeout: float = 60) -> str:
     return out.stdout
 
 
-def param(env: dict[str, str], name: str) -> str:
-    """``ros2 param get /place_recognizer NAME``, retried while the node comes up."""
+def param(env: dict[str, str], name: str, node: str = "/place_recognizer") -> str:
+    """``ros2 param get NODE NAME``, retried while the node comes up."""
     deadline = time.monotonic() + 60
     while True:
         out = subprocess.run([str(ROS2), "param", "get", "--no-daemon", "--spin-time", "2", "--hide-type",
-                              "/place_recognizer", name], env=env, capture_output=True, text=True, timeout=60)
+                              node, name], env=env, capture_output=True, text=True, timeout=60)
         if out.returncode == 0 and out.stdout.strip():
             return out.stdout.strip()
         if time.monotonic() > deadline:
@@ -115,6 +115,29 @@ def test_ros2_launch_honours_the_params_file(workspace: dict[str, str], ros_env:
         assert param(env, "exclude_recent_s") == "12.5"
         assert param(env, "top_k") == "4"  # given on the command line: overrides the file
         assert param(env, "cloud_topic") == "/points"  # neither: the node's default
+    finally:
+        out = stop(proc)
+    assert "process has finished cleanly" in out or proc.returncode == 0, out
+
+
+def test_ros2_launch_of_the_pose_graph_node(workspace: dict[str, str], ros_env: dict[str, str], tmp_path: Path) -> None:
+    """pose_graph.launch.py: the installed config/pose_graph.yaml by default, a params file of
+    one's own honoured as it is, and only the arguments given overriding it."""
+    env = _env(workspace, ros_env)
+    proc = start(env, "launch", "mptf_ros", "pose_graph.launch.py", "min_fitness:=0.5")
+    try:
+        assert param(env, "min_fitness", "/pose_graph") == "0.5"
+        assert param(env, "robust_kernel", "/pose_graph") == "cauchy"  # the installed file's default
+    finally:
+        out = stop(proc)
+    assert "process has finished cleanly" in out or proc.returncode == 0, out
+    params = tmp_path / "graph.yaml"
+    params.write_text("/**:\n  ros__parameters:\n    robust_kernel: huber\n    keyframe_distance: 3.0\n")
+    proc = start(env, "launch", "mptf_ros", "pose_graph.launch.py", f"params_file:={params}", "keyframe_distance:=2")
+    try:
+        assert param(env, "robust_kernel", "/pose_graph") == "huber"
+        assert param(env, "keyframe_distance", "/pose_graph") == "2.0"  # given on the command line: overrides the file
+        assert param(env, "odom_topic", "/pose_graph") == "/odom"  # neither: the node's default
     finally:
         out = stop(proc)
     assert "process has finished cleanly" in out or proc.returncode == 0, out

@@ -12,18 +12,23 @@ odometry message is answered with the map-to-odom correction of the newest keyfr
 importable) and the corrected ``nav_msgs/Odometry`` on ``/mptf/odometry``. The optimised
 keyframe centres go out as a latched ``PointCloud2`` (``/mptf/map``) and into a PLY file on
 the ``~/save_map`` service.
+
+Its parameters are :class:`mptf_ros.config.PoseGraphConfig` (``config/pose_graph.yaml``,
+``launch/pose_graph.launch.py``): a bad value stops the node with one line and exit status 1,
+a parameter it does not know is named in one warning, and parameters are read at start.
 """
 
 from __future__ import annotations
 
 import math
+import sys
 from typing import Any
 
 import numpy as np
 import rclpy
 from geometry_msgs.msg import Point, PoseStamped, TransformStamped
 from nav_msgs.msg import Odometry, Path
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -32,37 +37,12 @@ from std_msgs.msg import ColorRGBA, Float64MultiArray
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
+from mptf_ros.config import PoseGraphConfig, config_from_dict, flatten, parameter_help, unknown_parameters
 from mptf_ros.loop_candidates import decode
 from mptf_ros.loop_closure_graph import LoopClosureGraph
-from mptf_ros.pose_graph import ROBUST_KERNELS, PoseGraph
+from mptf_ros.pose_graph import PoseGraph
 from mptf_ros.poses import pose_from_xyzquat, quat_from_matrix
 from mptf_ros.ros.conversions import cloud_to_msg
-
-#: name -> (default, description); every parameter of the node.
-PARAMETERS: dict[str, tuple[Any, str]] = {
-    "odom_topic": ("/odom", "nav_msgs/Odometry input (best-effort subscription: takes reliable and best-effort publishers)"),
-    "candidates_topic": ("/mptf/loop_candidates", "std_msgs/Float64MultiArray loop candidates (SPEC 6 layout)"),
-    "path_topic": ("/mptf/optimized_path", "nav_msgs/Path of the optimised keyframes (transient local)"),
-    "markers_topic": ("/mptf/pose_graph_markers", "visualization_msgs/MarkerArray: loop closures on the optimised path"),
-    "frame_id": ("", "frame of the published path, markers and map; empty: map_frame"),
-    "min_fitness": (0.3, "candidates need a registration fitness of at least this (NaN fails); 0: any candidate with a pose"),
-    "max_loops_per_query": (1, "loop factors taken from one candidate message at most, best first"),
-    "robust_kernel": ("cauchy", f"loop factor kernel: {' | '.join(k for k in ROBUST_KERNELS if k != 'gnc')}"),
-    "robust_param": (1.0, "kernel width in sigmas of the loop noise"),
-    "odometry_sigmas": ([0.1, 0.01], "standard deviation of one odometry step between keyframes: metres, radians"),
-    "loop_sigmas": ([0.2, 0.02], "standard deviation of a loop closure: metres, radians"),
-    "keyframe_distance": (1.0, "metres travelled between graph keyframes"),
-    "keyframe_angle": (0.2, "radians turned between graph keyframes"),
-    "publish_every_n_keyframes": (10, "publish the path every n new keyframes (always after a loop)"),
-    "trajectory_path": ("", "write the optimised trajectory here (TUM format) on shutdown; empty: do not"),
-    "map_frame": ("map", "frame of the corrected odometry and parent of the map-to-odom correction"),
-    "map_to_odom_topic": ("/mptf/map_to_odom", "geometry_msgs/TransformStamped map -> odometry frame, one per odometry message"),
-    "corrected_odom_topic": ("/mptf/odometry", "nav_msgs/Odometry: every odometry message corrected by the newest map-to-odom"),
-    "publish_tf": (True, "also broadcast map -> odometry frame on TF (when tf2_ros is importable)"),
-    "map_topic": ("/mptf/map", "sensor_msgs/PointCloud2 of the optimised keyframe centres (transient local)"),
-    "map_path": ("map.ply", "PLY file the ~/save_map service writes (optimised keyframe centres)"),
-}
-
 
 def _stamp_s(stamp: Any) -> float:
     return float(stamp.sec) + 1e-9 * float(stamp.nanosec)
@@ -77,31 +57,27 @@ def _to_stamp(msg_stamp: Any, seconds: float) -> None:
 class PoseGraphNode(Node):
     """Subscribes odometry and loop candidates, publishes the optimised path and loop markers."""
 
-    def __init__(self) -> None:
-        super().__init__("pose_graph")
-        for name, (default, description) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(description=description))
-        p = {name: self.get_parameter(name).value for name in PARAMETERS}
-        kernel = str(p["robust_kernel"]).lower()
-        if kernel == "gnc":
-            raise ValueError("robust_kernel gnc is a batch method; the node runs iSAM2: use cauchy, huber, ...")
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("pose_graph", **kwargs)
+        self.cfg = cfg = self._read_parameters()
+        self._warn_unknown_parameters()
         graph = PoseGraph(
-            odometry_sigmas=tuple(p["odometry_sigmas"]),
-            loop_sigmas=tuple(p["loop_sigmas"]),
-            robust=kernel,
-            robust_param=float(p["robust_param"]),
+            odometry_sigmas=tuple(cfg.odometry_sigmas),
+            loop_sigmas=tuple(cfg.loop_sigmas),
+            robust=cfg.robust_kernel,
+            robust_param=cfg.robust_param,
             incremental=True,
         )
         self.driver = LoopClosureGraph(
             graph=graph,
-            keyframe_distance=float(p["keyframe_distance"]),
-            keyframe_angle=float(p["keyframe_angle"]),
-            min_fitness=float(p["min_fitness"]),
-            max_loops_per_query=int(p["max_loops_per_query"]),
+            keyframe_distance=cfg.keyframe_distance,
+            keyframe_angle=cfg.keyframe_angle,
+            min_fitness=cfg.min_fitness,
+            max_loops_per_query=cfg.max_loops_per_query,
         )
-        self.frame_id = str(p["frame_id"]) or str(p["map_frame"])
-        self.publish_every = max(int(p["publish_every_n_keyframes"]), 1)
-        self.trajectory_path = str(p["trajectory_path"])
+        self.frame_id = cfg.frame_id or cfg.map_frame
+        self.publish_every = cfg.publish_every_n_keyframes
+        self.trajectory_path = cfg.trajectory_path
         self._loops_optimised = 0
         self.bad_messages = 0
 
@@ -112,23 +88,46 @@ class PoseGraphNode(Node):
         # A deep queue: odometry keeps arriving while iSAM2 relinearises after a loop.
         odom_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT)
         candidates_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
-        self.path_pub = self.create_publisher(Path, str(p["path_topic"]), latched)
-        self.markers_pub = self.create_publisher(MarkerArray, str(p["markers_topic"]), latched)
-        self.map_pub = self.create_publisher(PointCloud2, str(p["map_topic"]), latched)
+        self.path_pub = self.create_publisher(Path, cfg.path_topic, latched)
+        self.markers_pub = self.create_publisher(MarkerArray, cfg.markers_topic, latched)
+        self.map_pub = self.create_publisher(PointCloud2, cfg.map_topic, latched)
         # Outputs at the odometry's rate: reliable, a short queue, as the odometry itself.
         per_message = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
-        self.map_to_odom_pub = self.create_publisher(TransformStamped, str(p["map_to_odom_topic"]), per_message)
-        self.corrected_pub = self.create_publisher(Odometry, str(p["corrected_odom_topic"]), per_message)
-        self.map_frame = str(p["map_frame"])
-        self.map_path = str(p["map_path"])
-        self.tf_broadcaster = _tf_broadcaster(self) if bool(p["publish_tf"]) else None
+        self.map_to_odom_pub = self.create_publisher(TransformStamped, cfg.map_to_odom_topic, per_message)
+        self.corrected_pub = self.create_publisher(Odometry, cfg.corrected_odom_topic, per_message)
+        self.map_frame = cfg.map_frame
+        self.map_path = cfg.map_path
+        self.tf_broadcaster = _tf_broadcaster(self) if cfg.publish_tf else None
         self.create_service(Trigger, "~/save_map", self.on_save_map)
-        self.create_subscription(Odometry, str(p["odom_topic"]), self.on_odometry, odom_qos)
-        self.create_subscription(Float64MultiArray, str(p["candidates_topic"]), self.on_candidates, candidates_qos)
+        self.create_subscription(Odometry, cfg.odom_topic, self.on_odometry, odom_qos)
+        self.create_subscription(Float64MultiArray, cfg.candidates_topic, self.on_candidates, candidates_qos)
+        self.add_on_set_parameters_callback(self._refuse_changes)
         self.get_logger().info(
-            f"pose_graph: odometry {p['odom_topic']}, candidates {p['candidates_topic']} -> {p['path_topic']} "
-            f"(iSAM2, {kernel} loop kernel, min_fitness {p['min_fitness']})"
+            f"pose_graph: odometry {cfg.odom_topic}, candidates {cfg.candidates_topic} -> {cfg.path_topic} "
+            f"(iSAM2, {cfg.robust_kernel} loop kernel, min_fitness {cfg.min_fitness})"
         )
+
+    # -- parameters ------------------------------------------------------------------------
+
+    def _read_parameters(self) -> PoseGraphConfig:
+        """Declare every :class:`PoseGraphConfig` setting and check the values through it."""
+        helps = parameter_help(PoseGraphConfig)
+        values = {}
+        for name, default in flatten(PoseGraphConfig()).items():
+            # doubles accept integers on the command line (-p keyframe_distance:=2)
+            desc = ParameterDescriptor(description=helps[name], dynamic_typing=isinstance(default, (float, list)))
+            values[name] = self.declare_parameter(name, default, desc).value
+        return config_from_dict(values, PoseGraphConfig)
+
+    def _warn_unknown_parameters(self) -> None:
+        """ROS keeps parameters given for names the node never declares: name them once."""
+        unknown = unknown_parameters(getattr(self, "_parameter_overrides", {}), PoseGraphConfig)
+        if unknown:
+            self.get_logger().warning(f"ignoring unknown parameters {', '.join(unknown)} (not parameters of "
+                                      "pose_graph: see config/pose_graph.yaml)")
+
+    def _refuse_changes(self, params: list[Any]) -> SetParametersResult:
+        return SetParametersResult(successful=False, reason="parameters are read at start: restart the node to change them")
 
     # -- callbacks -------------------------------------------------------------------------
 
@@ -284,22 +283,23 @@ def _tf_broadcaster(node: Node) -> Any:
 
 def main(args: list[str] | None = None) -> None:
     rclpy.init(args=args)
-    node = None
     try:
         node = PoseGraphNode()
+    except (ValueError, rclpy.exceptions.InvalidParameterTypeException) as err:
+        # a bad parameter (PoseGraphConfig's line, or ROS's for a value of the wrong type): one line, exit status 1
+        print(f"pose_graph: {err}", file=sys.stderr, flush=True)
+        rclpy.try_shutdown()
+        raise SystemExit(1) from None
+    try:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except ValueError as err:  # a bad parameter: one clear line, non-zero exit
-        print(f"pose_graph: {err}")
-        raise SystemExit(2) from err
     finally:
-        if node is not None:
-            try:
-                node.shutdown()
-            except Exception as err:  # noqa: BLE001 - report, never mask the shutdown
-                print(f"pose_graph: final optimisation failed: {err}")
-            node.destroy_node()
+        try:
+            node.shutdown()
+        except Exception as err:  # noqa: BLE001 - report, never mask the shutdown
+            print(f"pose_graph: final optimisation failed: {err}")
+        node.destroy_node()
         rclpy.try_shutdown()
 
 
