@@ -189,21 +189,26 @@ def bench_live_cmd(
     sensor: Optional[str] = typer.Option(None, "--sensor", help="sensor preset"),
     out: Optional[Path] = typer.Option(None, "--out", help="folder for live_summary.json and node.log"),
     radius: float = typer.Option(9.0, "--radius", help="metres: a top-1 match this close to the query is a true loop"),
+    map_bag: Optional[Path] = typer.Option(None, "--map-bag", help="localisation: the bag the config's database_path "
+                                           "was mapped from (mode: localization), graded against both ground truths"),
 ) -> None:
     """Start the place_recognizer node, play the bag's clouds to it at --rate over DDS, and
-    grade what it publishes against the bag's ground truth (dropped clouds count as misses).
+    grade what it publishes against the bag's ground truth (dropped clouds count as misses);
+    with --map-bag, a localisation in the config's map, graded like `mptf replay --map-bag`.
     Needs the ROS 2 wheels (make install); run it where DDS may talk (here: inside
     `unshare -rn` with loopback up, as make test does).
 
     Example:
 
       mptf bench live /tmp/town/session_0 --rate 1 --out live_out
+
+      mptf bench live /tmp/town/session_1 --config loc.yaml --map-bag /tmp/town/session_0
     """
     from mptf_ros.ros.live_bench import run_live_bench
 
     try:
         cfg = _config(config, descriptor, model, sensor)
-        run_live_bench(bag, cfg, rate=rate, radius=radius, out=out, echo=typer.echo)
+        run_live_bench(bag, cfg, rate=rate, radius=radius, out=out, echo=typer.echo, map_bag=map_bag)
     except (ValueError, RuntimeError, OSError) as err:
         typer.echo(f"error: {err}", err=True)
         raise typer.Exit(2) from err

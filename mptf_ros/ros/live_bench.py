@@ -22,6 +22,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from mptf_ros.config import RecognizerConfig, flatten
 from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.replay import BagClouds, evaluate
@@ -48,8 +50,11 @@ def _node_args(cfg: RecognizerConfig) -> list[str]:
 
 
 def run_live_bench(bag: str | Path, cfg: RecognizerConfig, rate: float = 1.0, radius: float = 9.0,
-                   out: Path | None = None, echo: Callable[[str], Any] = print, timeout_s: float = 600.0) -> dict[str, Any]:
-    """Play ``bag`` to a fresh node built from ``cfg``; return (and write to ``out``) the summary."""
+                   out: Path | None = None, echo: Callable[[str], Any] = print, timeout_s: float = 600.0,
+                   map_bag: str | Path | None = None) -> dict[str, Any]:
+    """Play ``bag`` to a fresh node built from ``cfg``; return (and write to ``out``) the summary.
+    ``map_bag``: ``cfg`` localises in its ``database_path``, a map made from that bag; graded
+    with :func:`~mptf_ros.evaluation.loops.evaluate_localization` as ``mptf replay --map-bag``."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
@@ -62,6 +67,8 @@ def run_live_bench(bag: str | Path, cfg: RecognizerConfig, rate: float = 1.0, ra
     from mptf_ros.ros.place_recognizer_node import OUTPUT_QOS
 
     cfg = cfg.replace(diagnostics_period_s=0.5, odom_topic="")
+    if map_bag is not None and (cfg.mode != "localization" or not cfg.database_path or not Path(cfg.database_path).is_file()):
+        raise ValueError("--map-bag needs a config with mode: localization and the map's database_path")
     source = BagClouds(bag, intensity_field=cfg.intensity_field or None)
     clouds = [(c, gt) for c, _, gt in source]
     if not clouds or any(gt is None for _, gt in clouds):
@@ -123,8 +130,21 @@ def run_live_bench(bag: str | Path, cfg: RecognizerConfig, rate: float = 1.0, ra
     candidates: list[LoopCandidate] = [c for _, m in got["cands"] for c in decode(m)]
     index = {round(c.stamp_s, 6): i for i, (c, _) in enumerate(clouds)}
     keyframes = [(i, c.stamp_s, gt[:3, 3].copy()) for i, (c, gt) in enumerate(clouds)]
-    graded = [LoopCandidate(**{**vars(c), "query_id": index[round(c.query_stamp, 6)], "match_id": index[round(c.match_stamp, 6)]})
-              for c in candidates if round(c.query_stamp, 6) in index and round(c.match_stamp, 6) in index]
+    if map_bag is None:
+        graded = [LoopCandidate(**{**vars(c), "query_id": index[round(c.query_stamp, 6)],
+                                   "match_id": index[round(c.match_stamp, 6)]})
+                  for c in candidates if round(c.query_stamp, 6) in index and round(c.match_stamp, 6) in index]
+        evaluation = evaluate(keyframes, graded, radius, cfg.exclude_recent_s, cfg.exclude_recent_frames)
+    else:  # queries are this bag's clouds, matches the map's keyframe ids
+        from mptf_ros.database import DescriptorDatabase
+        from mptf_ros.evaluation.loops import evaluate_localization
+        from mptf_ros.poses import pose_from_xyzrpy
+
+        graded = [LoopCandidate(**{**vars(c), "query_id": index[round(c.query_stamp, 6)]})
+                  for c in candidates if round(c.query_stamp, 6) in index]
+        evaluation = evaluate_localization({i: gt for i, (_, gt) in enumerate(clouds)}, keyframes,
+                                           DescriptorDatabase.load(cfg.database_path), BagClouds(map_bag), graded,
+                                           radius, base_from_lidar=np.linalg.inv(pose_from_xyzrpy(cfg.lidar_to_base)))
     summary: dict[str, Any] = {
         "bag": str(bag), "rate": rate, "clouds_in_bag": len(clouds), "descriptor": cfg.descriptor,
         "received": int(state["received"]), "dropped": int(state["dropped"]),
@@ -133,7 +153,7 @@ def run_live_bench(bag: str | Path, cfg: RecognizerConfig, rate: float = 1.0, ra
         "verification_dropped": int(state["verification_dropped"]), "published_unverified": int(state["published_unverified"]),
         "verification_queue_peak": int(state["verification_queue_peak"]),
         "latency_ms_median": float(state["latency_ms_median"]), "latency_ms_p95": float(state["latency_ms_p95"]),
-        "evaluation": evaluate(keyframes, graded, radius, cfg.exclude_recent_s, cfg.exclude_recent_frames),
+        "evaluation": evaluation,
     }
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -143,6 +163,10 @@ def run_live_bench(bag: str | Path, cfg: RecognizerConfig, rate: float = 1.0, ra
     echo(f"live node at {rate:g}x: {summary['dropped']} of {len(clouds)} clouds dropped ({100 * summary['dropped_share']:.1f} %), "
          f"{summary['verification_dropped']} keyframes' candidates dropped unverified; candidate latency "
          f"{summary['latency_ms_median']:.0f} ms median, {summary['latency_ms_p95']:.0f} ms p95")
+    revisits = ev.get("keyframes_with_revisit", ev.get("queries_with_revisit"))
     echo(f"top-1 precision {ev.get('precision')}, recall {ev.get('recall')} ({ev.get('true_positives')} true, "
-         f"{ev.get('false_positives')} false, {ev.get('keyframes_with_revisit')} clouds with a revisit)")
+         f"{ev.get('false_positives')} false, {revisits} clouds with a revisit)")
+    if map_bag is not None:
+        echo(f"verified poses: translation error median {ev.get('translation_error_median_m')} m, "
+             f"p95 {ev.get('translation_error_p95_m')} m")
     return summary
