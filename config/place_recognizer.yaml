@@ -26,7 +26,7 @@
     model_path: ""
     # torch device of the mptf back end: auto (cuda when present, else cpu) | cpu | cuda
     device: auto
-    # torch CPU threads of the mptf back end; 0: torch's default (all cores); 1 on a busy machine
+    # torch CPU threads of the mptf back end; 0: the cores, one fewer when verification.icp (the GICP worker's)
     cpu_threads: 0
     # mapping: query, then insert | localization: query the loaded database only
     mode: mapping

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any, Protocol
@@ -315,6 +316,19 @@ def _pick_device(device: str) -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
+def torch_threads(config: Any) -> int:
+    """The torch CPU threads of the mptf back end: ``cpu_threads``, or for 0 the cores this
+    process may use, one fewer when GICP verification runs beside it. Measured on 2 cores at
+    10 Hz: torch on both cores with the GICP worker on one of them dropped 2.7 % of the
+    clouds; one torch thread dropped none, with the same recall as replay (README)."""
+    wanted = int(getattr(config, "cpu_threads", 0))
+    if wanted > 0:
+        return wanted
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    verification = getattr(config, "verification", None)
+    return max(1, cores - (1 if verification is not None and verification.icp else 0))
+
+
 def make_backend(config: Any) -> Backend:
     """The back end named by ``config.descriptor`` (a ``RecognizerConfig`` or any object with
     ``descriptor``, ``sensor``, ``model_path``, ``device``). Raises :class:`BackendError` with
@@ -336,7 +350,7 @@ def make_backend(config: Any) -> Backend:
         if not path.is_file():
             raise BackendError(f"model file {path} not found (set model_path, or use descriptor scan_context)")
         backend = MptfBackend(path, sensor=None, device=getattr(config, "device", "auto"),
-                              cpu_threads=int(getattr(config, "cpu_threads", 0)))
+                              cpu_threads=torch_threads(config))
         if wanted is not None:
             from mptf_ros.sensor_detect import check_model_fits
 

@@ -158,7 +158,7 @@ class RecognizerConfig:
     model_path: str = _f("", "TorchScript model of the mptf back end; empty: the shipped models/mptf_synthetic.pt")
     device: str = _f("auto", "torch device of the mptf back end: auto (cuda when present, else cpu) | cpu | cuda",
                      check="device")
-    cpu_threads: int = _f(0, "torch CPU threads of the mptf back end; 0: torch's default (all cores); 1 on a busy machine",
+    cpu_threads: int = _f(0, "torch CPU threads of the mptf back end; 0: the cores, one fewer when verification.icp (the GICP worker's)",
                           low=0, high=256)
     # -- search --------------------------------------------------------------------------
     mode: str = _f("mapping", "mapping: query, then insert | localization: query the loaded database only", choices=MODES)

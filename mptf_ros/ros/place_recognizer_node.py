@@ -29,7 +29,7 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from mptf_ros.backends import BackendError, backend_differs, resolve_sensor
-from mptf_ros.config import RecognizerConfig, config_from_dict, flatten, parameter_help
+from mptf_ros.config import RecognizerConfig, config_from_dict, flatten, parameter_help, unknown_parameters
 from mptf_ros.live import LivePipeline
 from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.pointcloud import Cloud, cloud_from_msg
@@ -47,8 +47,6 @@ OUTPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=
 MAX_MARKER_LOOPS = 5000
 #: Odometry: best effort accepts both reliable and best-effort publishers.
 ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
-#: Parameters every rclpy node may be given besides ours.
-ROS_PARAMETERS = ("use_sim_time", "start_type_description_service")
 #: A problem counter that grew within this many seconds turns /diagnostics to WARN.
 WARN_WINDOW_S = 10.0
 
@@ -122,8 +120,7 @@ class PlaceRecognizerNode(Node):
     def _warn_unknown_parameters(self) -> None:
         """ROS keeps parameters given for names the node never declares: name them once."""
         given = set(getattr(self, "_parameter_overrides", {}))
-        unknown = sorted(n for n in given - set(flatten(RecognizerConfig())) - set(ROS_PARAMETERS)
-                         if not n.startswith("qos_overrides."))
+        unknown = unknown_parameters(given)
         if unknown:
             self.get_logger().warning(f"ignoring unknown parameters {', '.join(unknown)} (not parameters of "
                                       "place_recognizer: see config/place_recognizer.yaml)")
