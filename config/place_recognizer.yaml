@@ -60,7 +60,7 @@
     log_throttle_s: 5.0
     # GICP check
     verification:
-      # register the best candidates (max_candidates) with GICP from their yaw: fills x..qw and fitness and drops those that fail the checks; false: yaw only, pose and fitness NaN. Map keyframes loaded from a file have no stored cloud: their candidates go out unverified (NaN pose)
+      # register the best candidates (max_candidates) with GICP from their yaw: fills x..qw and fitness and drops those that fail the checks; false: yaw only, pose and fitness NaN. Keyframes of a loaded map are checked against the clouds saved beside it (<map>.clouds/); without those, unverified (NaN pose)
       icp: true
       # share of query points with a match point within inlier_distance needed to accept
       min_fitness: 0.5
@@ -74,6 +74,10 @@
       coarse_iterations: 15
       # fitness a candidate needs after the coarse registration (inliers within twice inlier_distance) to be refined; below, it is rejected early
       coarse_min_fitness: 0.5
+      # also start GICP from the bird's-eye translation that overlays the clouds best, with the signature yaw and its opposite (scans metres apart, other lane the other way); the best coarse fitness wins
+      start_hypotheses: true
+      # metres; a registration that puts the two scans further apart is not the same place (the loop radius of the evaluation): dropped; 0: no limit
+      max_translation: 9.0
       # GICP iterations at most on the voxel_size clouds
       fine_iterations: 10
       # keyframe clouds kept in memory; older ones are spilled to cache_dir

@@ -90,8 +90,8 @@ class VerificationConfig:
     icp: bool = _f(
         True,
         "register the best candidates (max_candidates) with GICP from their yaw: fills x..qw and "
-        "fitness and drops those that fail the checks; false: yaw only, pose and fitness NaN. Map keyframes "
-        "loaded from a file have no stored cloud: their candidates go out unverified (NaN pose)",
+        "fitness and drops those that fail the checks; false: yaw only, pose and fitness NaN. Keyframes of a "
+        "loaded map are checked against the clouds saved beside it (<map>.clouds/); without those, unverified (NaN pose)",
     )
     min_fitness: float = _f(0.5, "share of query points with a match point within inlier_distance needed to accept",
                             low=0.0, high=1.0)
@@ -107,6 +107,11 @@ class VerificationConfig:
                                 "fine registration (0: fine only)", low=0, high=1000)
     coarse_min_fitness: float = _f(COARSE_MIN_FITNESS, "fitness a candidate needs after the coarse registration (inliers "
                                    "within twice inlier_distance) to be refined; below, it is rejected early", low=0.0, high=1.0)
+    start_hypotheses: bool = _f(True, "also start GICP from the bird's-eye translation that overlays the clouds best, with the "
+                                "signature yaw and its opposite (scans metres apart, other lane the other way); the best "
+                                "coarse fitness wins")
+    max_translation: float = _f(9.0, "metres; a registration that puts the two scans further apart is not the same place "
+                                "(the loop radius of the evaluation): dropped; 0: no limit", low=0.0, high=1000.0)
     fine_iterations: int = _f(FINE_ITERATIONS, "GICP iterations at most on the voxel_size clouds", low=1, high=1000)
     max_clouds_in_memory: int = _f(2000, "keyframe clouds kept in memory; older ones are spilled to cache_dir",
                                    low=0, high=10_000_000)

@@ -57,7 +57,7 @@ __all__ = [
 ]
 
 #: Why a check ended the way it did (``VerificationResult.reason``).
-REASONS = ("accepted", "low_fitness", "early_reject", "degenerate", "too_few_points")
+REASONS = ("accepted", "low_fitness", "early_reject", "degenerate", "too_few_points", "too_far")
 
 #: Bytes a prepared cloud costs per point in small_gicp (4 + 16 doubles) plus its KD-tree.
 PREPARED_BYTES_PER_POINT = 192
@@ -156,6 +156,8 @@ COARSE_SCALE = 3.0
 GIL_CHUNK_ITERATIONS = int(__import__('os').environ.get('MPTF_GIL_CHUNK', 1))
 #: Points of the source cloud the fitness is measured on, at least (every n-th point).
 FITNESS_SAMPLE = 1500
+#: The same for choosing between GICP starts: only which start is best matters.
+START_SAMPLE = 400
 
 
 @dataclass(frozen=True)
@@ -242,6 +244,8 @@ class Verifier:
         num_threads: int = 1,
         search_radius: float = 0.0,
         search_step: float = 4.0,
+        start_hypotheses: bool = _DEFAULTS.start_hypotheses,
+        max_translation: float = _DEFAULTS.max_translation,
     ) -> None:
         finite = (inlier_distance, voxel_size, max_correspondence_distance, coarse_min_fitness, min_constraint,
                   prepared_cache_mb)
@@ -273,6 +277,10 @@ class Verifier:
         self.num_threads = int(num_threads)
         self.search_radius = float(search_radius)
         self.search_step = float(search_step)
+        self.start_hypotheses = bool(start_hypotheses)
+        if not (math.isfinite(max_translation) and max_translation >= 0):
+            raise ValueError(f"max_translation must be a finite number >= 0, got {max_translation}")
+        self.max_translation = float(max_translation)
         self.store = KeyframeCloudStore(max_clouds_in_memory, max_clouds_on_disk, cache_root)
         self.prepared_cache_bytes = int(prepared_cache_mb * 1e6)
         self._prepared: OrderedDict[int, PreparedCloud] = OrderedDict()
@@ -294,7 +302,8 @@ class Verifier:
             coarse_min_fitness=cfg.coarse_min_fitness, fine_iterations=cfg.fine_iterations,
             max_clouds_in_memory=cfg.max_clouds_in_memory, max_clouds_on_disk=cfg.max_clouds_on_disk,
             cache_root=cfg.cache_dir or None, prepared_cache_mb=cfg.prepared_cache_mb,
-            min_range=sensor.min_range, max_range=sensor.max_range,
+            min_range=sensor.min_range, max_range=sensor.max_range, start_hypotheses=cfg.start_hypotheses,
+            max_translation=cfg.max_translation,
         )
 
     # -- keyframes ------------------------------------------------------------------------
@@ -466,14 +475,14 @@ class Verifier:
         coarse = len(source.coarse) >= self.num_neighbors and len(target.coarse) >= self.num_neighbors
         if coarse and self.search_radius > 0:
             init = self._search_start(source.coarse, target.coarse, init)
+        if coarse and self.start_hypotheses:
+            init = self._best_start(source, target, init)
         if coarse and self.coarse_iterations > 0:
-            result = self._gicp(source.coarse, target.coarse, init, COARSE_SCALE, self.coarse_iterations)
-            iterations += int(result.iterations)
-            T = np.asarray(result.T_target_source, dtype=np.float64)
-            if np.all(np.isfinite(T)):
-                fitness = self._fitness(source.coarse, target.coarse, T, COARSE_SCALE)
-                if reject and fitness < self.coarse_min_fitness:
-                    return VerificationResult(T, fitness, False, "early_reject", iterations)
+            T, fitness, n = self._coarse(source, target, init)
+            iterations += n
+            if reject and fitness < self.coarse_min_fitness:
+                return VerificationResult(T, fitness, False, "early_reject", iterations)
+            if fitness >= 0.0:
                 init = T
         result = self._gicp(source.fine, target.fine, init, 1.0, self.fine_iterations)
         iterations += int(result.iterations)
@@ -486,7 +495,19 @@ class Verifier:
         constraint = translation_constraint(np.asarray(result.H), int(result.num_inliers))
         if constraint < self.min_constraint:
             return VerificationResult(T, fitness, False, "degenerate", iterations, constraint)
+        if self.max_translation > 0 and float(np.linalg.norm(T[:3, 3])) > self.max_translation:
+            # Registered right, perhaps, but not the same place by the loop radius.
+            return VerificationResult(T, fitness, False, "too_far", iterations, constraint)
         return VerificationResult(T, fitness, True, "accepted", iterations, constraint)
+
+    def _coarse(self, source: PreparedCloud, target: PreparedCloud, init: np.ndarray) -> tuple[np.ndarray, float, int]:
+        """Coarse GICP from ``init``: the pose, its coarse fitness (-1 when GICP diverged) and
+        the iterations."""
+        result = self._gicp(source.coarse, target.coarse, init, COARSE_SCALE, self.coarse_iterations)
+        T = np.asarray(result.T_target_source, dtype=np.float64)
+        if not np.all(np.isfinite(T)):
+            return init, -1.0, int(result.iterations)
+        return T, self._fitness(source.coarse, target.coarse, T, COARSE_SCALE), int(result.iterations)
 
     def _gicp(self, source: _Level, target: _Level, init: np.ndarray, scale: float, iterations: int) -> Any:
         """GICP for at most ``iterations``, run in short calls from where the last one stopped:
@@ -517,16 +538,35 @@ class Verifier:
             if result.converged or done >= iterations or not np.all(np.isfinite(T)):
                 return _Registration(T, done, np.asarray(result.H), int(result.num_inliers))
 
-    def _fitness(self, source: _Level, target: _Level, T: np.ndarray, scale: float) -> float:
+    def _fitness(self, source: _Level, target: _Level, T: np.ndarray, scale: float,
+                 sample: int | None = None) -> float:
         """Share of ``source`` points within ``inlier_distance * scale`` of a target point."""
         points = source.points
-        if len(points) >= 2 * FITNESS_SAMPLE:
+        sample = sample or FITNESS_SAMPLE
+        if len(points) >= 2 * sample:
             # Every n-th point: a share estimated from thousands of points is as good, at a
             # fraction of the nearest-neighbour searches.
-            points = points[:: len(points) // FITNESS_SAMPLE]
+            points = points[:: len(points) // sample]
         moved = points @ T[:3, :3].T + T[:3, 3]
         _, sq_dist = target.tree.batch_nearest_neighbor_search(moved, num_threads=self.num_threads)
         return float(np.mean(np.asarray(sq_dist) <= (self.inlier_distance * scale) ** 2))
+
+    def _best_start(self, source: PreparedCloud, target: PreparedCloud, init: np.ndarray) -> np.ndarray:
+        """The start the coarse GICP converges from best: ``init`` (the signature yaw, no
+        translation), or that yaw or its opposite with the translation that best overlays the
+        two clouds' bird's-eye occupancy (:func:`bev_shift`); the highest coarse fitness wins.
+        Scans several metres apart, or from the other lane driving the other way (where the
+        signatures' yaw is often off by half a turn), are out of GICP's reach from zero
+        translation; the fitness and constraint rules decide on the result as ever."""
+        starts = [init]
+        for flip in (0.0, math.pi):
+            T = init @ yaw_matrix(flip)
+            shift = bev_shift(source.coarse.points @ T[:3, :3].T, target.coarse.points)
+            if shift is not None:
+                T[:2, 3] = shift
+                starts.append(T)
+        fitness = [self._fitness(source.coarse, target.coarse, T, COARSE_SCALE, START_SAMPLE) for T in starts]
+        return starts[int(np.argmax(fitness))]
 
     def _search_start(self, source: _Level, target: _Level, init: np.ndarray) -> np.ndarray:
         """The best coarse alignment over a grid of initial translations (the yaw of ``init``
@@ -550,6 +590,36 @@ class Verifier:
             if fitness > best_fitness:
                 best, best_fitness = T, fitness
         return best
+
+
+#: Bird's-eye grid of :func:`bev_shift`: cell (m), half width (m), largest shift sought (m).
+BEV_SHIFT_CELL, BEV_SHIFT_HALF, BEV_SHIFT_MAX = 1.0, 48.0, 12.0
+
+
+def _occupancy(xy: np.ndarray, n: int) -> np.ndarray:
+    ij = np.floor((xy + BEV_SHIFT_HALF) / BEV_SHIFT_CELL).astype(np.int64)
+    ok = np.all((ij >= 0) & (ij < n), axis=1)
+    grid = np.bincount(ij[ok, 0] * n + ij[ok, 1], minlength=n * n).reshape(n, n).astype(np.float64)
+    # Capped counts: dense returns near the sensor must not outweigh the walls further out.
+    np.minimum(grid, 3.0, out=grid)
+    return grid - grid.mean()
+
+
+def bev_shift(source_xyz: np.ndarray, target_xyz: np.ndarray) -> np.ndarray | None:
+    """The horizontal translation (m, within ``BEV_SHIFT_MAX``) that best overlays the
+    bird's-eye occupancy of ``source_xyz`` on ``target_xyz`` (FFT cross-correlation on a
+    ``BEV_SHIFT_CELL`` grid): the start of a registration whose rotation is already right.
+    None for clouds too small to say."""
+    if len(source_xyz) < 10 or len(target_xyz) < 10:
+        return None
+    n = int(round(2 * BEV_SHIFT_HALF / BEV_SHIFT_CELL))
+    a, b = _occupancy(source_xyz[:, :2], n), _occupancy(target_xyz[:, :2], n)
+    k = int(BEV_SHIFT_MAX / BEV_SHIFT_CELL)
+    size = 1 << int(math.ceil(math.log2(n + k + 1)))  # padding: shifts up to k never wrap
+    corr = np.fft.irfft2(np.fft.rfft2(b, (size, size)) * np.conj(np.fft.rfft2(a, (size, size))), (size, size))
+    window = np.roll(np.roll(corr, k, axis=0), k, axis=1)[: 2 * k + 1, : 2 * k + 1]  # shifts -k..k
+    i, j = np.unravel_index(int(np.argmax(window)), window.shape)
+    return np.array([(i - k) * BEV_SHIFT_CELL, (j - k) * BEV_SHIFT_CELL])
 
 
 def translation_constraint(H: np.ndarray, inliers: int) -> float:

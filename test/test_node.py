@@ -423,7 +423,7 @@ def test_live_node_keeps_up_with_the_shipped_model(ros_env: dict[str, str], tmp_
         pytest.skip("the shipped model is not in this checkout")
     bag = tmp_path / "drive"
     write_rosbag(bag, demo_frames(200), SensorConfig.nuscenes())  # 0.5 s apart: rate 5 is 10 Hz
-    cfg = RecognizerConfig(cpu_threads=1)
+    cfg = RecognizerConfig()  # the defaults a user runs (one torch thread beside the GICP worker here)
     offline = replay(bag, cfg, progress=False).summary["evaluation"]
     live = run_live_bench(bag, cfg, rate=5.0, echo=lambda line: None)
     ev = live["evaluation"]

@@ -287,3 +287,77 @@ def test_a_wrong_candidate_is_rejected_early_and_cheaply() -> None:
     verifier.add_cloud(0, wrong)
     result = verifier.verify(query, 0, 0.0)
     assert result.reason == "early_reject" and result.iterations <= verifier.coarse_iterations
+
+
+# --------------------------------------------------------------------------- bird's-eye starts
+
+
+def test_bev_shift_is_the_brute_force_best_overlay(rng: np.random.Generator) -> None:
+    from mptf_ros.verification import BEV_SHIFT_MAX, _occupancy, bev_shift
+
+    world = rng.uniform(-40, 40, (4000, 3))
+    for true_shift in ([5.0, -3.0], [-11.0, 7.0], [0.0, 0.0]):
+        target = world + [*true_shift, 0.0]
+        source = world[rng.random(len(world)) < 0.7]
+        found = bev_shift(source, target)
+        # Oracle: the overlap of the two grids for every shift in the window, with loops.
+        n = int(round(2 * 48.0))
+        a, b = _occupancy(source[:, :2], n), _occupancy(target[:, :2], n)
+        k = int(BEV_SHIFT_MAX)
+        best, best_score = None, -np.inf
+        for di in range(-k, k + 1):
+            for dj in range(-k, k + 1):
+                shifted = np.zeros_like(a)
+                src = a[max(0, -di): n - max(0, di), max(0, -dj): n - max(0, dj)]
+                shifted[max(0, di): max(0, di) + src.shape[0], max(0, dj): max(0, dj) + src.shape[1]] = src
+                score = float((shifted * b).sum())
+                if score > best_score:
+                    best, best_score = (di, dj), score
+        assert tuple(found) == best
+        assert np.allclose(found, true_shift)
+    assert bev_shift(world[:5], world) is None
+
+
+def test_start_hypotheses_register_the_other_lane_driving_the_other_way() -> None:
+    from test_recognizer import box_world, scan_at
+
+    world, rng = box_world(), np.random.default_rng(5)
+    pose_a = np.eye(4)
+    pose_a[:3, 3] = [0.0, 0.0, 1.8]
+    pose_b = np.eye(4)
+    pose_b[:2, :2] = [[-1.0, 0.0], [0.0, -1.0]]  # the other way,
+    pose_b[:3, 3] = [3.0, 6.5, 1.8]  # 7 m off, in the other lane
+    query, match = scan_at(world, pose_b, rng), scan_at(world, pose_a, rng)
+    T_gt = np.linalg.inv(pose_a) @ pose_b
+    yaw_off = math.atan2(T_gt[1, 0], T_gt[0, 0]) + math.pi  # a signature yaw off by half a turn
+    for hypotheses in (False, True):
+        verifier = Verifier(start_hypotheses=hypotheses)
+        verifier.add_cloud(0, match)
+        result = verifier.verify(query, 0, yaw_off)
+        if hypotheses:
+            assert result.accepted, result
+            assert np.linalg.norm(result.T[:3, 3] - T_gt[:3, 3]) < 0.3
+            assert _rotation_error_deg(result.T, T_gt) < 1.0
+        else:
+            assert not result.accepted  # out of reach from zero translation and the wrong yaw
+
+
+def test_a_registration_beyond_max_translation_is_not_the_same_place() -> None:
+    from test_recognizer import box_world, scan_at
+
+    world, rng = box_world(), np.random.default_rng(6)
+    pose_b = np.eye(4)
+    pose_b[:3, 3] = [6.0, 0.0, 1.8]
+    pose_a = np.eye(4)
+    pose_a[:3, 3] = [0.0, 0.0, 1.8]
+    query, match = scan_at(world, pose_b, rng), scan_at(world, pose_a, rng)
+    for limit, accepted in ((0.0, True), (9.0, True), (4.0, False)):
+        verifier = Verifier(max_translation=limit)
+        verifier.add_cloud(0, match)
+        result = verifier.verify(query, 0, 0.0)
+        assert result.accepted == accepted, (limit, result)
+        assert abs(np.linalg.norm(result.T[:3, 3]) - 6.0) < 0.3  # registered right either way
+        if not accepted:
+            assert result.reason == "too_far"
+    with pytest.raises(ValueError, match="max_translation"):
+        Verifier(max_translation=float("nan"))
