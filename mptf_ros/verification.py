@@ -245,6 +245,7 @@ class Verifier:
         search_radius: float = 0.0,
         search_step: float = 4.0,
         start_hypotheses: bool = _DEFAULTS.start_hypotheses,
+        yaw_search: bool = _DEFAULTS.yaw_search,
         max_translation: float = _DEFAULTS.max_translation,
     ) -> None:
         finite = (inlier_distance, voxel_size, max_correspondence_distance, coarse_min_fitness, min_constraint,
@@ -278,6 +279,7 @@ class Verifier:
         self.search_radius = float(search_radius)
         self.search_step = float(search_step)
         self.start_hypotheses = bool(start_hypotheses)
+        self.yaw_search = bool(yaw_search)
         if not (math.isfinite(max_translation) and max_translation >= 0):
             raise ValueError(f"max_translation must be a finite number >= 0, got {max_translation}")
         self.max_translation = float(max_translation)
@@ -303,6 +305,7 @@ class Verifier:
             max_clouds_in_memory=cfg.max_clouds_in_memory, max_clouds_on_disk=cfg.max_clouds_on_disk,
             cache_root=cfg.cache_dir or None, prepared_cache_mb=cfg.prepared_cache_mb,
             min_range=sensor.min_range, max_range=sensor.max_range, start_hypotheses=cfg.start_hypotheses,
+            yaw_search=cfg.yaw_search,
             max_translation=cfg.max_translation,
         )
 
@@ -480,6 +483,12 @@ class Verifier:
         if coarse and self.coarse_iterations > 0:
             T, fitness, n = self._coarse(source, target, init)
             iterations += n
+            if self.yaw_search and fitness < self.coarse_min_fitness:
+                # Out of reach from the signature's yaw: search the yaw, then register again.
+                T2, fitness2, n = self._coarse(source, target, self._best_start(source, target, init, YAW_SEARCH_STEPS))
+                iterations += n
+                if fitness2 > fitness:
+                    T, fitness = T2, fitness2
             if reject and fitness < self.coarse_min_fitness:
                 return VerificationResult(T, fitness, False, "early_reject", iterations)
             if fitness >= 0.0:
@@ -551,20 +560,23 @@ class Verifier:
         _, sq_dist = target.tree.batch_nearest_neighbor_search(moved, num_threads=self.num_threads)
         return float(np.mean(np.asarray(sq_dist) <= (self.inlier_distance * scale) ** 2))
 
-    def _best_start(self, source: PreparedCloud, target: PreparedCloud, init: np.ndarray) -> np.ndarray:
+    def _best_start(self, source: PreparedCloud, target: PreparedCloud, init: np.ndarray, yaws: int = 2) -> np.ndarray:
         """The start the coarse GICP converges from best: ``init`` (the signature yaw, no
         translation), or that yaw or its opposite with the translation that best overlays the
         two clouds' bird's-eye occupancy (:func:`bev_shift`); the highest coarse fitness wins.
         Scans several metres apart, or from the other lane driving the other way (where the
         signatures' yaw is often off by half a turn), are out of GICP's reach from zero
-        translation; the fitness and constraint rules decide on the result as ever."""
-        starts = [init]
-        for flip in (0.0, math.pi):
-            T = init @ yaw_matrix(flip)
+        translation; the fitness and constraint rules decide on the result as ever. ``yaws``
+        > 2: the yaw too is searched, in that many steps from ``init``'s (``yaw_search``)."""
+        starts = [init] if yaws == 2 else []
+        for turn in range(yaws):
+            T = init @ yaw_matrix(2.0 * math.pi * turn / yaws)
             shift = bev_shift(source.coarse.points @ T[:3, :3].T, target.coarse.points)
             if shift is not None:
                 T[:2, 3] = shift
                 starts.append(T)
+        if not starts:
+            return init
         fitness = [self._fitness(source.coarse, target.coarse, T, COARSE_SCALE, START_SAMPLE) for T in starts]
         return starts[int(np.argmax(fitness))]
 
@@ -592,6 +604,8 @@ class Verifier:
         return best
 
 
+#: Yaw steps of ``yaw_search`` (30 degrees: within the coarse GICP's reach in yaw).
+YAW_SEARCH_STEPS = 12
 #: Bird's-eye grid of :func:`bev_shift`: cell (m), half width (m), largest shift sought (m).
 BEV_SHIFT_CELL, BEV_SHIFT_HALF, BEV_SHIFT_MAX = 1.0, 48.0, 12.0
 
