@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from mptf_ros.pointcloud import POINTFIELD_DTYPES
+from mptf_ros.poses import stamp_ns
 from mptf_ros.projection import SensorConfig
 
 __all__ = ["LidarOdometry", "OdometryError", "point_times", "TIME_FIELDS"]
@@ -69,7 +70,7 @@ def point_times(msg: Any, intensity_field: str | None = "intensity") -> np.ndarr
     for n in wanted[:-1]:  # as cloud_from_msg: float32 coordinates and intensity
         finite &= np.isfinite(points[n].astype(np.float32))
     values = points[name][finite].astype(np.float64)
-    stamp_s = int(msg.header.stamp.sec) + 1e-9 * int(msg.header.stamp.nanosec)
+    stamp_s = stamp_ns(msg.header) * 1e-9
     return _seconds_since_stamp(values, np.dtype(formats[-1]).kind != "f", stamp_s)
 
 

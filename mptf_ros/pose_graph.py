@@ -155,21 +155,6 @@ class PoseGraph:
             params.relinearizeSkip = 1
             self._isam = gtsam.ISAM2(params)
 
-    @classmethod
-    def from_config(cls, config: Mapping[str, Any]) -> PoseGraph:
-        """Build from a dict of constructor arguments (e.g. the ``pose_graph`` YAML section)."""
-        import inspect
-
-        known = set(inspect.signature(cls.__init__).parameters) - {"self"}
-        unknown = set(config) - known
-        if unknown:
-            raise ValueError(f"unknown pose graph settings {sorted(unknown)}; known: {sorted(known)}")
-        args = dict(config)
-        for key in ("odometry_sigmas", "loop_sigmas", "chain_prior_sigmas"):
-            if key in args:
-                args[key] = tuple(args[key])
-        return cls(**args)
-
     def _robust_noise(self) -> Any:
         import gtsam
 

@@ -4,9 +4,10 @@ range limits) and its presets, for the datasets and for the LiDARs robots carry.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
+from pathlib import Path
 from typing import Any
 
-__all__ = ["SensorConfig", "SENSOR_PRESETS"]
+__all__ = ["SensorConfig", "SENSOR_PRESETS", "read_sensor_yaml"]
 
 
 @dataclass(frozen=True)
@@ -170,3 +171,37 @@ SENSOR_PRESETS: tuple[str, ...] = (
     "os0_32", "os0_64", "os0_128", "os1_32", "os1_64", "os1_128", "os2_32", "os2_64", "os2_128",
     "pandar_xt32", "pandar64",
 )
+
+
+def read_sensor_yaml(path: str | Path) -> SensorConfig:
+    """The ``SensorConfig`` of a ``sensor.yaml`` (the file, or a folder holding one): its
+    SensorConfig fields (optionally under a ``sensor`` key, over the named ``preset``'s), or
+    only a ``preset``/``name`` naming a preset. ``ValueError`` with the file's name otherwise."""
+    import yaml
+
+    p = Path(path)
+    if p.is_dir():
+        p = p / "sensor.yaml"
+    try:
+        data = yaml.safe_load(p.read_text())
+    except (OSError, yaml.YAMLError) as err:
+        raise ValueError(f"cannot read sensor file {p}: {err}") from err
+    if not isinstance(data, dict):
+        raise ValueError(f"{p}: expected a mapping, got {type(data).__name__}")
+    if isinstance(data.get("sensor"), dict):
+        data = data["sensor"]
+    known = {f.name for f in fields(SensorConfig)}
+    values = {k: v for k, v in data.items() if k in known}
+    preset = data.get("preset")
+    try:
+        if len(values) > 1:
+            base = SensorConfig.preset(preset).to_dict() if preset else {}
+            base.update(values)
+            return SensorConfig.from_dict(base)
+        name = preset or values.get("name")
+        if not name:
+            raise ValueError("neither SensorConfig fields nor a preset name")
+        return SensorConfig.preset(str(name))
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{p}: invalid sensor description: {err}") from err
+

@@ -204,9 +204,13 @@ def test_bad_input_is_refused() -> None:
         PoseGraph(robust="l1")
     with pytest.raises(ValueError, match="GNC is a batch method"):
         PoseGraph(robust="gnc", incremental=True)
-    with pytest.raises(ValueError, match="unknown pose graph settings"):
-        PoseGraph.from_config({"kernel": "cauchy"})
-    assert PoseGraph.from_config({"robust": "huber", "loop_sigmas": [0.3, 0.03]}).robust == "huber"
+    # Settings come through the one schema (the node's parameters, config/pose_graph.yaml).
+    from mptf_ros.config import PoseGraphConfig, config_from_dict
+
+    with pytest.raises(ValueError, match="unknown settings"):
+        config_from_dict({"kernel": "cauchy"}, PoseGraphConfig)
+    cfg = config_from_dict({"robust_kernel": "huber", "loop_sigmas": [0.3, 0.03]}, PoseGraphConfig)
+    assert PoseGraph(robust=cfg.robust_kernel, loop_sigmas=tuple(cfg.loop_sigmas)).robust == "huber"
 
 
 # ---------------------------------------------------------------- the stream driver (node, replay)

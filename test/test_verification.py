@@ -361,3 +361,24 @@ def test_a_registration_beyond_max_translation_is_not_the_same_place() -> None:
             assert result.reason == "too_far"
     with pytest.raises(ValueError, match="max_translation"):
         Verifier(max_translation=float("nan"))
+
+
+def test_yaw_search_registers_a_signature_yaw_a_quarter_turn_off() -> None:
+    from test_recognizer import box_world, scan_at
+
+    world, rng = box_world(), np.random.default_rng(8)
+    pose_a = np.eye(4)
+    pose_a[:3, 3] = [0.0, 0.0, 1.8]
+    pose_b = np.eye(4)
+    pose_b[:3, 3] = [2.0, 5.0, 1.8]
+    query, match = scan_at(world, pose_b, rng), scan_at(world, pose_a, rng)
+    T_gt = np.linalg.inv(pose_a) @ pose_b
+    yaw_off = math.pi / 2  # neither the yaw nor its opposite
+    for search in (False, True):
+        verifier = Verifier(yaw_search=search)
+        verifier.add_cloud(0, match)
+        result = verifier.verify(query, 0, yaw_off)
+        assert result.accepted == search, result
+        if search:
+            assert np.linalg.norm(result.T[:3, 3] - T_gt[:3, 3]) < 0.3
+            assert _rotation_error_deg(result.T, T_gt) < 1.0

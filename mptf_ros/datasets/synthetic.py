@@ -11,7 +11,6 @@ top-1 is correct within 9 m; queries with no database frame within 9 m are left 
 from __future__ import annotations
 
 import re
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +19,7 @@ from mptf_ros.datasets.base import DatasetError, EvalSplit, Sequence
 from mptf_ros.datasets.kitti import kitti_lidar_poses, read_calib_tr, read_poses_txt
 from mptf_ros.pointcloud import Cloud
 from mptf_ros.projection import SensorConfig
+from mptf_ros.sensor_config import read_sensor_yaml as _read_sensor_yaml
 
 __all__ = [
     "read_sensor_yaml",
@@ -34,33 +34,11 @@ _SESSION_RE = re.compile(r"^session_(\d+)$")
 
 
 def read_sensor_yaml(path: Path) -> SensorConfig:
-    """SensorConfig from ``sensor.yaml``: the SensorConfig fields (optionally under a ``sensor``
-    key), or only a ``preset``/``name`` naming one of the presets."""
-    import yaml
-
-    path = Path(path)
+    """:func:`mptf_ros.sensor_config.read_sensor_yaml`, failing with a ``DatasetError``."""
     try:
-        data = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as err:
-        raise DatasetError(f"cannot read sensor file {path}: {err}") from err
-    if not isinstance(data, dict):
-        raise DatasetError(f"{path}: expected a mapping, got {type(data).__name__}")
-    if isinstance(data.get("sensor"), dict):
-        data = data["sensor"]
-    known = {f.name for f in fields(SensorConfig)}
-    values = {k: v for k, v in data.items() if k in known}
-    preset = data.get("preset")
-    try:
-        if len(values) > 1:
-            base = SensorConfig.preset(preset).to_dict() if preset else {}
-            base.update(values)
-            return SensorConfig.from_dict(base)
-        name = preset or values.get("name")
-        if not name:
-            raise DatasetError(f"{path}: neither SensorConfig fields nor a preset name")
-        return SensorConfig.preset(str(name))
-    except (TypeError, ValueError) as err:
-        raise DatasetError(f"{path}: invalid sensor description: {err}") from err
+        return _read_sensor_yaml(path)
+    except ValueError as err:
+        raise DatasetError(str(err)) from err
 
 
 def session_dirs(root: Path) -> list[Path]:

@@ -41,12 +41,8 @@ from mptf_ros.config import PoseGraphConfig, config_from_dict, flatten, paramete
 from mptf_ros.loop_candidates import decode
 from mptf_ros.loop_closure_graph import LoopClosureGraph
 from mptf_ros.pose_graph import PoseGraph
-from mptf_ros.poses import pose_from_xyzquat, quat_from_matrix
+from mptf_ros.poses import pose_from_xyzquat, quat_from_matrix, stamp_ns
 from mptf_ros.ros.conversions import cloud_to_msg
-
-def _stamp_s(stamp: Any) -> float:
-    return float(stamp.sec) + 1e-9 * float(stamp.nanosec)
-
 
 def _to_stamp(msg_stamp: Any, seconds: float) -> None:
     sec = math.floor(seconds)
@@ -135,7 +131,7 @@ class PoseGraphNode(Node):
         pos, q = msg.pose.pose.position, msg.pose.pose.orientation
         try:
             pose = pose_from_xyzquat(pos.x, pos.y, pos.z, q.x, q.y, q.z, q.w)
-            key = self.driver.add_odometry(_stamp_s(msg.header.stamp), pose)
+            key = self.driver.add_odometry(stamp_ns(msg.header) * 1e-9, pose)
         except ValueError as err:
             self._bad(f"odometry skipped: {err}")
             return
@@ -229,8 +225,7 @@ class PoseGraphNode(Node):
         self.path_pub.publish(path)
         self.markers_pub.publish(self._markers(path.header))
         centres = np.array([T[:3, 3] for _, T in trajectory], dtype=np.float32)
-        stamp_ns = path.header.stamp.sec * 1_000_000_000 + path.header.stamp.nanosec
-        self.map_pub.publish(cloud_to_msg(centres, None, stamp_ns, frame))
+        self.map_pub.publish(cloud_to_msg(centres, None, stamp_ns(path.header), frame))
 
     def _markers(self, header: Any) -> MarkerArray:
         """One line per loop between its optimised keyframes: green when the optimised graph

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from ..poses import quat_from_matrix
 from ..projection import SensorConfig
 from .simulate import SimFrame
 from .town import WorldError
@@ -66,20 +67,14 @@ def write_sensor_yaml(path: Path, cfg: SensorConfig) -> None:
 
 
 def read_sensor_yaml(path: str | Path) -> SensorConfig:
-    """The ``SensorConfig`` stored in a session's ``sensor.yaml`` (the folder or the file)."""
-    import yaml
+    """The ``SensorConfig`` of a session's ``sensor.yaml`` (the folder or the file):
+    :func:`mptf_ros.sensor_config.read_sensor_yaml`, failing with a ``WorldError``."""
+    from mptf_ros.sensor_config import read_sensor_yaml as read
 
-    p = Path(path)
-    if p.is_dir():
-        p = p / "sensor.yaml"
     try:
-        data = yaml.safe_load(p.read_text())
-    except (OSError, yaml.YAMLError) as err:
-        raise WorldError(f"cannot read sensor file {p}: {err}") from err
-    if not isinstance(data, dict):
-        raise WorldError(f"{p} does not hold a mapping")
-    data = {k: v for k, v in data.items() if k != "preset"}
-    return SensorConfig.from_dict(data)
+        return read(path)
+    except ValueError as err:
+        raise WorldError(str(err)) from err
 
 
 def read_kitti_poses(path: str | Path) -> np.ndarray:
@@ -110,14 +105,6 @@ def write_kitti(out_dir: str | Path, frames: list[SimFrame], sensor_cfg: SensorC
     (out / "calib.txt").write_text("".join(f"P{i}: {_IDENTITY_3X4}\n" for i in range(4)) + f"Tr: {_IDENTITY_3X4}\n")
     write_sensor_yaml(out / "sensor.yaml", cfg)
     return out
-
-
-def _quat(R: np.ndarray) -> tuple[float, float, float, float]:
-    """(x, y, z, w) of a rotation matrix."""
-    from scipy.spatial.transform import Rotation
-
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
-    return float(x), float(y), float(z), float(w)
 
 
 _VELODYNE_DT = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "time"],
@@ -235,7 +222,7 @@ def write_rosbag(out_dir: str | Path, frames: list[SimFrame], sensor_cfg: Sensor
         return Header(stamp=Time(sec=int(stamp // 1_000_000_000), nanosec=int(stamp % 1_000_000_000)), frame_id=frame)
 
     def odom_msg(k: int, P: np.ndarray, frame: str, cov: float) -> Any:
-        qx, qy, qz, qw = _quat(P[k, :3, :3])
+        qx, qy, qz, qw = quat_from_matrix(P[k, :3, :3])
         j = max(k - 1, 0) if k > 0 else min(1, len(P) - 1)
         dt = abs(stamps[k] - stamps[j]) * 1e-9
         if dt > 0:
