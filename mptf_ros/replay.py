@@ -27,7 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from mptf_ros.config import RecognizerConfig, render_yaml
+from mptf_ros.config import RecognizerConfig
+from mptf_ros.config_files import render_yaml
 from mptf_ros.datasets.rosbag import POINTCLOUD2, pick_topic
 from mptf_ros.evaluation.loops import evaluate, evaluate_localization, plot_trajectory
 from mptf_ros.loop_candidates import FIELDS, LoopCandidate

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from mptf_ros.config import render_yaml
+from mptf_ros.config_files import render_yaml
 
 if TYPE_CHECKING:
     from mptf_ros.config import RecognizerConfig

@@ -76,7 +76,8 @@ def test_good_values_pass_and_keep_their_types() -> None:
 def test_the_readme_parameter_table_is_the_schema() -> None:
     from pathlib import Path
 
-    from mptf_ros.config import POSE_GRAPH_TABLE_MARK, parameter_table
+    from mptf_ros.config import POSE_GRAPH_TABLE_MARK
+    from mptf_ros.config_files import parameter_table
 
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert parameter_table() in readme, "README parameter table out of date: run python -m mptf_ros.config"
@@ -90,7 +91,7 @@ def test_the_committed_generated_files_are_what_the_schemas_generate(tmp_path) -
     import shutil
     from pathlib import Path
 
-    from mptf_ros.config import write_generated_files
+    from mptf_ros.config_files import write_generated_files
 
     repo = Path(__file__).resolve().parents[1]
     shutil.copy(repo / "README.md", tmp_path / "README.md")

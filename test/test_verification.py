@@ -293,7 +293,7 @@ def test_a_wrong_candidate_is_rejected_early_and_cheaply() -> None:
 
 
 def test_bev_shift_is_the_brute_force_best_overlay(rng: np.random.Generator) -> None:
-    from mptf_ros.verification import BEV_SHIFT_MAX, _occupancy, bev_shift
+    from mptf_ros.registration import BEV_SHIFT_MAX, _occupancy, bev_shift
 
     world = rng.uniform(-40, 40, (4000, 3))
     for true_shift in ([5.0, -3.0], [-11.0, 7.0], [0.0, 0.0]):

@@ -114,7 +114,8 @@ def _initial_weights(path: Path, sensor: Any, requested: Any) -> tuple[dict[str,
 def _evaluate_route_drive(drive_path: Path, out: Path, config: Path | None, model: Path | None, descriptor: str | None,
                           sensor: str | None, device: str, closures: Path | None, threads: int, progress: bool) -> None:
     """``mptf evaluate --route-drive``: run (or read) the closures of one drive and grade them."""
-    from mptf_ros.config import load_config, render_yaml
+    from mptf_ros.config import load_config
+    from mptf_ros.config_files import render_yaml
     from mptf_ros.evaluation.route_drive import (
         evaluate_route_drive,
         format_grade,
