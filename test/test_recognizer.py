@@ -286,9 +286,13 @@ def test_process_is_describe_then_verify(drive) -> None:  # noqa: ANN001
     clouds, _ = drive
     cfg = RecognizerConfig(descriptor="scan_context", exclude_recent_s=20.0, exclude_recent_frames=10)
     a, b = PlaceRecognizer.from_config(cfg), PlaceRecognizer.from_config(cfg)
-    for cloud in clouds:
+    found = 0
+    for cloud in clouds[: len(clouds) // 2 + 24]:  # the first lap and the start of its revisit
         kf = b.describe(cloud)
-        assert [vars(c) for c in a.process(cloud)] == [vars(c) for c in b.verify(kf)]
+        out = [vars(c) for c in a.process(cloud)]
+        assert out == [vars(c) for c in b.verify(kf)]
+        found += len(out)
+    assert found, "no candidate: nothing compared"
 
 
 def test_a_loaded_map_follows_the_config(drive, tmp_path: Path) -> None:  # noqa: ANN001

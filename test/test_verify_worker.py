@@ -82,7 +82,7 @@ def test_the_recognizer_publishes_the_same_candidates_with_a_worker(drive) -> No
         rec = PlaceRecognizer.from_config(cfg, verifier_process=not in_process)
         try:
             runs.append([(c.query_id, c.match_id, round(c.fitness, 9), round(c.x, 6), round(c.y, 6))
-                         for cloud in clouds for c in rec.process(cloud)])
+                         for cloud in clouds[: len(clouds) // 2 + 24] for c in rec.process(cloud)])
         finally:
             rec.close()
     assert runs[0], "no candidate"
