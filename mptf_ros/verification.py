@@ -133,36 +133,17 @@ class Verifier(Registrar):
 
     def __init__(
         self,
-        inlier_distance: float = _DEFAULTS.inlier_distance,
-        min_fitness: float = _DEFAULTS.min_fitness,
-        voxel_size: float = _DEFAULTS.voxel_size,
-        min_constraint: float = _DEFAULTS.min_constraint,
-        coarse_iterations: int = _DEFAULTS.coarse_iterations,
-        coarse_min_fitness: float = _DEFAULTS.coarse_min_fitness,
-        fine_iterations: int = _DEFAULTS.fine_iterations,
         max_clouds_in_memory: int = _DEFAULTS.max_clouds_in_memory,
         max_clouds_on_disk: int = _DEFAULTS.max_clouds_on_disk,
         cache_root: str | Path | None = None,
         prepared_cache_mb: float = _DEFAULTS.prepared_cache_mb,
-        max_correspondence_distance: float = 1.0,
         min_range: float = 1.0,
         max_range: float = 80.0,
-        num_neighbors: int = 10,
-        num_threads: int = 1,
-        search_radius: float = 0.0,
-        search_step: float = 4.0,
-        start_hypotheses: bool = _DEFAULTS.start_hypotheses,
-        yaw_search: bool = _DEFAULTS.yaw_search,
-        max_translation: float = _DEFAULTS.max_translation,
+        **registration: Any,
     ) -> None:
-        super().__init__(
-            inlier_distance=inlier_distance, min_fitness=min_fitness, voxel_size=voxel_size,
-            min_constraint=min_constraint, coarse_iterations=coarse_iterations,
-            coarse_min_fitness=coarse_min_fitness, fine_iterations=fine_iterations,
-            max_correspondence_distance=max_correspondence_distance, num_neighbors=num_neighbors,
-            num_threads=num_threads, search_radius=search_radius, search_step=search_step,
-            start_hypotheses=start_hypotheses, yaw_search=yaw_search, max_translation=max_translation,
-        )
+        """The cloud store's limits and the sensor's range; ``registration``: the settings of
+        :class:`~mptf_ros.registration.Registrar` (``inlier_distance``, ``min_fitness``, ...)."""
+        super().__init__(**registration)
         if not (math.isfinite(prepared_cache_mb) and prepared_cache_mb >= 0):
             raise ValueError(f"need prepared_cache_mb >= 0, got {prepared_cache_mb}")
         if not 0.0 <= min_range < max_range:
