@@ -69,6 +69,25 @@ def param(env: dict[str, str], name: str, node: str = "/place_recognizer") -> st
         time.sleep(0.5)
 
 
+def dump_params(env: dict[str, str], node: str = "/place_recognizer") -> dict[str, object]:
+    """Every parameter of ``node`` from one ``ros2 param dump`` (one CLI start instead of one a
+    name), retried while the node comes up."""
+    import yaml
+
+    deadline = time.monotonic() + 60
+    while True:
+        out = subprocess.run([str(ROS2), "param", "dump", "--no-daemon", "--spin-time", "2", node],
+                             env=env, capture_output=True, text=True, timeout=60)
+        if out.returncode == 0 and out.stdout.strip():
+            dumped = yaml.safe_load(out.stdout) or {}
+            values = next(iter(dumped.values()), {}).get("ros__parameters", {})
+            if values:
+                return values
+        if time.monotonic() > deadline:
+            raise AssertionError(f"ros2 param dump {node}: {out.stdout}{out.stderr}")
+        time.sleep(0.5)
+
+
 def start(env: dict[str, str], *args: str) -> subprocess.Popen:
     """A ``ros2`` command in a process group of its own (``ros2 run`` and ``ros2 launch`` start
     the node as a child: :func:`stop` signals the whole group)."""
@@ -94,8 +113,10 @@ def test_ros2_pkg_and_run_with_parameters(workspace: dict[str, str], ros_env: di
     proc = start(env, "run", "mptf_ros", "place_recognizer", "--ros-args", "-p", "descriptor:=scan_context",
                  "-p", "top_k:=3", "-p", "verification.icp:=false")
     try:
-        assert param(env, "top_k") == "3" and param(env, "descriptor") == "scan_context"
-        assert param(env, "verification.icp") == "False"
+        assert param(env, "top_k") == "3"  # the verb the README shows
+        got = dump_params(env)
+        assert got["descriptor"] == "scan_context"
+        assert got["verification"]["icp"] is False  # ros2 param dump nests the dotted names
     finally:
         out = stop(proc)
     assert proc.returncode == 0, out
@@ -110,11 +131,12 @@ def test_ros2_launch_honours_the_params_file(workspace: dict[str, str], ros_env:
                       "    exclude_recent_s: 12.5\n")
     proc = start(env, "launch", "mptf_ros", "place_recognizer.launch.py", f"params_file:={params}", "top_k:=4")
     try:
-        assert param(env, "sensor") == "kitti"
-        assert param(env, "descriptor") == "scan_context"
-        assert param(env, "exclude_recent_s") == "12.5"
-        assert param(env, "top_k") == "4"  # given on the command line: overrides the file
-        assert param(env, "cloud_topic") == "/points"  # neither: the node's default
+        got = dump_params(env)
+        assert got["sensor"] == "kitti"
+        assert got["descriptor"] == "scan_context"
+        assert got["exclude_recent_s"] == 12.5
+        assert got["top_k"] == 4  # given on the command line: overrides the file
+        assert got["cloud_topic"] == "/points"  # neither: the node's default
     finally:
         out = stop(proc)
     assert "process has finished cleanly" in out or proc.returncode == 0, out
@@ -126,8 +148,9 @@ def test_ros2_launch_of_the_pose_graph_node(workspace: dict[str, str], ros_env: 
     env = _env(workspace, ros_env)
     proc = start(env, "launch", "mptf_ros", "pose_graph.launch.py", "min_fitness:=0.5")
     try:
-        assert param(env, "min_fitness", "/pose_graph") == "0.5"
-        assert param(env, "robust_kernel", "/pose_graph") == "cauchy"  # the installed file's default
+        got = dump_params(env, "/pose_graph")
+        assert got["min_fitness"] == 0.5
+        assert got["robust_kernel"] == "cauchy"  # the installed file's default
     finally:
         out = stop(proc)
     assert "process has finished cleanly" in out or proc.returncode == 0, out
@@ -135,9 +158,10 @@ def test_ros2_launch_of_the_pose_graph_node(workspace: dict[str, str], ros_env: 
     params.write_text("/**:\n  ros__parameters:\n    robust_kernel: huber\n    keyframe_distance: 3.0\n")
     proc = start(env, "launch", "mptf_ros", "pose_graph.launch.py", f"params_file:={params}", "keyframe_distance:=2")
     try:
-        assert param(env, "robust_kernel", "/pose_graph") == "huber"
-        assert param(env, "keyframe_distance", "/pose_graph") == "2.0"  # given on the command line: overrides the file
-        assert param(env, "odom_topic", "/pose_graph") == "/odom"  # neither: the node's default
+        got = dump_params(env, "/pose_graph")
+        assert got["robust_kernel"] == "huber"
+        assert got["keyframe_distance"] == 2.0  # given on the command line: overrides the file
+        assert got["odom_topic"] == "/odom"  # neither: the node's default
     finally:
         out = stop(proc)
     assert "process has finished cleanly" in out or proc.returncode == 0, out
