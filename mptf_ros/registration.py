@@ -24,6 +24,7 @@ __all__ = [
     "VerificationResult",
     "REASONS",
     "bev_shift",
+    "bev_shifts",
     "translation_constraint",
     "yaw_matrix",
 ]
@@ -315,10 +316,10 @@ class Registrar:
         signatures' yaw is often off by half a turn), are out of GICP's reach from zero
         translation; the fitness and constraint rules decide on the result as ever. ``yaws``
         > 2: the yaw too is searched, in that many steps from ``init``'s (``yaw_search``)."""
+        turns = [init @ yaw_matrix(2.0 * math.pi * turn / yaws) for turn in range(yaws)]
+        shifts = bev_shifts([source.coarse.points @ T[:3, :3].T for T in turns], target.coarse.points)
         starts = [init] if yaws == 2 else []
-        for turn in range(yaws):
-            T = init @ yaw_matrix(2.0 * math.pi * turn / yaws)
-            shift = bev_shift(source.coarse.points @ T[:3, :3].T, target.coarse.points)
+        for T, shift in zip(turns, shifts):
             if shift is not None:
                 T[:2, 3] = shift
                 starts.append(T)
@@ -371,16 +372,28 @@ def bev_shift(source_xyz: np.ndarray, target_xyz: np.ndarray) -> np.ndarray | No
     bird's-eye occupancy of ``source_xyz`` on ``target_xyz`` (FFT cross-correlation on a
     ``BEV_SHIFT_CELL`` grid): the start of a registration whose rotation is already right.
     None for clouds too small to say."""
-    if len(source_xyz) < 10 or len(target_xyz) < 10:
-        return None
+    return bev_shifts([source_xyz], target_xyz)[0]
+
+
+def bev_shifts(sources: list[np.ndarray], target_xyz: np.ndarray) -> list[np.ndarray | None]:
+    """:func:`bev_shift` of each source onto one target, whose spectrum is computed once."""
+    if len(target_xyz) < 10:
+        return [None] * len(sources)
     n = int(round(2 * BEV_SHIFT_HALF / BEV_SHIFT_CELL))
-    a, b = _occupancy(source_xyz[:, :2], n), _occupancy(target_xyz[:, :2], n)
     k = int(BEV_SHIFT_MAX / BEV_SHIFT_CELL)
     size = 1 << int(math.ceil(math.log2(n + k + 1)))  # padding: shifts up to k never wrap
-    corr = np.fft.irfft2(np.fft.rfft2(b, (size, size)) * np.conj(np.fft.rfft2(a, (size, size))), (size, size))
-    window = np.roll(np.roll(corr, k, axis=0), k, axis=1)[: 2 * k + 1, : 2 * k + 1]  # shifts -k..k
-    i, j = np.unravel_index(int(np.argmax(window)), window.shape)
-    return np.array([(i - k) * BEV_SHIFT_CELL, (j - k) * BEV_SHIFT_CELL])
+    target = np.fft.rfft2(_occupancy(target_xyz[:, :2], n), (size, size))
+    out: list[np.ndarray | None] = []
+    for source_xyz in sources:
+        if len(source_xyz) < 10:
+            out.append(None)
+            continue
+        source = np.fft.rfft2(_occupancy(source_xyz[:, :2], n), (size, size))
+        corr = np.fft.irfft2(target * np.conj(source), (size, size))
+        window = np.roll(np.roll(corr, k, axis=0), k, axis=1)[: 2 * k + 1, : 2 * k + 1]  # shifts -k..k
+        i, j = np.unravel_index(int(np.argmax(window)), window.shape)
+        out.append(np.array([(i - k) * BEV_SHIFT_CELL, (j - k) * BEV_SHIFT_CELL]))
+    return out
 
 
 def translation_constraint(H: np.ndarray, inliers: int) -> float:

@@ -91,14 +91,16 @@ class VerifierProcess:
     def pid(self) -> int | None:
         return self._process.pid
 
+    def _gone(self) -> VerificationError:
+        self._process.join(1.0)
+        return VerificationError(
+            f"the verification worker (pid {self._process.pid}) is gone, exit code {self._process.exitcode}")
+
     def _receive(self) -> tuple[str, Any]:
         try:
             return self._conn.recv()
         except (EOFError, OSError):
-            self._process.join(1.0)
-            raise VerificationError(
-                f"the verification worker (pid {self._process.pid}) is gone, exit code {self._process.exitcode}"
-            ) from None
+            raise self._gone() from None
 
     def _call(self, method: str, *args: Any) -> Any:
         with self._lock:
@@ -106,11 +108,8 @@ class VerifierProcess:
                 raise VerificationError("the verification worker is closed")
             try:
                 self._conn.send((method, args))
-            except (BrokenPipeError, OSError):
-                self._process.join(1.0)
-                raise VerificationError(
-                    f"the verification worker (pid {self._process.pid}) is gone, exit code {self._process.exitcode}"
-                ) from None
+            except OSError:  # BrokenPipeError among them
+                raise self._gone() from None
             kind, value = self._receive()
         if kind == "error":
             raise value

@@ -318,17 +318,24 @@ def test_bev_shift_is_the_brute_force_best_overlay(rng: np.random.Generator) -> 
     assert bev_shift(world[:5], world) is None
 
 
-def test_start_hypotheses_register_the_other_lane_driving_the_other_way() -> None:
+def _box_world_pair(seed: int, xyz_b: list[float], half_turn: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(query scanned at ``xyz_b``, match scanned at the origin, T_match_query) in the
+    recognizer tests' box world, LiDARs 1.8 m up; ``half_turn``: the query faces the other way."""
     from test_recognizer import box_world, scan_at
 
-    world, rng = box_world(), np.random.default_rng(5)
+    world, rng = box_world(), np.random.default_rng(seed)
     pose_a = np.eye(4)
     pose_a[:3, 3] = [0.0, 0.0, 1.8]
     pose_b = np.eye(4)
-    pose_b[:2, :2] = [[-1.0, 0.0], [0.0, -1.0]]  # the other way,
-    pose_b[:3, 3] = [3.0, 6.5, 1.8]  # 7 m off, in the other lane
+    if half_turn:
+        pose_b[:2, :2] = [[-1.0, 0.0], [0.0, -1.0]]
+    pose_b[:3, 3] = [*xyz_b, 1.8]
     query, match = scan_at(world, pose_b, rng), scan_at(world, pose_a, rng)
-    T_gt = np.linalg.inv(pose_a) @ pose_b
+    return query, match, np.linalg.inv(pose_a) @ pose_b
+
+
+def test_start_hypotheses_register_the_other_lane_driving_the_other_way() -> None:
+    query, match, T_gt = _box_world_pair(5, [3.0, 6.5], half_turn=True)  # 7 m off, the other way
     yaw_off = math.atan2(T_gt[1, 0], T_gt[0, 0]) + math.pi  # a signature yaw off by half a turn
     for hypotheses in (False, True):
         verifier = Verifier(start_hypotheses=hypotheses)
@@ -343,14 +350,7 @@ def test_start_hypotheses_register_the_other_lane_driving_the_other_way() -> Non
 
 
 def test_a_registration_beyond_max_translation_is_not_the_same_place() -> None:
-    from test_recognizer import box_world, scan_at
-
-    world, rng = box_world(), np.random.default_rng(6)
-    pose_b = np.eye(4)
-    pose_b[:3, 3] = [6.0, 0.0, 1.8]
-    pose_a = np.eye(4)
-    pose_a[:3, 3] = [0.0, 0.0, 1.8]
-    query, match = scan_at(world, pose_b, rng), scan_at(world, pose_a, rng)
+    query, match, _ = _box_world_pair(6, [6.0, 0.0])
     for limit, accepted in ((0.0, True), (9.0, True), (4.0, False)):
         verifier = Verifier(max_translation=limit)
         verifier.add_cloud(0, match)
@@ -364,15 +364,7 @@ def test_a_registration_beyond_max_translation_is_not_the_same_place() -> None:
 
 
 def test_yaw_search_registers_a_signature_yaw_a_quarter_turn_off() -> None:
-    from test_recognizer import box_world, scan_at
-
-    world, rng = box_world(), np.random.default_rng(8)
-    pose_a = np.eye(4)
-    pose_a[:3, 3] = [0.0, 0.0, 1.8]
-    pose_b = np.eye(4)
-    pose_b[:3, 3] = [2.0, 5.0, 1.8]
-    query, match = scan_at(world, pose_b, rng), scan_at(world, pose_a, rng)
-    T_gt = np.linalg.inv(pose_a) @ pose_b
+    query, match, T_gt = _box_world_pair(8, [2.0, 5.0])
     yaw_off = math.pi / 2  # neither the yaw nor its opposite
     for search in (False, True):
         verifier = Verifier(yaw_search=search)
