@@ -19,6 +19,8 @@ from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
+from mptf_ros.poses import ODOM_TOLERANCE_S
+
 __all__ = [
     "VerificationConfig",
     "RecognizerConfig",
@@ -140,7 +142,7 @@ class RecognizerConfig:
         "nav_msgs/Odometry matched to clouds by stamp (poses for distance keyframes, markers); empty: none",
         node_only=True, check="topic_or_empty",
     )
-    odom_tolerance_s: float = _f(0.1, "seconds; the largest stamp gap between a cloud and its odometry pose",
+    odom_tolerance_s: float = _f(ODOM_TOLERANCE_S, "seconds; the largest stamp gap between a cloud and its odometry pose",
                                  low=0.0, high=10.0)
     lidar_to_base: list[float] = _f(
         [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["PoseBuffer", "pose_from_xyzrpy", "pose_from_xyzquat", "rotation_from_quat", "quat_from_matrix", "invert",
+__all__ = ["ODOM_TOLERANCE_S", "PoseBuffer", "pose_from_xyzrpy", "pose_from_xyzquat", "rotation_from_quat", "quat_from_matrix", "invert",
            "stamp_ns", "pose_of_msg", "interpolate_pose", "interpolate_poses"]
 
 
@@ -138,6 +138,11 @@ def interpolate_poses(times: np.ndarray, poses: np.ndarray, at: np.ndarray, max_
     return out, valid
 
 
+ODOM_TOLERANCE_S = 0.1
+"""The largest stamp gap between a cloud and its odometry pose, by default (the node's
+``odom_tolerance_s``, the bag readers' ``max_gap_s``)."""
+
+
 class PoseBuffer:
     """Odometry poses by stamp; ``lookup(stamp)`` gives the nearest within ``tolerance_s``.
 
@@ -145,7 +150,7 @@ class PoseBuffer:
     long run (oldest dropped).
     """
 
-    def __init__(self, tolerance_s: float = 0.1, max_size: int = 100_000) -> None:
+    def __init__(self, tolerance_s: float = ODOM_TOLERANCE_S, max_size: int = 100_000) -> None:
         if tolerance_s < 0 or max_size < 1:
             raise ValueError("tolerance_s must be >= 0 and max_size >= 1")
         self.tolerance_s = float(tolerance_s)

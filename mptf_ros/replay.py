@@ -1,8 +1,8 @@
 """Offline replay of a bag through the same :class:`PlaceRecognizer` the node runs.
 
-Reads rosbag2 (``.mcap`` and ``.db3``) and ROS 1 bags with ``rosbags`` (no ROS install), picks
-the PointCloud2 topic (the only one, or the one asked for), matches odometry to clouds by
-stamp, feeds the recognizer and writes a results folder:
+Iterates the bag with :class:`~mptf_ros.datasets.rosbag.BagClouds` (the rosbag dataset
+reader's topic rule, poses and stamp matching: rosbag2 ``.mcap`` and ``.db3`` and ROS 1 bags
+through ``rosbags``, no ROS install), feeds the recognizer and writes a results folder:
 
 - ``candidates.csv``: the 14 fields of every candidate (SPEC 6), best first per keyframe;
 - ``summary.json``: counters, timings and, when poses are known, precision and recall of the
@@ -20,7 +20,7 @@ import csv
 import json
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,123 +29,19 @@ import numpy as np
 
 from mptf_ros.config import RecognizerConfig
 from mptf_ros.config_files import render_yaml
-from mptf_ros.datasets.rosbag import POINTCLOUD2, pick_topic
+from mptf_ros.datasets.base import DatasetError
+from mptf_ros.datasets.rosbag import BagClouds
 from mptf_ros.evaluation.loops import evaluate, evaluate_localization, plot_trajectory
 from mptf_ros.loop_candidates import FIELDS, LoopCandidate
-from mptf_ros.pointcloud import Cloud, cloud_from_msg
-from mptf_ros.poses import PoseBuffer, pose_from_xyzrpy, pose_of_msg, stamp_ns
 from mptf_ros.recognizer import Keyframe, PlaceRecognizer
 
-__all__ = ["ReplayError", "BagClouds", "ReplayResult", "replay", "evaluate", "write_results", "CANDIDATES_TOPIC"]
+__all__ = ["ReplayError", "ReplayResult", "replay", "evaluate", "write_results", "CANDIDATES_TOPIC"]
 
-ODOMETRY_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped")
 CANDIDATES_TOPIC = "/mptf/loop_candidates"
 
 
 class ReplayError(ValueError):
     """The bag cannot be replayed as asked (missing file, no or ambiguous cloud topic, ...)."""
-
-
-class BagClouds:
-    """The clouds of one bag with their odometry and ground-truth poses (when asked for).
-
-    ``topic`` None: the bag's only PointCloud2 topic (several: ``ReplayError`` listing them).
-    ``gt_topic`` None: ``/ground_truth`` when the bag has it. Poses are the odometry's
-    (base) poses; ``lidar_to_base`` (x, y, z, roll, pitch, yaw) turns them into LiDAR poses.
-    """
-
-    def __init__(self, path: str | Path, topic: str | None = None, odom_topic: str | None = None,
-                 gt_topic: str | None = None, intensity_field: str | None = "intensity",
-                 tolerance_s: float = 0.1, lidar_to_base: list[float] | None = None) -> None:
-        from rosbags.highlevel import AnyReader, AnyReaderError
-
-        self.path = Path(path)
-        if not self.path.exists():
-            raise ReplayError(f"bag {self.path} not found")
-        self._reader_cls = AnyReader
-        try:
-            with AnyReader([self.path]) as reader:
-                topics = {c.topic: c.msgtype for c in reader.connections}
-                counts: dict[str, int] = {}
-                for c in reader.connections:
-                    counts[c.topic] = counts.get(c.topic, 0) + int(c.msgcount)
-        except (AnyReaderError, OSError, ValueError) as err:
-            raise ReplayError(f"cannot read bag {self.path}: {err}") from err
-        try:
-            topic = pick_topic(topics, POINTCLOUD2, topic, self.path)  # the dataset reader's rule
-        except ValueError as err:
-            raise ReplayError(f"{err} (--topic)") from err
-        if topic is None:
-            raise ReplayError(f"bag {self.path} has no {POINTCLOUD2} topic (topics: {sorted(topics)})")
-        for name, t in (("odometry", odom_topic), ("ground truth", gt_topic)):
-            if t and topics.get(t) not in ODOMETRY_TYPES:
-                raise ReplayError(f"{name} topic {t} is not an Odometry/PoseStamped topic of {self.path} (topics: {sorted(topics)})")
-        if gt_topic is None and topics.get("/ground_truth") in ODOMETRY_TYPES:
-            gt_topic = "/ground_truth"
-        self.topic, self.odom_topic, self.gt_topic = topic, odom_topic or None, gt_topic or None
-        self.count = counts[topic]
-        self.intensity_field = intensity_field
-        self.lidar_to_base = pose_from_xyzrpy(lidar_to_base or [0.0] * 6)
-        self.odom = PoseBuffer(tolerance_s)
-        self.gt = PoseBuffer(tolerance_s)
-        self.bad = 0
-        self.refused_poses = 0
-        self.errors: list[str] = []
-        self._read_poses()
-
-    def __len__(self) -> int:
-        return self.count
-
-    def _read_poses(self) -> None:
-        wanted = {t: buf for t, buf in ((self.odom_topic, self.odom), (self.gt_topic, self.gt)) if t}
-        if not wanted:
-            return
-        with self._reader_cls([self.path]) as reader:
-            conns = [c for c in reader.connections if c.topic in wanted]
-            for conn, _, raw in reader.messages(connections=conns):
-                msg = reader.deserialize(raw, conn.msgtype)
-                try:
-                    pose = pose_of_msg(msg) @ self.lidar_to_base
-                except ValueError:  # a quaternion without a direction (zeros, NaN)
-                    pose = None
-                if pose is None or not np.all(np.isfinite(pose)):
-                    self.refused_poses += 1  # like the node: refused, counted, never a keyframe pose
-                    continue
-                wanted[conn.topic].add(stamp_ns(msg.header) * 1e-9, pose)
-
-    def first_messages(self, n: int = 3) -> list[Any]:
-        """The first ``n`` PointCloud2 messages of the topic, deserialised (for sensor detection;
-        malformed ones are left out)."""
-        out: list[Any] = []
-        with self._reader_cls([self.path]) as reader:
-            conns = [c for c in reader.connections if c.topic == self.topic]
-            for conn, _, raw in reader.messages(connections=conns):
-                msg = reader.deserialize(raw, conn.msgtype)
-                try:
-                    cloud_from_msg(msg, self.intensity_field)
-                except ValueError:
-                    continue
-                out.append(msg)
-                if len(out) == n:
-                    break
-        return out
-
-    def __iter__(self) -> Iterator[tuple[Cloud, np.ndarray | None, np.ndarray | None]]:
-        """``(cloud, odometry LiDAR pose or None, ground-truth LiDAR pose or None)``; malformed
-        clouds are counted in ``bad`` and skipped."""
-        with self._reader_cls([self.path]) as reader:
-            conns = [c for c in reader.connections if c.topic == self.topic]
-            for conn, _, raw in reader.messages(connections=conns):
-                try:
-                    cloud = cloud_from_msg(reader.deserialize(raw, conn.msgtype), self.intensity_field)
-                except ValueError as err:
-                    self.bad += 1
-                    if len(self.errors) < 10:
-                        self.errors.append(str(err))
-                    continue
-                odom = self.odom.lookup(cloud.stamp_s) if self.odom_topic else None
-                gt = self.gt.lookup(cloud.stamp_s) if self.gt_topic else None
-                yield cloud, odom, gt
 
 
 @dataclass
@@ -220,8 +116,11 @@ def replay(
     """
     if rate is not None and not (math.isfinite(rate) and rate > 0):
         raise ReplayError(f"--rate must be a positive number, got {rate}")
-    source = BagClouds(bag, topic, odom_topic or cfg.odom_topic or None, gt_topic, cfg.intensity_field or None,
-                       cfg.odom_tolerance_s, cfg.lidar_to_base)
+    try:
+        source = BagClouds(bag, topic, odom_topic or cfg.odom_topic or None, gt_topic, cfg.intensity_field or None,
+                           cfg.odom_tolerance_s, cfg.lidar_to_base)
+    except DatasetError as err:
+        raise ReplayError(str(err)) from err
     detection = None
     if recognizer is None:
         from mptf_ros.backends import resolve_sensor

@@ -38,10 +38,10 @@ import numpy as np
 
 from mptf_ros.config import RecognizerConfig
 from mptf_ros.loop_candidates import LoopCandidate
-from mptf_ros.pointcloud import Cloud, cloud_from_msg
+from mptf_ros.pointcloud import Cloud
 from mptf_ros.pose_graph import PoseGraph
 from mptf_ros.poses import interpolate_pose, invert, pose_from_xyzrpy
-from mptf_ros.replay import BagClouds
+from mptf_ros.datasets.rosbag import BagClouds
 from mptf_ros.slam_files import voxelise, write_results
 
 __all__ = ["SlamSettings", "SlamResult", "SlamError", "slam", "trajectory_metrics"]
@@ -211,28 +211,19 @@ class SlamResult:
 
 def _scans_with_times(source: BagClouds) -> Iterator[tuple[Cloud, np.ndarray | None, np.ndarray | None]]:
     """``(cloud, per-point times or None, ground-truth pose or None)`` of a bag, malformed clouds
-    counted in ``source.bad`` and skipped.
-
-    Like ``BagClouds.__iter__`` plus the per-point times that deskewing needs; once
-    ``cloud_from_msg`` returns the times with the cloud, this goes (see the README).
-    """
-    from rosbags.highlevel import AnyReader
-
+    counted in ``source.bad`` and skipped (:meth:`BagClouds.messages` plus the per-point times
+    that deskewing needs)."""
     from mptf_ros.odometry import point_times
 
-    with AnyReader([source.path]) as reader:
-        conns = [c for c in reader.connections if c.topic == source.topic]
-        for conn, _, raw in reader.messages(connections=conns):
-            try:
-                msg = reader.deserialize(raw, conn.msgtype)
-                cloud = cloud_from_msg(msg, source.intensity_field)
-                times = point_times(msg, source.intensity_field)
-            except ValueError as err:
-                source.bad += 1
-                if len(source.errors) < 10:
-                    source.errors.append(str(err))
-                continue
-            yield cloud, times, source.gt.lookup(cloud.stamp_s) if source.gt_topic else None
+    for msg, cloud, _, gt in source.messages():
+        try:
+            times = point_times(msg, source.intensity_field)
+        except ValueError as err:
+            source.bad += 1
+            if len(source.errors) < 10:
+                source.errors.append(str(err))
+            continue
+        yield cloud, times, gt
 
 
 def _angle(R: np.ndarray) -> float:

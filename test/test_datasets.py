@@ -391,9 +391,10 @@ def test_real_nclt_scan_loads_as_a_session(tmp_path: Path) -> None:
 # ------------------------------------------------------------------------------------ bags
 
 
-def _write_bag(path: Path, rng: np.random.Generator, storage: str = "mcap", two_cloud_topics: bool = False) -> dict:
+def _write_bag(path: Path, rng: np.random.Generator, storage: str = "mcap", two_cloud_topics: bool = False,
+               zero_quaternion_at: int | None = None) -> dict:
     """A bag with /points (10 Hz) and /odom (20 Hz); ``storage`` mcap | sqlite3 (rosbag2) or
-    ros1 (a ROS 1 .bag)."""
+    ros1 (a ROS 1 .bag); odometry message ``zero_quaternion_at`` with an all-zero quaternion."""
     from rosbags.typesys import Stores, get_typestore
 
     ros1 = storage == "ros1"
@@ -412,11 +413,12 @@ def _write_bag(path: Path, rng: np.random.Generator, storage: str = "mcap", two_
         return PointCloud2(header=header(ns, "lidar"), height=1, width=len(pts), fields=fields, is_bigendian=False,
                            point_step=16, row_step=16 * len(pts), data=data, is_dense=True)
 
-    def odom_msg(ns: int, x: float, yaw: float):
+    def odom_msg(ns: int, x: float, yaw: float, broken: bool = False):
         G = T
+        qz, qw = (0.0, 0.0) if broken else (math.sin(yaw / 2), math.cos(yaw / 2))
         pose = G["geometry_msgs/msg/Pose"](
             position=G["geometry_msgs/msg/Point"](x=x, y=1.0, z=0.5),
-            orientation=G["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)))
+            orientation=G["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=qz, w=qw))
         twist = G["geometry_msgs/msg/Twist"](linear=G["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0),
                                              angular=G["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0))
         return T["nav_msgs/msg/Odometry"](
@@ -441,7 +443,7 @@ def _write_bag(path: Path, rng: np.random.Generator, storage: str = "mcap", two_
         o_conn = writer.add_connection("/odom", T["nav_msgs/msg/Odometry"].__msgtype__, typestore=ts)
         for k in range(12):  # odometry at 20 Hz, the first 0.5 s only from k = 0
             ns = t0 + k * 50_000_000
-            writer.write(o_conn, ns, serialize(odom_msg(ns, 0.2 * k, 0.1 * k), o_conn.msgtype))
+            writer.write(o_conn, ns, serialize(odom_msg(ns, 0.2 * k, 0.1 * k, k == zero_quaternion_at), o_conn.msgtype))
             odom.append((ns, 0.2 * k, 0.1 * k))
         for k in range(7):  # clouds at 10 Hz, 10 ms after an odometry message; the last has none near
             ns = t0 + k * 100_000_000 + 10_000_000
@@ -479,6 +481,29 @@ def test_rosbag_sequence_from_written_bag(tmp_path: Path, rng: np.random.Generat
     np.testing.assert_array_equal(clone[2].xyz, seq[2].xyz)
     cached = load_rosbag_sequence(bag, sensor="kitti", max_gap_s=0.02, in_memory=True)
     np.testing.assert_array_equal(cached[3].xyz, seq[3].xyz)
+
+
+def test_replay_stream_and_dataset_reader_read_one_bag_alike(tmp_path: Path, rng: np.random.Generator) -> None:
+    """``BagClouds`` (replay, slam, live bench) and ``load_rosbag_sequence`` (training,
+    evaluation) share the reader, the topic rule, the pose reading and the stamp rule: the
+    same clouds get the same LiDAR poses, and an odometry message with a zero quaternion is
+    refused and counted by both (the dataset reader used to stop on it)."""
+    from mptf_ros.datasets.rosbag import BagClouds
+
+    bag = tmp_path / "drive"
+    _write_bag(bag, rng, zero_quaternion_at=4)
+    mount = (0.5, 0.0, 1.2, 0.0, 0.0, math.pi / 2)
+    seq = load_rosbag_sequence(bag, sensor="kitti", lidar_to_base=mount, max_gap_s=0.02)
+    stream = BagClouds(bag, odom_topic="/odom", tolerance_s=0.02, lidar_to_base=mount)
+    assert seq.meta["refused_poses"] == 1 and stream.refused_poses == 1
+    streamed = [(cloud, odom) for cloud, odom, _ in stream if odom is not None]
+    assert len(streamed) == len(seq) == 5  # the cloud beside the refused pose and the last have none near
+    for i, (cloud, odom) in enumerate(streamed):
+        assert cloud.stamp_ns * 1e-9 == pytest.approx(seq.stamps_s[i])
+        np.testing.assert_array_equal(odom, seq.poses[i])
+        np.testing.assert_array_equal(cloud.xyz, seq[i].xyz)
+    with pytest.raises(DatasetError, match="not found"):
+        BagClouds(tmp_path / "nope")
 
 
 def test_rosbag_topic_choice_and_errors(tmp_path: Path, rng: np.random.Generator) -> None:

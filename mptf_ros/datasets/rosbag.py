@@ -9,8 +9,14 @@ with the ROS 2 Jazzy type store.
   topic; a bag without one is refused (training and evaluation need poses), naming the
   topics it has.
 - Each cloud gets the odometry message nearest its header stamp; clouds with no odometry
-  within ``max_gap_s`` are dropped (counted in ``meta["dropped_clouds"]``). The LiDAR pose is
-  ``T_odom_child @ lidar_to_base`` (the sensor mounting: x, y, z, roll, pitch, yaw or 4x4).
+  within ``max_gap_s`` (the node's ``odom_tolerance_s`` by default) are dropped (counted in
+  ``meta["dropped_clouds"]``). The LiDAR pose is ``T_odom_child @ lidar_to_base`` (the
+  sensor mounting: x, y, z, roll, pitch, yaw or 4x4); odometry messages with a quaternion
+  without a direction are refused and counted (``meta["refused_poses"]``), as the node does.
+
+:class:`BagClouds` streams the same bag in order for ``mptf replay``, ``mptf slam`` and the
+live bench: the same reader, topic rule, pose reading and stamp matching, with odometry
+optional and the ground truth beside it.
 - ``load(i)`` reads the i-th kept cloud lazily (one bag seek, decoded with
   :func:`~mptf_ros.pointcloud.cloud_from_msg`); ``in_memory=True`` keeps the serialized clouds
   in memory instead, for small bags read many times.
@@ -20,7 +26,7 @@ from __future__ import annotations
 
 import os
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +34,7 @@ import numpy as np
 
 from mptf_ros.datasets.base import DatasetError, Sequence
 from mptf_ros.pointcloud import Cloud, cloud_from_msg
-from mptf_ros.poses import pose_from_xyzquat, pose_from_xyzrpy, stamp_ns
+from mptf_ros.poses import ODOM_TOLERANCE_S, PoseBuffer, pose_from_xyzrpy, pose_of_msg, stamp_ns
 from mptf_ros.projection import SensorConfig
 
 __all__ = [
@@ -37,15 +43,19 @@ __all__ = [
     "BAG_SUFFIXES",
     "is_bag",
     "find_bags",
-    "pose_matrix",
+    "ODOMETRY_TYPES",
+    "BagClouds",
     "mounting_matrix",
     "pick_topic",
     "match_stamps",
+    "open_bag",
+    "read_pose_track",
     "load_rosbag_sequence",
 ]
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 ODOMETRY = "nav_msgs/msg/Odometry"
+ODOMETRY_TYPES = (ODOMETRY, "geometry_msgs/msg/PoseStamped")
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
 
 
@@ -71,17 +81,6 @@ def find_bags(root: str | Path) -> list[Path]:
     if not bags:
         raise DatasetError(f"{root}: no rosbag2 folder (metadata.yaml) or .bag/.mcap/.db3 file")
     return bags
-
-
-def pose_matrix(position: Any, orientation: Any) -> np.ndarray:
-    """4x4 of a geometry_msgs Point and Quaternion (x, y, z, w)."""
-    q = (orientation.x, orientation.y, orientation.z, orientation.w)
-    if not np.isfinite(q).all():
-        raise ValueError(f"invalid odometry quaternion {list(q)}")
-    try:
-        return pose_from_xyzquat(position.x, position.y, position.z, *q)
-    except ValueError as err:
-        raise ValueError(f"invalid odometry quaternion {list(q)}") from err
 
 
 def mounting_matrix(lidar_to_base: Any) -> np.ndarray:
@@ -133,11 +132,34 @@ def _stamp_ns(msg: Any, fallback: int) -> int:
     return ns if ns > 0 else int(fallback)
 
 
-def _reader(path: Path) -> Any:
+def open_bag(path: Path) -> Any:
+    """A ``rosbags`` AnyReader of the bag (a context manager), the ROS 2 Jazzy type store for
+    messages without embedded definitions."""
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
-    return AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY))
+    return AnyReader([Path(path)], default_typestore=get_typestore(Stores.ROS2_JAZZY))
+
+
+def read_pose_track(reader: Any, topic: str, mount: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """The LiDAR poses ``T @ mount`` of an Odometry or PoseStamped topic, sorted by header
+    stamp: ``(stamps_ns, poses (N, 4, 4), refused)``. A pose whose quaternion has no direction
+    or that is not finite is refused and counted, never used."""
+    stamps, poses, refused = [], [], 0
+    for conn, log_ns, raw in reader.messages(connections=[c for c in reader.connections if c.topic == topic]):
+        msg = reader.deserialize(raw, conn.msgtype)
+        try:
+            pose = pose_of_msg(msg) @ mount
+        except ValueError:  # a quaternion without a direction (zeros, NaN)
+            pose = None
+        if pose is None or not np.all(np.isfinite(pose)):
+            refused += 1
+            continue
+        stamps.append(_stamp_ns(msg, log_ns))
+        poses.append(pose)
+    order = np.argsort(np.asarray(stamps, dtype=np.int64), kind="stable")
+    return (np.asarray(stamps, dtype=np.int64)[order],
+            np.stack(poses)[order] if poses else np.zeros((0, 4, 4)), refused)
 
 
 class _BagClouds:
@@ -154,7 +176,7 @@ class _BagClouds:
 
     def _open(self) -> Any:
         if self._reader is None or self._pid != os.getpid():
-            reader = _reader(self.path)
+            reader = open_bag(self.path)
             reader.open()
             self._reader, self._pid = reader, os.getpid()
         return self._reader
@@ -193,7 +215,7 @@ def load_rosbag_sequence(
     cloud_topic: str | None = None,
     odom_topic: str | None = None,
     lidar_to_base: Any = None,
-    max_gap_s: float = 0.05,
+    max_gap_s: float = ODOM_TOLERANCE_S,
     intensity_field: str | None = "intensity",
     in_memory: bool = False,
 ) -> Sequence:
@@ -208,7 +230,7 @@ def load_rosbag_sequence(
     cfg = _sensor(path, sensor)
     mount = mounting_matrix(lidar_to_base)
     try:
-        with _reader(path) as reader:
+        with open_bag(path) as reader:
             topics = {c.topic: c.msgtype for c in reader.connections}
             ctopic = pick_topic(topics, POINTCLOUD2, cloud_topic, path)
             if ctopic is None:
@@ -219,11 +241,7 @@ def load_rosbag_sequence(
                     f"{path}: no {ODOMETRY} topic, and training/evaluation need a pose for every cloud; "
                     f"topics: {_listing(topics)}"
                 )
-            odom_ns, odom_T = [], []
-            for conn, log_ns, raw in reader.messages(connections=[c for c in reader.connections if c.topic == otopic]):
-                msg = reader.deserialize(raw, conn.msgtype)
-                odom_ns.append(_stamp_ns(msg, log_ns))
-                odom_T.append(pose_matrix(msg.pose.pose.position, msg.pose.pose.orientation))
+            o_ns, o_T, refused = read_pose_track(reader, otopic, mount)
             cloud_ns, cloud_log, raws = [], [], []
             for conn, log_ns, raw in reader.messages(connections=[c for c in reader.connections if c.topic == ctopic]):
                 msg = reader.deserialize(raw, conn.msgtype)
@@ -237,12 +255,9 @@ def load_rosbag_sequence(
         raise
     if not cloud_ns:
         raise DatasetError(f"{path}: topic {ctopic} has no messages")
-    if not odom_ns:
-        raise DatasetError(f"{path}: topic {otopic} has no messages")
+    if not len(o_ns):
+        raise DatasetError(f"{path}: topic {otopic} has no usable messages ({refused} refused)")
 
-    order = np.argsort(np.asarray(odom_ns, dtype=np.int64), kind="stable")
-    o_ns = np.asarray(odom_ns, dtype=np.int64)[order]
-    o_T = np.stack(odom_T)[order]
     c_ns = np.asarray(cloud_ns, dtype=np.int64)
     c_log = np.asarray(cloud_log, dtype=np.int64)
     rank = np.zeros(len(c_log), dtype=np.int64)
@@ -265,13 +280,14 @@ def load_rosbag_sequence(
         "cloud_topic": ctopic,
         "odom_topic": otopic,
         "dropped_clouds": int((~ok).sum()),
+        "refused_poses": refused,
         "stamps_ns": c_ns[keep],
         "lidar_to_base": mount,
     }
     return Sequence(
         name=path.stem if path.is_file() else path.name,
         sensor=cfg,
-        poses=o_T[pick[keep]] @ mount[None],
+        poses=o_T[pick[keep]],
         stamps_s=c_ns[keep] * 1e-9,
         load=load,
         meta=meta,
@@ -290,3 +306,103 @@ def _sensor(path: Path, sensor: SensorConfig | str | None) -> SensorConfig:
 
             return read_sensor_yaml(cand)
     raise DatasetError(f"{path}: which sensor recorded it? pass sensor= (a preset: nuscenes, kitti, nclt) or a SensorConfig")
+
+
+class BagClouds:
+    """The clouds of one bag in order, with their odometry and ground-truth LiDAR poses (when
+    asked for): what ``mptf replay``, ``mptf slam`` and the live bench iterate.
+
+    ``topic`` None: the bag's only PointCloud2 topic (several: ``DatasetError`` listing them).
+    ``odom_topic`` None: no odometry. ``gt_topic`` None: ``/ground_truth`` when the bag has it.
+    Poses are looked up by the cloud's stamp within ``tolerance_s`` (the node's rule,
+    :class:`~mptf_ros.poses.PoseBuffer`); ``lidar_to_base`` (x, y, z, roll, pitch, yaw or 4x4)
+    turns the odometry's base poses into LiDAR poses. Refused poses are counted in
+    ``refused_poses``; malformed clouds in ``bad`` (the first ten messages in ``errors``).
+    """
+
+    def __init__(self, path: str | Path, topic: str | None = None, odom_topic: str | None = None,
+                 gt_topic: str | None = None, intensity_field: str | None = "intensity",
+                 tolerance_s: float = ODOM_TOLERANCE_S, lidar_to_base: Any = None) -> None:
+        self.path = Path(path)
+        if not self.path.exists():
+            raise DatasetError(f"bag {self.path} not found")
+        try:
+            with open_bag(self.path) as reader:
+                topics = {c.topic: c.msgtype for c in reader.connections}
+                counts: dict[str, int] = {}
+                for c in reader.connections:
+                    counts[c.topic] = counts.get(c.topic, 0) + int(c.msgcount)
+        except Exception as err:  # rosbags' own reader errors, unreadable files
+            if type(err).__module__.startswith("rosbags") or isinstance(err, (OSError, ValueError)):
+                raise DatasetError(f"cannot read bag {self.path}: {err}") from err
+            raise
+        try:
+            topic = pick_topic(topics, POINTCLOUD2, topic, self.path)
+        except ValueError as err:
+            raise DatasetError(f"{err} (--topic)") from err
+        if topic is None:
+            raise DatasetError(f"bag {self.path} has no {POINTCLOUD2} topic (topics: {sorted(topics)})")
+        for name, t in (("odometry", odom_topic), ("ground truth", gt_topic)):
+            if t and topics.get(t) not in ODOMETRY_TYPES:
+                raise DatasetError(f"{name} topic {t} is not an Odometry/PoseStamped topic of {self.path} (topics: {sorted(topics)})")
+        if gt_topic is None and topics.get("/ground_truth") in ODOMETRY_TYPES:
+            gt_topic = "/ground_truth"
+        self.topic, self.odom_topic, self.gt_topic = topic, odom_topic or None, gt_topic or None
+        self.count = counts[topic]
+        self.intensity_field = intensity_field
+        self.lidar_to_base = mounting_matrix(lidar_to_base)
+        self.odom = PoseBuffer(tolerance_s)
+        self.gt = PoseBuffer(tolerance_s)
+        self.bad = 0
+        self.refused_poses = 0
+        self.errors: list[str] = []
+        with open_bag(self.path) as reader:
+            for t, buf in ((self.odom_topic, self.odom), (self.gt_topic, self.gt)):
+                if t:
+                    stamps, poses, refused = read_pose_track(reader, t, self.lidar_to_base)
+                    self.refused_poses += refused
+                    for ns, pose in zip(stamps.tolist(), poses):
+                        buf.add(ns * 1e-9, pose)
+
+    def __len__(self) -> int:
+        return self.count
+
+    def messages(self) -> Iterator[tuple[Any, Cloud, np.ndarray | None, np.ndarray | None]]:
+        """``(message, cloud, odometry LiDAR pose or None, ground-truth LiDAR pose or None)``
+        in bag order; malformed clouds are counted in ``bad`` and skipped."""
+        with open_bag(self.path) as reader:
+            conns = [c for c in reader.connections if c.topic == self.topic]
+            for conn, _, raw in reader.messages(connections=conns):
+                try:
+                    msg = reader.deserialize(raw, conn.msgtype)
+                    cloud = cloud_from_msg(msg, self.intensity_field)
+                except ValueError as err:
+                    self.bad += 1
+                    if len(self.errors) < 10:
+                        self.errors.append(str(err))
+                    continue
+                odom = self.odom.lookup(cloud.stamp_s) if self.odom_topic else None
+                gt = self.gt.lookup(cloud.stamp_s) if self.gt_topic else None
+                yield msg, cloud, odom, gt
+
+    def __iter__(self) -> Iterator[tuple[Cloud, np.ndarray | None, np.ndarray | None]]:
+        """``(cloud, odometry LiDAR pose or None, ground-truth LiDAR pose or None)``."""
+        for _, cloud, odom, gt in self.messages():
+            yield cloud, odom, gt
+
+    def first_messages(self, n: int = 3) -> list[Any]:
+        """The first ``n`` well-formed PointCloud2 messages of the topic (for sensor detection;
+        nothing counted)."""
+        out: list[Any] = []
+        with open_bag(self.path) as reader:
+            conns = [c for c in reader.connections if c.topic == self.topic]
+            for conn, _, raw in reader.messages(connections=conns):
+                msg = reader.deserialize(raw, conn.msgtype)
+                try:
+                    cloud_from_msg(msg, self.intensity_field)
+                except ValueError:
+                    continue
+                out.append(msg)
+                if len(out) == n:
+                    break
+        return out

@@ -208,7 +208,7 @@ def open_route_drive(path: str | Path, intensity_field: str | None = "intensity"
                 yield seq[i], None, seq.poses[i]
 
         return RouteDrive(p, session_frames, len(seq), _sensor_name(p))
-    from mptf_ros.replay import BagClouds
+    from mptf_ros.datasets.rosbag import BagClouds
 
     source = BagClouds(p, odom_topic=odom_topic, gt_topic=gt_topic, intensity_field=intensity_field)
     if source.gt_topic is None:

@@ -26,7 +26,8 @@ import numpy as np
 
 from mptf_ros.config import RecognizerConfig, flatten
 from mptf_ros.loop_candidates import LoopCandidate
-from mptf_ros.replay import BagClouds, evaluate
+from mptf_ros.datasets.rosbag import BagClouds
+from mptf_ros.replay import evaluate
 
 __all__ = ["run_live_bench"]
 
