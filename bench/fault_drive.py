@@ -51,7 +51,7 @@ def write_fault_drive(src: Path, dst: Path, every: int, topic: str = "/points", 
                     buf = np.zeros((len(xyz), 4), "<f4")
                     buf[:, :3] = xyz
                     F = store.types["sensor_msgs/msg/PointField"]
-                    fields = [F(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate("x y z intensity".split())]
+                    fields = [F(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate(["x", "y", "z", "intensity"])]
                     out = store.types["sensor_msgs/msg/PointCloud2"](
                         header=msg.header, height=1, width=len(xyz), fields=fields, is_bigendian=False, point_step=16,
                         row_step=16 * len(xyz), data=buf.reshape(-1).view(np.uint8), is_dense=True)

@@ -317,10 +317,10 @@ def _check_value(name: str, value: Any, default: Any, meta: Any) -> Any:
             raise ValueError(f"{name} must lie in [{low:g}, {high:g}], got {value:g}")
     if choices is not None and value not in choices:
         raise ValueError(f"{name} must be one of {', '.join(choices)}; got {value!r}")
-    if check in ("topic", "topic_or_empty") and not (check == "topic_or_empty" and value == ""):
-        if not _TOPIC_RE.match(value):
-            raise ValueError(f"{name} {value!r} is not a valid ROS topic name (letters, digits, _ and single /, "
-                             "no token starting with a digit)")
+    if (check in ("topic", "topic_or_empty") and not (check == "topic_or_empty" and value == "")
+            and not _TOPIC_RE.match(value)):
+        raise ValueError(f"{name} {value!r} is not a valid ROS topic name (letters, digits, _ and single /, "
+                         "no token starting with a digit)")
     if check == "device" and value not in ("auto", "cpu", "cuda") and not re.fullmatch(r"cuda:\d+", value):
         raise ValueError(f"{name} must be auto, cpu or cuda[:N], got {value!r}")
     if check == "pose6" and (len(value) != 6 or not all(math.isfinite(v) for v in value)):

@@ -165,7 +165,7 @@ def test_pose_graph_kernels_are_the_graphs_but_gnc() -> None:
     from mptf_ros.config import POSE_GRAPH_KERNELS
     from mptf_ros.pose_graph import ROBUST_KERNELS
 
-    assert POSE_GRAPH_KERNELS == tuple(k for k in ROBUST_KERNELS if k != "gnc")
+    assert tuple(k for k in ROBUST_KERNELS if k != "gnc") == POSE_GRAPH_KERNELS
 
 
 def test_the_pose_graph_yaml_loads_as_the_defaults() -> None:
@@ -200,4 +200,4 @@ def test_the_schema_knows_every_sensor_preset() -> None:
     from mptf_ros.config import SENSORS
     from mptf_ros.projection import SENSOR_PRESETS
 
-    assert SENSORS == ("auto", *SENSOR_PRESETS)
+    assert ("auto", *SENSOR_PRESETS) == SENSORS

@@ -254,7 +254,7 @@ def test_nuscenes_tables_reader_and_lcpr_protocol(tmp_path: Path, rng: np.random
     assert seq.name == "nuscenes-bs" and len(seq) == len(bs) == 12
     assert seq.sensor == SensorConfig.nuscenes()
     assert list(seq.meta["scene"][:7]) == ["scene-0001"] * 6 + ["scene-0003"]
-    for i, (_, _, t_us, trans, yaw, pts) in enumerate(bs):
+    for i, (_, _, t_us, trans, yaw, _pts) in enumerate(bs):
         r_ego = _yaw(math.degrees(yaw))
         np.testing.assert_allclose(seq.poses[i, :3, :3], r_ego @ _yaw(90.0), atol=1e-9)
         np.testing.assert_allclose(seq.poses[i, :3, 3], trans + r_ego @ [0.9, 0.0, 1.8], atol=1e-9)

@@ -190,7 +190,6 @@ def test_cuda_backend_runs_the_device_pipeline(model_path, precision):
 def test_cuda_out_of_memory_is_one_device_error():
     from mptf_ros.model.device import _device_errors
 
-    with pytest.raises(DeviceError, match="OutOfMemoryError") as info:
-        with _device_errors("allocation"):
-            torch.empty(1 << 48, dtype=torch.uint8, device="cuda")  # 256 TiB
+    with pytest.raises(DeviceError, match="OutOfMemoryError") as info, _device_errors("allocation"):
+        torch.empty(1 << 48, dtype=torch.uint8, device="cuda")  # 256 TiB
     assert "\n" not in str(info.value)

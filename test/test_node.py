@@ -350,7 +350,7 @@ def test_fault_injection_counts_every_bad_input_exactly(ros_env: dict[str, str],
     rec = PlaceRecognizer.from_config(RecognizerConfig(**{k: v for k, v in params.items()
                                                           if k not in ("diagnostics_period_s",)}))
     in_turn = []
-    for cloud, msg, pose, nan_odom in feed:
+    for cloud, _msg, pose, nan_odom in feed:
         if cloud is not None:
             in_turn += rec.process(cloud, None if nan_odom else pose)
     assert len(live) > 10 and any(c.has_pose for c in live)
@@ -422,7 +422,7 @@ def test_live_node_keeps_up_with_the_shipped_model(ros_env: dict[str, str], tmp_
     if not shipped_model_path().is_file():
         pytest.skip("the shipped model is not in this checkout")
     bag = tmp_path / "drive"
-    write_rosbag(bag, demo_frames(200), SensorConfig.nuscenes())  # 0.5 s apart: rate 5 is 10 Hz
+    write_rosbag(bag, demo_frames(160), SensorConfig.nuscenes())  # 0.5 s apart: rate 5 is 10 Hz; revisits from ~110
     cfg = RecognizerConfig()  # the defaults a user runs (one torch thread beside the GICP worker here)
     offline = replay(bag, cfg, progress=False).summary["evaluation"]
     live = run_live_bench(bag, cfg, rate=5.0, echo=lambda line: None)

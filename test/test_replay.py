@@ -42,7 +42,7 @@ def cloud_msg(T, cloud: Cloud, ros1: bool, malformed: bool = False):  # noqa: AN
     if malformed:
         data = data[:-5]  # data length not matching width * point_step
     F = T["sensor_msgs/msg/PointField"]
-    fields = [F(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate("x y z intensity".split())]
+    fields = [F(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate(["x", "y", "z", "intensity"])]
     return T["sensor_msgs/msg/PointCloud2"](
         header=_header(T, cloud.stamp_ns, "lidar", ros1), height=1, width=len(cloud), fields=fields,
         is_bigendian=False, point_step=16, row_step=16 * len(cloud), data=data, is_dense=True)
@@ -356,6 +356,10 @@ def test_localisation_in_a_saved_map_is_verified_and_graded(drive, tmp_path: Pat
     # a damaged cloud file is never used: that keyframe's candidates go out unverified
     victim = int(result.candidates[0].match_id)
     (tmp_path / "town.mptfdb.clouds" / f"keyframe_{victim}.npy").write_bytes(b"broken")
-    again = replay(day2, cfg.replace(mode="localization"), progress=False, map_bag=day1)
+    asked = {c.query_stamp for c in result.candidates if int(c.match_id) == victim}
+    picked = [i for i, c in enumerate(later) if round(c.stamp_s, 6) in {round(t, 6) for t in asked}]
+    assert picked
+    day2_victims = write_bag(tmp_path / "day2_victims", [later[i] for i in picked], [poses[lap + i] for i in picked])
+    again = replay(day2_victims, cfg.replace(mode="localization"), progress=False, map_bag=day1)
     hit = [c for c in again.candidates if int(c.match_id) == victim]
     assert hit and not any(c.has_pose for c in hit) and again.summary["unverified"] >= len(hit)

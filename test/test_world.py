@@ -88,7 +88,7 @@ def test_kitti_writer_reads_back(town: Town, tmp_path: Path) -> None:
         c = load_scan(p, "kitti")
         np.testing.assert_array_equal(c.xyz, f.xyz)
         np.testing.assert_array_equal(c.intensity, f.intensity)
-        assert 0.0 <= c.intensity.min() and c.intensity.max() <= 1.0
+        assert c.intensity.min() >= 0.0 and c.intensity.max() <= 1.0
     poses = read_kitti_poses(out / "poses.txt")
     np.testing.assert_allclose(poses, np.stack([f.pose for f in frames]), atol=1e-6)
     times = np.loadtxt(out / "times.txt")
@@ -147,7 +147,7 @@ def test_frames_spaced_like_a_real_drive(town: Town) -> None:
         poses, times = drive(town, sensor, frames=400)
         np.testing.assert_allclose(np.diff(times), 1.0 / rate)
         v = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) * rate
-        assert 3.0 < v.min() and v.max() < 12.5 and 6.0 < v.mean() < 11.0
+        assert v.min() > 3.0 and v.max() < 12.5 and 6.0 < v.mean() < 11.0
         # the LiDAR rides at its mount height over the ground, z up
         ground = town.ground_height(poses[:, 0, 3], poses[:, 1, 3])
         np.testing.assert_allclose(poses[:, 2, 3] - ground, LidarModel.preset(sensor).mount_height, atol=1e-9)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -20,7 +19,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     bench.command("live")(bench_live_cmd)
 
 
-def _config(config: Optional[Path], descriptor: Optional[str], model: Optional[Path], sensor: Optional[str]):  # noqa: ANN202
+def _config(config: Path | None, descriptor: str | None, model: Path | None, sensor: str | None):  # noqa: ANN202
     from mptf_ros.config import load_config
 
     overrides = {}
@@ -36,18 +35,18 @@ def _config(config: Optional[Path], descriptor: Optional[str], model: Optional[P
 def replay_cmd(
     bag: Path = typer.Argument(..., help="rosbag2 folder or file (.mcap, .db3) or ROS 1 .bag"),
     out: Path = typer.Option(Path("replay_out"), "--out", help="results folder (created)"),
-    model: Optional[Path] = typer.Option(None, "--model", help="TorchScript MPTF model (implies --descriptor mptf)"),
-    descriptor: Optional[str] = typer.Option(None, "--descriptor", help="mptf | scan_context (default: the config's)"),
-    topic: Optional[str] = typer.Option(None, "--topic", help="PointCloud2 topic (default: the bag's only one)"),
-    odom_topic: Optional[str] = typer.Option(None, "--odom-topic", help="nav_msgs/Odometry topic for poses"),
-    gt_topic: Optional[str] = typer.Option(None, "--gt-topic", help="ground-truth Odometry topic (default: /ground_truth if present)"),
-    config: Optional[Path] = typer.Option(None, "--config", help="YAML config (config/place_recognizer.yaml or a results config.yaml)"),
-    sensor: Optional[str] = typer.Option(None, "--sensor", help="sensor preset: nuscenes | kitti | nclt"),
+    model: Path | None = typer.Option(None, "--model", help="TorchScript MPTF model (implies --descriptor mptf)"),
+    descriptor: str | None = typer.Option(None, "--descriptor", help="mptf | scan_context (default: the config's)"),
+    topic: str | None = typer.Option(None, "--topic", help="PointCloud2 topic (default: the bag's only one)"),
+    odom_topic: str | None = typer.Option(None, "--odom-topic", help="nav_msgs/Odometry topic for poses"),
+    gt_topic: str | None = typer.Option(None, "--gt-topic", help="ground-truth Odometry topic (default: /ground_truth if present)"),
+    config: Path | None = typer.Option(None, "--config", help="YAML config (config/place_recognizer.yaml or a results config.yaml)"),
+    sensor: str | None = typer.Option(None, "--sensor", help="sensor preset: nuscenes | kitti | nclt"),
     output_bag: bool = typer.Option(False, "--output-bag", help="also write OUT/candidates_bag with /mptf/loop_candidates"),
     radius: float = typer.Option(9.0, "--radius", help="metres: a top-1 match this close to the query is a true loop"),
-    map_bag: Optional[Path] = typer.Option(None, "--map-bag", help="localization mode: the bag the map was made from; "
+    map_bag: Path | None = typer.Option(None, "--map-bag", help="localization mode: the bag the map was made from; "
                                            "its ground truth grades the matches (precision, recall, pose error)"),
-    rate: Optional[float] = typer.Option(None, "--rate", help="hand the clouds over at this multiple of the bag's pace "
+    rate: float | None = typer.Option(None, "--rate", help="hand the clouds over at this multiple of the bag's pace "
                                          "through the node's live pipeline (drops, latency); default: every cloud in turn"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
 ) -> None:
@@ -80,7 +79,7 @@ def replay_cmd(
 def demo_cmd(
     out: Path = typer.Option(Path("demo_out"), "--out", help="folder for the demo bag (cached) and the results"),
     frames: int = typer.Option(DEMO_FRAMES, "--frames", help="frames of the synthetic drive"),
-    descriptor: Optional[str] = typer.Option(None, "--descriptor", help="mptf | scan_context (default: mptf when the shipped model exists)"),
+    descriptor: str | None = typer.Option(None, "--descriptor", help="mptf | scan_context (default: mptf when the shipped model exists)"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show progress bars"),
 ) -> None:
     """Build a synthetic demo bag (cached in OUT/demo_bag), replay it with the shipped model
@@ -154,7 +153,7 @@ def bench_pipeline_cmd(
     keyframes: int = typer.Option(60, "--keyframes", help="keyframes timed per back end"),
     database: int = typer.Option(2000, "--database", help="entries in the database before timing"),
     descriptors: str = typer.Option("scan_context,mptf", "--descriptors", help="comma-separated back ends"),
-    model: Optional[Path] = typer.Option(None, "--model", help="TorchScript model (default: the paper config, untrained, exported to a temp file)"),
+    model: Path | None = typer.Option(None, "--model", help="TorchScript model (default: the paper config, untrained, exported to a temp file)"),
     device: str = typer.Option("cpu", "--device", help="torch device for mptf: cpu (numpy views) | cuda[:N] (the device pipeline: torch views, network, descriptor back)"),
     icp: bool = typer.Option(False, "--icp/--no-icp", help="include GICP verification of candidates"),
     network: str = typer.Option("paper", "--network", help="size of the untrained mptf network timed without --model: paper | shipped | small"),
@@ -183,13 +182,13 @@ def bench_pipeline_cmd(
 def bench_live_cmd(
     bag: Path = typer.Argument(..., help="rosbag2 folder or file with /ground_truth (e.g. from mptf simulate --format rosbag)"),
     rate: float = typer.Option(1.0, "--rate", help="multiple of the bag's pace the clouds are played at"),
-    model: Optional[Path] = typer.Option(None, "--model", help="TorchScript MPTF model (implies --descriptor mptf)"),
-    descriptor: Optional[str] = typer.Option(None, "--descriptor", help="mptf | scan_context (default: the config's)"),
-    config: Optional[Path] = typer.Option(None, "--config", help="YAML config of the node"),
-    sensor: Optional[str] = typer.Option(None, "--sensor", help="sensor preset"),
-    out: Optional[Path] = typer.Option(None, "--out", help="folder for live_summary.json and node.log"),
+    model: Path | None = typer.Option(None, "--model", help="TorchScript MPTF model (implies --descriptor mptf)"),
+    descriptor: str | None = typer.Option(None, "--descriptor", help="mptf | scan_context (default: the config's)"),
+    config: Path | None = typer.Option(None, "--config", help="YAML config of the node"),
+    sensor: str | None = typer.Option(None, "--sensor", help="sensor preset"),
+    out: Path | None = typer.Option(None, "--out", help="folder for live_summary.json and node.log"),
     radius: float = typer.Option(9.0, "--radius", help="metres: a top-1 match this close to the query is a true loop"),
-    map_bag: Optional[Path] = typer.Option(None, "--map-bag", help="localisation: the bag the config's database_path "
+    map_bag: Path | None = typer.Option(None, "--map-bag", help="localisation: the bag the config's database_path "
                                            "was mapped from (mode: localization), graded against both ground truths"),
 ) -> None:
     """Start the place_recognizer node, play the bag's clouds to it at --rate over DDS, and

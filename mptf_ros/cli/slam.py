@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -19,13 +18,13 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 def slam_cmd(
     bags: list[Path] = typer.Argument(..., help="rosbag2 folders or files (.mcap, .db3) or ROS 1 .bag; several: sessions mapped into one graph"),
     out: Path = typer.Option(Path("slam_out"), "--out", help="results folder (created)"),
-    odom_topic: Optional[str] = typer.Option(None, "--odom-topic", help="nav_msgs/Odometry topic; default: KISS-ICP odometry on the clouds"),
-    topic: Optional[str] = typer.Option(None, "--topic", help="PointCloud2 topic (default: the bag's only one)"),
-    gt_topic: Optional[str] = typer.Option(None, "--gt-topic", help="ground-truth Odometry topic (default: /ground_truth if present)"),
-    model: Optional[Path] = typer.Option(None, "--model", help="TorchScript MPTF model (implies --descriptor mptf)"),
-    descriptor: Optional[str] = typer.Option(None, "--descriptor", help="mptf | scan_context (default: the config's)"),
-    config: Optional[Path] = typer.Option(None, "--config", help="recognizer YAML config (config/place_recognizer.yaml or a results config.yaml)"),
-    sensor: Optional[str] = typer.Option(None, "--sensor", help="sensor preset: nuscenes | kitti | nclt"),
+    odom_topic: str | None = typer.Option(None, "--odom-topic", help="nav_msgs/Odometry topic; default: KISS-ICP odometry on the clouds"),
+    topic: str | None = typer.Option(None, "--topic", help="PointCloud2 topic (default: the bag's only one)"),
+    gt_topic: str | None = typer.Option(None, "--gt-topic", help="ground-truth Odometry topic (default: /ground_truth if present)"),
+    model: Path | None = typer.Option(None, "--model", help="TorchScript MPTF model (implies --descriptor mptf)"),
+    descriptor: str | None = typer.Option(None, "--descriptor", help="mptf | scan_context (default: the config's)"),
+    config: Path | None = typer.Option(None, "--config", help="recognizer YAML config (config/place_recognizer.yaml or a results config.yaml)"),
+    sensor: str | None = typer.Option(None, "--sensor", help="sensor preset: nuscenes | kitti | nclt"),
     keyframe_distance: float = typer.Option(_DEFAULT.keyframe_distance, "--keyframe-distance", help="metres between keyframes (when the config sets none)"),
     map_voxel: float = typer.Option(_DEFAULT.map_voxel, "--map-voxel", help="metres; voxel of map.ply"),
     robust: str = typer.Option(_DEFAULT.robust, "--robust", help="loop factor kernel: cauchy | huber | geman_mcclure | tukey | gnc | none"),

@@ -189,7 +189,7 @@ def run_model_bench(
     if scan is not None:
         echo("")
         echo("Yaw robustness: cosine similarity of the descriptor of the scan and of the same scan rotated")
-        echo("by each angle (projections recomputed). Random-initialised weights (seed %d), BatchNorm" % seed)
+        echo(f"by each angle (projections recomputed). Random-initialised weights (seed {seed}), BatchNorm")
         echo("statistics calibrated on these scans, unless a model file is given. 'other' columns compare")
         echo("with different scans: the level a different place reaches. 'rel' rows: (1 - cos rotated) /")
         echo("(1 - cos other); below 1 means the rotation moves the descriptor less than a change of place.")
@@ -231,7 +231,7 @@ def _cpu_latency(
 ) -> None:
     old_threads = torch.get_num_threads()
     echo("")
-    echo("CPU latency at batch 1, median of %d (wall ms / process CPU ms):" % repeats)
+    echo(f"CPU latency at batch 1, median of {repeats} (wall ms / process CPU ms):")
     echo(f"{'config':8s} {'mode':12s} " + " ".join(f"{f'{t} thread' + ('s' if t > 1 else ''):>17s}" for t in threads) + f" {'max RSS MB':>10s}")
     riv_t = torch.from_numpy(inputs_np[0])[None]
     bev_t = torch.from_numpy(inputs_np[1])[None]
