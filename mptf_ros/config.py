@@ -110,7 +110,7 @@ class VerificationConfig:
     start_hypotheses: bool = _f(True, "also start GICP from the bird's-eye translation that overlays the clouds best, with the "
                                 "signature yaw and its opposite (scans metres apart, other lane the other way); the best "
                                 "coarse fitness wins")
-    yaw_search: bool = _f(False, "when the coarse registration fails, search the yaw too (12 steps, each with its "
+    yaw_search: bool = _f(False, "when the coarse registration fails, search the yaw too (36 steps of 10 deg, each with its "
                           "bird's-eye translation) and register again: for localising in a map driven another way; "
                           "about 40 ms more per rejected candidate")
     max_translation: float = _f(9.0, "metres; a registration that puts the two scans further apart is not the same place "

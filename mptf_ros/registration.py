@@ -352,8 +352,10 @@ class Registrar:
         return best
 
 
-#: Yaw steps of ``yaw_search`` (30 degrees: within the coarse GICP's reach in yaw).
-YAW_SEARCH_STEPS = 12
+#: Yaw steps of ``yaw_search``: 10 degrees, so the nearest step is within 5 degrees of the truth; with
+#: 30-degree steps a scan 9 m away driven the other way was often 10-15 degrees off, beyond
+#: what the coarse GICP pulls in at that distance.
+YAW_SEARCH_STEPS = 36
 #: Bird's-eye grid of :func:`bev_shift`: cell (m), half width (m), largest shift sought (m).
 BEV_SHIFT_CELL, BEV_SHIFT_HALF, BEV_SHIFT_MAX = 1.0, 48.0, 12.0
 
