@@ -334,6 +334,18 @@ def _box_world_pair(seed: int, xyz_b: list[float], half_turn: bool = False) -> t
     return query, match, np.linalg.inv(pose_a) @ pose_b
 
 
+def test_yaw_search_steps_are_fine_enough_for_a_scan_8_m_away_driven_the_other_way() -> None:
+    """The other lane, the other way, 8.5 m off, a signature yaw 75 degrees wrong: the yaw grid's
+    nearest step must be within the coarse GICP's reach (30-degree steps left it 15 degrees
+    off and the candidate was rejected early; 10-degree steps register it)."""
+    query, match, T_gt = _box_world_pair(5, [3.0, 8.0], half_turn=True)
+    verifier = Verifier(yaw_search=True)
+    verifier.add_cloud(0, match)
+    result = verifier.verify(query, 0, math.atan2(T_gt[1, 0], T_gt[0, 0]) + math.radians(75.0))
+    assert result.accepted, result
+    assert np.linalg.norm(result.T[:3, 3] - T_gt[:3, 3]) < 0.3 and _rotation_error_deg(result.T, T_gt) < 1.0
+
+
 def test_start_hypotheses_register_the_other_lane_driving_the_other_way() -> None:
     query, match, T_gt = _box_world_pair(5, [3.0, 6.5], half_turn=True)  # 7 m off, the other way
     yaw_off = math.atan2(T_gt[1, 0], T_gt[0, 0]) + math.pi  # a signature yaw off by half a turn
