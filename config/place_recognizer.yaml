@@ -76,7 +76,7 @@
       coarse_min_fitness: 0.5
       # also start GICP from the bird's-eye translation that overlays the clouds best, with the signature yaw and its opposite (scans metres apart, other lane the other way); the best coarse fitness wins
       start_hypotheses: true
-      # when the coarse registration fails, search the yaw too (12 steps, each with its bird's-eye translation) and register again: for localising in a map driven another way; about 40 ms more per rejected candidate
+      # when the coarse registration fails, search the yaw too (36 steps of 10 deg, each with its bird's-eye translation) and register again: for localising in a map driven another way; about 40 ms more per rejected candidate
       yaw_search: false
       # metres; a registration that puts the two scans further apart is not the same place (the loop radius of the evaluation): dropped; 0: no limit
       max_translation: 9.0
