@@ -22,7 +22,7 @@
     min_occupied_cells: 200
     # back end: mptf (the TorchScript network) | scan_context (training free)
     descriptor: mptf
-    # TorchScript model of the mptf back end; empty: the shipped models/mptf_synthetic.pt
+    # TorchScript model of the mptf back end; empty: the shipped model that fits the sensor (models/mptf_synthetic.pt: nuScenes, HDL-32E; mptf_synthetic_kitti.pt: KITTI, HDL-64E)
     model_path: ""
     # torch device of the mptf back end: auto (cuda when present, else cpu) | cpu | cuda
     device: auto

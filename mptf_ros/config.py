@@ -163,7 +163,8 @@ class RecognizerConfig:
     # -- descriptor ----------------------------------------------------------------------
     descriptor: str = _f("mptf", "back end: mptf (the TorchScript network) | scan_context (training free)",
                          choices=DESCRIPTORS)
-    model_path: str = _f("", "TorchScript model of the mptf back end; empty: the shipped models/mptf_synthetic.pt")
+    model_path: str = _f("", "TorchScript model of the mptf back end; empty: the shipped model that fits the sensor "
+                         "(models/mptf_synthetic.pt: nuScenes, HDL-32E; mptf_synthetic_kitti.pt: KITTI, HDL-64E)")
     device: str = _f("auto", "torch device of the mptf back end: auto (cuda when present, else cpu) | cpu | cuda",
                      check="device")
     cpu_threads: int = _f(0, "torch CPU threads of the mptf back end; 0: the cores, one fewer when verification.icp (the GICP worker's)",
