@@ -219,9 +219,7 @@ def _scans_with_times(source: BagClouds) -> Iterator[tuple[Cloud, np.ndarray | N
         try:
             times = point_times(msg, source.intensity_field)
         except ValueError as err:
-            source.bad += 1
-            if len(source.errors) < 10:
-                source.errors.append(str(err))
+            source.count_malformed(err)
             continue
         yield cloud, times, gt
 

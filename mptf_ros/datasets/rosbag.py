@@ -377,13 +377,17 @@ class BagClouds:
                     msg = reader.deserialize(raw, conn.msgtype)
                     cloud = cloud_from_msg(msg, self.intensity_field)
                 except ValueError as err:
-                    self.bad += 1
-                    if len(self.errors) < 10:
-                        self.errors.append(str(err))
+                    self.count_malformed(err)
                     continue
                 odom = self.odom.lookup(cloud.stamp_s) if self.odom_topic else None
                 gt = self.gt.lookup(cloud.stamp_s) if self.gt_topic else None
                 yield msg, cloud, odom, gt
+
+    def count_malformed(self, err: Exception) -> None:
+        """A cloud that cannot be used: counted in ``bad``, the first ten reasons kept."""
+        self.bad += 1
+        if len(self.errors) < 10:
+            self.errors.append(str(err))
 
     def __iter__(self) -> Iterator[tuple[Cloud, np.ndarray | None, np.ndarray | None]]:
         """``(cloud, odometry LiDAR pose or None, ground-truth LiDAR pose or None)``."""
