@@ -72,9 +72,6 @@ def yaw_matrix(yaw: float) -> np.ndarray:
     return T
 
 
-# --------------------------------------------------------------------------- yaw
-
-
 # --------------------------------------------------------------------------- GICP
 
 #: GICP stops when an iteration moves less than this (1 cm, 0.2 degrees): ample for a loop

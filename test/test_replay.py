@@ -356,8 +356,8 @@ def test_localisation_in_a_saved_map_is_verified_and_graded(drive, tmp_path: Pat
     # a damaged cloud file is never used: that keyframe's candidates go out unverified
     victim = int(result.candidates[0].match_id)
     (tmp_path / "town.mptfdb.clouds" / f"keyframe_{victim}.npy").write_bytes(b"broken")
-    asked = {c.query_stamp for c in result.candidates if int(c.match_id) == victim}
-    picked = [i for i, c in enumerate(later) if round(c.stamp_s, 6) in {round(t, 6) for t in asked}]
+    asked = {round(c.query_stamp, 6) for c in result.candidates if int(c.match_id) == victim}
+    picked = [i for i, c in enumerate(later) if round(c.stamp_s, 6) in asked]
     assert picked
     day2_victims = write_bag(tmp_path / "day2_victims", [later[i] for i in picked], [poses[lap + i] for i in picked])
     again = replay(day2_victims, cfg.replace(mode="localization"), progress=False, map_bag=day1)

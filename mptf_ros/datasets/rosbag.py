@@ -13,13 +13,13 @@ with the ROS 2 Jazzy type store.
   ``meta["dropped_clouds"]``). The LiDAR pose is ``T_odom_child @ lidar_to_base`` (the
   sensor mounting: x, y, z, roll, pitch, yaw or 4x4); odometry messages with a quaternion
   without a direction are refused and counted (``meta["refused_poses"]``), as the node does.
+- ``load(i)`` reads the i-th kept cloud lazily (one bag seek, decoded with
+  :func:`~mptf_ros.pointcloud.cloud_from_msg`); ``in_memory=True`` keeps the serialized clouds
+  in memory instead, for small bags read many times.
 
 :class:`BagClouds` streams the same bag in order for ``mptf replay``, ``mptf slam`` and the
 live bench: the same reader, topic rule, pose reading and stamp matching, with odometry
 optional and the ground truth beside it.
-- ``load(i)`` reads the i-th kept cloud lazily (one bag seek, decoded with
-  :func:`~mptf_ros.pointcloud.cloud_from_msg`); ``in_memory=True`` keeps the serialized clouds
-  in memory instead, for small bags read many times.
 """
 
 from __future__ import annotations
@@ -326,29 +326,6 @@ class BagClouds:
         self.path = Path(path)
         if not self.path.exists():
             raise DatasetError(f"bag {self.path} not found")
-        try:
-            with open_bag(self.path) as reader:
-                topics = {c.topic: c.msgtype for c in reader.connections}
-                counts: dict[str, int] = {}
-                for c in reader.connections:
-                    counts[c.topic] = counts.get(c.topic, 0) + int(c.msgcount)
-        except Exception as err:  # rosbags' own reader errors, unreadable files
-            if type(err).__module__.startswith("rosbags") or isinstance(err, (OSError, ValueError)):
-                raise DatasetError(f"cannot read bag {self.path}: {err}") from err
-            raise
-        try:
-            topic = pick_topic(topics, POINTCLOUD2, topic, self.path)
-        except ValueError as err:
-            raise DatasetError(f"{err} (--topic)") from err
-        if topic is None:
-            raise DatasetError(f"bag {self.path} has no {POINTCLOUD2} topic (topics: {sorted(topics)})")
-        for name, t in (("odometry", odom_topic), ("ground truth", gt_topic)):
-            if t and topics.get(t) not in ODOMETRY_TYPES:
-                raise DatasetError(f"{name} topic {t} is not an Odometry/PoseStamped topic of {self.path} (topics: {sorted(topics)})")
-        if gt_topic is None and topics.get("/ground_truth") in ODOMETRY_TYPES:
-            gt_topic = "/ground_truth"
-        self.topic, self.odom_topic, self.gt_topic = topic, odom_topic or None, gt_topic or None
-        self.count = counts[topic]
         self.intensity_field = intensity_field
         self.lidar_to_base = mounting_matrix(lidar_to_base)
         self.odom = PoseBuffer(tolerance_s)
@@ -356,13 +333,39 @@ class BagClouds:
         self.bad = 0
         self.refused_poses = 0
         self.errors: list[str] = []
-        with open_bag(self.path) as reader:
+        try:
+            reader = open_bag(self.path)
+            reader.open()
+        except Exception as err:  # rosbags' own reader errors, unreadable files
+            if type(err).__module__.startswith("rosbags") or isinstance(err, (OSError, ValueError)):
+                raise DatasetError(f"cannot read bag {self.path}: {err}") from err
+            raise
+        try:  # one open for the topic listing and the pose tracks
+            topics = {c.topic: c.msgtype for c in reader.connections}
+            counts: dict[str, int] = {}
+            for c in reader.connections:
+                counts[c.topic] = counts.get(c.topic, 0) + int(c.msgcount)
+            try:
+                topic = pick_topic(topics, POINTCLOUD2, topic, self.path)
+            except ValueError as err:
+                raise DatasetError(f"{err} (--topic)") from err
+            if topic is None:
+                raise DatasetError(f"bag {self.path} has no {POINTCLOUD2} topic (topics: {sorted(topics)})")
+            for name, t in (("odometry", odom_topic), ("ground truth", gt_topic)):
+                if t and topics.get(t) not in ODOMETRY_TYPES:
+                    raise DatasetError(f"{name} topic {t} is not an Odometry/PoseStamped topic of {self.path} (topics: {sorted(topics)})")
+            if gt_topic is None and topics.get("/ground_truth") in ODOMETRY_TYPES:
+                gt_topic = "/ground_truth"
+            self.topic, self.odom_topic, self.gt_topic = topic, odom_topic or None, gt_topic or None
+            self.count = counts[topic]
             for t, buf in ((self.odom_topic, self.odom), (self.gt_topic, self.gt)):
                 if t:
                     stamps, poses, refused = read_pose_track(reader, t, self.lidar_to_base)
                     self.refused_poses += refused
                     for ns, pose in zip(stamps.tolist(), poses):
                         buf.add(ns * 1e-9, pose)
+        finally:
+            reader.close()
 
     def __len__(self) -> int:
         return self.count
