@@ -17,7 +17,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         sessions: int = typer.Option(1, "--sessions", help="Sessions (drives on different days with scene changes)."),
         fmt: str = typer.Option("kitti", "--format", help="Output format: kitti (velodyne/*.bin, poses.txt...) or rosbag (rosbag2 MCAP)."),
         route: str = typer.Option("loop", "--route", help="Route: loop (compact, revisits both ways and a lane apart) or tour (random walk)."),
-        speed: float = typer.Option(9.5, "--speed", help="Cruise speed in m/s (slower in turns)."),
+        speed: float = typer.Option(9.5, "--speed", help="Cruise speed in m/s (slower in turns): 9.5 a car in town, 1.5 a walking robot."),
+        mount_height: float = typer.Option(None, "--mount-height", help="LiDAR height above the road in m (default: the preset's, 1.8 for a datasheet LiDAR on a car roof; 0.4-0.8 a small ground robot)."),
         stride: int = typer.Option(1, "--stride", help="Keep every n-th scan of the sensor stream (keyframes; stamps stay real)."),
         traffic: bool = typer.Option(True, "--traffic/--no-traffic", help="Moving cars on the streets."),
         motion_distortion: bool = typer.Option(False, "--motion-distortion", help="Fire each column from its own pose during the sweep, uncompensated."),
@@ -56,7 +57,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                         clear_dir(target)
                     frs = simulate_drive(town, sensor, frames, session=k, route=route, speed=speed, stride=stride,
                                          traffic=traffic, motion_distortion=motion_distortion,
-                                         odom_drift=drift, progress=bar.update)
+                                         odom_drift=drift, mount_height=mount_height, progress=bar.update)
                     if fmt == "kitti":
                         write_kitti(target, frs, cfg)
                     else:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -10,7 +10,7 @@ from .sensor import LidarModel, scan
 from .town import Town, WorldError
 from .trajectory import OdomDrift, build_path, drift_odometry, drive_poses, plan_route
 
-__all__ = ["SimFrame", "simulate_drive", "drive", "EPOCH_NS", "SESSION_GAP_NS"]
+__all__ = ["SimFrame", "simulate_drive", "drive", "lidar_model", "MOUNT_HEIGHT_RANGE", "EPOCH_NS", "SESSION_GAP_NS"]
 
 #: Stamp of the first frame of session 0 (2026-01-05 09:00 UTC); sessions are a day apart.
 EPOCH_NS = 1_767_603_600_000_000_000
@@ -44,12 +44,29 @@ class SimFrame:
         return self.stamp_ns * 1e-9
 
 
+#: Mount heights the world accepts (m above the road): a low robot to a van roof.
+MOUNT_HEIGHT_RANGE = (0.2, 4.0)
+
+
+def lidar_model(sensor: str, mount_height: float | None = None) -> LidarModel:
+    """The world's LiDAR model of preset ``sensor``, at ``mount_height`` metres above the road
+    (None: the preset's own)."""
+    model = LidarModel.preset(sensor)
+    if mount_height is None:
+        return model
+    low, high = MOUNT_HEIGHT_RANGE
+    if not low <= float(mount_height) <= high:
+        raise WorldError(f"mount height must be within {low:g}..{high:g} m, got {mount_height}")
+    return replace(model, mount_height=float(mount_height))
+
+
 def drive(town: Town, sensor: str = "nuscenes", frames: int = 100, session: int = 0, seed: int | None = None,
-          route: str = "loop", speed: float = 9.5, stride: int = 1, time_offset_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+          route: str = "loop", speed: float = 9.5, stride: int = 1, time_offset_s: float = 0.0,
+          mount_height: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Only the trajectory of :func:`simulate_drive`: LiDAR poses (F, 4, 4) and times (F,) in s.
 
     ``time_offset_s`` gives the poses that much later on the same drive (e.g. sweep ends)."""
-    model = LidarModel.preset(sensor)
+    model = lidar_model(sensor, mount_height)
     if frames < 1:
         raise WorldError(f"frames must be >= 1, got {frames}")
     if stride < 1:
@@ -68,7 +85,7 @@ def drive(town: Town, sensor: str = "nuscenes", frames: int = 100, session: int 
 def simulate_drive(town: Town, sensor: str = "nuscenes", frames: int = 100, session: int = 0, seed: int | None = None,
                    route: str = "loop", *, speed: float = 9.5, stride: int = 1, traffic: bool = True,
                    motion_distortion: bool = False, odom_drift: OdomDrift | tuple[float, float] | None = OdomDrift(),
-                   progress: object | None = None) -> list[SimFrame]:
+                   mount_height: float | None = None, progress: object | None = None) -> list[SimFrame]:
     """Drive ``frames`` scans of ``sensor`` (``nuscenes`` 20 Hz, ``kitti`` or a datasheet LiDAR 10 Hz) through ``town``.
 
     ``session`` picks the day (scene changes, direction and start of the route); ``seed`` the
@@ -79,15 +96,17 @@ def simulate_drive(town: Town, sensor: str = "nuscenes", frames: int = 100, sess
     stay real). ``traffic`` adds moving cars on the streets (transient: not part of the
     session's scene). ``motion_distortion`` fires each column from where the sensor is at
     that moment of the sweep and leaves the points uncompensated, as a raw driver does (off by
-    default: then every point is exact in the frame of ``pose``). ``progress(n)`` is called
-    per frame.
+    default: then every point is exact in the frame of ``pose``). ``mount_height``: the
+    LiDAR's height above the road in metres (default: the preset's, 1.84 m nuScenes, 1.73 m
+    KITTI, 1.8 m a datasheet LiDAR on a car roof; 0.4-0.8 m is a small ground robot).
+    ``progress(n)`` is called per frame.
     """
-    model = LidarModel.preset(sensor)
-    poses, times = drive(town, sensor, frames, session, seed, route, speed, stride)
+    model = lidar_model(sensor, mount_height)
+    poses, times = drive(town, sensor, frames, session, seed, route, speed, stride, mount_height=mount_height)
     ends = None
     if motion_distortion:
         ends, _ = drive(town, sensor, frames, session, seed, route, speed, stride,
-                        time_offset_s=1.0 / model.scan_rate_hz)
+                        time_offset_s=1.0 / model.scan_rate_hz, mount_height=mount_height)
     odom = drift_odometry(poses, times, OdomDrift.coerce(odom_drift))
     scene = town.scene(session)
     noise_seed = [town.seed, 707, session] if seed is None else [town.seed, 707, session, seed]
