@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 import re
-import sys
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
@@ -31,14 +30,11 @@ __all__ = [
     "parameter_help",
     "unknown_parameters",
     "launch_overrides",
-    "shipped_model_path",
-    "shipped_model_candidates",
-    "shipped_models",
-    "SHIPPED_MODEL_NAME",
     "DESCRIPTORS",
     "MODES",
     "POSE_GRAPH_KERNELS",
     "ROS_PARAMETERS",
+    "CANDIDATES_TOPIC",
 ]
 
 DESCRIPTORS = ("mptf", "scan_context")
@@ -52,9 +48,10 @@ OVERFLOW_POLICIES = ("drop", "publish_unverified")
 #: Loop kernels of the pose_graph node: ``pose_graph.ROBUST_KERNELS`` but ``gnc`` (batch only;
 #: names kept here: the schema imports nothing heavy; a test checks both lists agree).
 POSE_GRAPH_KERNELS = ("cauchy", "huber", "geman_mcclure", "tukey", "none")
+#: The loop candidates' topic (SPEC 6), published by the place_recognizer, read by pose_graph.
+CANDIDATES_TOPIC = "/mptf/loop_candidates"
 #: Parameters every rclpy node may be given besides its schema's.
 ROS_PARAMETERS = ("use_sim_time", "start_type_description_service")
-SHIPPED_MODEL_NAME = "mptf_synthetic.pt"
 #: The first line of every README parameter table.
 TABLE_HEADER = "| parameter | type | default | accepted | meaning |"
 #: The README line just above the pose_graph node's parameter table.
@@ -161,19 +158,19 @@ class RecognizerConfig:
     min_occupied_cells: int = _f(200, "a cloud covering fewer 1 m x 1 m cells seen from above is degenerate: skipped "
                                  "and counted, never inserted", low=0, high=1_000_000)
     # -- descriptor ----------------------------------------------------------------------
-    descriptor: str = _f("mptf", "back end: mptf (the TorchScript network) | scan_context (training free)",
+    descriptor: str = _f("mptf", "mptf (the TorchScript network) | scan_context (training free)",
                          choices=DESCRIPTORS)
-    model_path: str = _f("", "TorchScript model of the mptf back end; empty: the shipped model that fits the sensor "
+    model_path: str = _f("", "TorchScript model of the mptf descriptor; empty: the shipped model that fits the sensor "
                          "(models/mptf_synthetic.pt: nuScenes, HDL-32E; mptf_synthetic_kitti.pt: KITTI, HDL-64E)")
-    device: str = _f("auto", "torch device of the mptf back end: auto (cuda when present, else cpu) | cpu | cuda",
+    device: str = _f("auto", "torch device of the mptf descriptor: auto (cuda when present, else cpu) | cpu | cuda",
                      check="device")
-    cpu_threads: int = _f(0, "torch CPU threads of the mptf back end; 0: the cores, one fewer when verification.icp (the GICP worker's)",
+    cpu_threads: int = _f(0, "torch CPU threads of the mptf descriptor; 0: the cores, one fewer when verification.icp (the GICP worker's)",
                           low=0, high=256)
     # -- search --------------------------------------------------------------------------
     mode: str = _f("mapping", "mapping: query, then insert | localization: query the loaded database only", choices=MODES)
     top_k: int = _f(5, "candidates per keyframe at most, best first", low=1, high=100)
     distance_threshold: float = _f(
-        -1.0, "accept a match under this descriptor distance; negative: the back end's default"
+        -1.0, "accept a match under this descriptor distance; negative: the descriptor's default"
     )
     exclude_recent_s: float = _f(30.0, "seconds; entries newer than this before the query are not matched",
                                  low=0.0, high=1e9)
@@ -189,6 +186,10 @@ class RecognizerConfig:
     save_every_n_keyframes: int = _f(100, "also save the database every n keyframes (0: only on shutdown and service)",
                                      low=0, high=1_000_000_000)
     # -- outputs -------------------------------------------------------------------------
+    candidates_topic: str = _f(CANDIDATES_TOPIC, "std_msgs/Float64MultiArray loop candidates (README, Message layout); "
+                               "a relative name is resolved in the node's namespace", node_only=True, check="topic")
+    markers_topic: str = _f("/mptf/loop_markers", "visualization_msgs/MarkerArray of the loop closures (with "
+                            "odom_topic and publish_markers)", node_only=True, check="topic")
     lio_sam_compat: bool = _f(
         False, "also publish lio_loop/loop_closure_detection: [query_stamp, match_stamp] (LIO-SAM)", node_only=True
     )
@@ -211,7 +212,7 @@ class RecognizerConfig:
 
     @property
     def threshold(self) -> float | None:
-        """``distance_threshold``, or ``None`` for the back end's default."""
+        """``distance_threshold``, or ``None`` for the descriptor's default."""
         return None if self.distance_threshold < 0 else float(self.distance_threshold)
 
     def to_dict(self) -> dict[str, Any]:
@@ -234,7 +235,7 @@ class PoseGraphConfig:
 
     odom_topic: str = _f("/odom", "nav_msgs/Odometry input (best-effort subscription: takes reliable and best-effort "
                          "publishers)", check="topic")
-    candidates_topic: str = _f("/mptf/loop_candidates", "std_msgs/Float64MultiArray loop candidates (SPEC 6 layout)",
+    candidates_topic: str = _f(CANDIDATES_TOPIC, "std_msgs/Float64MultiArray loop candidates (README, Message layout)",
                                check="topic")
     path_topic: str = _f("/mptf/optimized_path", "nav_msgs/Path of the optimised keyframes (transient local)",
                          check="topic")
@@ -471,49 +472,6 @@ def launch_overrides(defaults: Any, given: Any) -> dict[str, Any]:
         out[name] = value
     config_from_dict({**flatten(defaults), **out}, type(defaults))  # refused here with the schema's one line
     return out
-
-
-def _model_folders() -> list[Path]:
-    """Where shipped models may live, in lookup order: the checkout's ``models/`` (a ``pip
-    install -e``), ``share/mptf_ros/models`` of a colcon install (via ament_index_python when
-    available), ``sys.prefix/share/mptf_ros/models`` (a plain pip install with data files)."""
-    folders = [Path(__file__).resolve().parents[1] / "models"]
-    try:
-        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
-
-        try:
-            folders.append(Path(get_package_share_directory("mptf_ros")) / "models")
-        except (PackageNotFoundError, LookupError, OSError, ValueError):
-            pass  # not installed by colcon, or AMENT_PREFIX_PATH unset
-    except ImportError:
-        pass
-    folders.append(Path(sys.prefix) / "share" / "mptf_ros" / "models")
-    return list(dict.fromkeys(folders))
-
-
-def shipped_model_candidates() -> list[Path]:
-    """Where the default shipped model (:data:`SHIPPED_MODEL_NAME`) may live, in lookup order."""
-    return [folder / SHIPPED_MODEL_NAME for folder in _model_folders()]
-
-
-def shipped_model_path() -> Path:
-    """The first existing :func:`shipped_model_candidates` entry; when none exists, the first
-    whose folder exists (else the first), so callers can report where it was expected."""
-    candidates = shipped_model_candidates()
-    for path in candidates:
-        if path.is_file():
-            return path
-    return next((p for p in candidates if p.parent.is_dir()), candidates[0])
-
-
-def shipped_models() -> list[Path]:
-    """Every shipped model file (``*.pt`` of the first models folder that has any), the
-    default one first."""
-    for folder in _model_folders():
-        found = sorted(folder.glob("*.pt"), key=lambda p: (p.name != SHIPPED_MODEL_NAME, p.name))
-        if found:
-            return found
-    return []
 
 
 if __name__ == "__main__":  # python -m mptf_ros.config: the generated YAML files and README tables

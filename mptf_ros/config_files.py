@@ -10,11 +10,11 @@ from pathlib import Path
 from typing import Any
 
 from mptf_ros.config import (
+    _TITLES,
     POSE_GRAPH_TABLE_MARK,
     TABLE_HEADER,
     PoseGraphConfig,
     RecognizerConfig,
-    _TITLES,
     _sections,
 )
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mptf_ros.pointcloud import Cloud
+from mptf_ros.sensors.pointcloud import Cloud
 
 __all__ = ["CloudGate", "GateResult", "SPARSE", "DEGENERATE"]
 

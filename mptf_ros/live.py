@@ -35,10 +35,10 @@ import numpy as np
 from mptf_ros.config import OVERFLOW_POLICIES
 from mptf_ros.gate import DEGENERATE, SPARSE
 from mptf_ros.loop_candidates import LoopCandidate
-from mptf_ros.pointcloud import Cloud
 from mptf_ros.recognizer import Keyframe, PlaceRecognizer
+from mptf_ros.sensors.pointcloud import Cloud
 
-__all__ = ["LivePipeline", "PipelineCounters"]
+__all__ = ["LivePipeline", "PipelineCounters", "run_counters"]
 
 #: Candidate latencies kept for the median and p95 (the newest).
 LATENCY_WINDOW = 1000
@@ -71,6 +71,21 @@ class PipelineCounters:
         out = {k: v for k, v in self.__dict__.items() if k != "latency_ms"}
         out.update(self.latency_summary())
         return out
+
+
+def run_counters(stats: Any, pipeline: PipelineCounters | None = None) -> dict[str, Any]:
+    """One flat set of counters of a run, under the names the node's ``/diagnostics`` and
+    replay's ``summary.json`` share: the recognizer's (``RecognizerStats``) and, when the
+    clouds went through a :class:`LivePipeline`, the pipeline's (``received``, ``dropped``,
+    ``failed``, the verification queue, the candidate latency)."""
+    out = {k: v for k, v in stats.to_dict().items() if k != "last_ms"}
+    if pipeline is not None:
+        p = pipeline.to_dict()
+        out.update(received=p["received"], dropped=p["dropped"], malformed=p["malformed"], failed=p["failed"],
+                   verification_dropped=p["verification_dropped"], published_unverified=p["published_unverified"],
+                   verification_queue_peak=p["queue_peak"], latency_ms_median=p["latency_ms_median"],
+                   latency_ms_p95=p["latency_ms_p95"])
+    return out
 
 
 @dataclass

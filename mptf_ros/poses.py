@@ -12,7 +12,8 @@ from typing import Any
 import numpy as np
 
 __all__ = ["ODOM_TOLERANCE_S", "PoseBuffer", "pose_from_xyzrpy", "pose_from_xyzquat", "rotation_from_quat", "quat_from_matrix", "invert",
-           "stamp_ns", "pose_of_msg", "interpolate_pose", "interpolate_poses"]
+           "rotation_angle", "wrap_angle", "yaw_matrix", "yaw_of", "relative_in_base", "relative_in_lidar", "stamp_ns",
+           "pose_of_msg", "interpolate_pose", "interpolate_poses"]
 
 
 def pose_from_xyzrpy(values: Sequence[float]) -> np.ndarray:
@@ -84,6 +85,45 @@ def invert(T: np.ndarray) -> np.ndarray:
     out[:3, :3] = R.T
     out[:3, 3] = -R.T @ np.asarray(T)[:3, 3]
     return out
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    """Angle (rad, in [0, pi]) of a rotation matrix (the 3x3 block of a 4x4 is taken)."""
+    R = np.asarray(R)[:3, :3]
+    return math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def wrap_angle(angle: float) -> float:
+    """``angle`` (rad) wrapped to [-pi, pi)."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def yaw_matrix(yaw: float) -> np.ndarray:
+    """4x4 homogeneous rotation by ``yaw`` radians about z."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    return T
+
+
+def yaw_of(T: np.ndarray) -> float:
+    """Yaw (rad) of a 4x4 transform or 3x3 rotation: the heading of its x axis."""
+    return math.atan2(float(T[1][0]), float(T[0][0]))
+
+
+# A relative transform between two LiDAR poses and the same between the two base poses: with
+# ``lidar_to_base`` = L (the LiDAR's pose in the base frame), base pose = LiDAR pose @ L^-1,
+# so T_base = L @ T_lidar @ L^-1 (candidates carry T_match_query in the base frame).
+def relative_in_base(T_lidar: np.ndarray, lidar_to_base: np.ndarray) -> np.ndarray:
+    """``T_match_query`` between two LiDAR frames, expressed between their base frames."""
+    L = np.asarray(lidar_to_base, dtype=np.float64)
+    return L @ np.asarray(T_lidar, dtype=np.float64) @ invert(L)
+
+
+def relative_in_lidar(T_base: np.ndarray, lidar_to_base: np.ndarray) -> np.ndarray:
+    """The inverse of :func:`relative_in_base`: a base-frame ``T_match_query`` between the LiDAR frames."""
+    L = np.asarray(lidar_to_base, dtype=np.float64)
+    return invert(L) @ np.asarray(T_base, dtype=np.float64) @ L
 
 
 def stamp_ns(header: Any) -> int:

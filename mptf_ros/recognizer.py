@@ -5,7 +5,7 @@ cloud at a time (with the LiDAR pose when odometry is known). The work is split 
 so a live node can run them in two threads:
 
 1. :meth:`PlaceRecognizer.describe` (the critical path, per cloud): the cloud gate (sparse and
-   degenerate clouds are skipped and counted), the keyframe policy, the back end's descriptor,
+   degenerate clouds are skipped and counted), the keyframe policy, the descriptor's vector,
    the database query, rerank and threshold, and (in ``mapping`` mode) the insert. It returns
    a :class:`Keyframe` holding the accepted matches, or ``None``.
 2. :meth:`PlaceRecognizer.verify` (off the critical path, in keyframe order): stores the
@@ -28,12 +28,12 @@ from typing import Any
 
 import numpy as np
 
-from mptf_ros.backends import Backend
+from mptf_ros.descriptors.base import Descriptor
 from mptf_ros.gate import DEGENERATE, SPARSE, CloudGate, GateResult
 from mptf_ros.loop_candidates import LoopCandidate
-from mptf_ros.pointcloud import Cloud
-from mptf_ros.poses import invert, pose_from_xyzrpy, quat_from_matrix
-from mptf_ros.verification import VerificationError, VerificationResult
+from mptf_ros.poses import pose_from_xyzrpy, quat_from_matrix, relative_in_base
+from mptf_ros.sensors.pointcloud import Cloud
+from mptf_ros.verification.verifier import VerificationError, VerificationResult
 
 __all__ = ["PlaceRecognizer", "RecognizerStats", "RecognizerError", "Keyframe", "KeyframePolicy"]
 
@@ -114,8 +114,8 @@ class Keyframe:
 class PlaceRecognizer:
     """Loop-candidate detection over a stream of clouds.
 
-    ``backend``: a :mod:`mptf_ros.backends` back end; ``database``: a ``DescriptorDatabase``
-    of that back end; ``verifier``: a ``verification.Verifier`` (``None``: yaw only, pose and
+    ``descriptor``: a :mod:`mptf_ros.descriptors` descriptor; ``database``: a ``DescriptorDatabase``
+    of that descriptor; ``verifier``: a ``verification.Verifier`` (``None``: yaw only, pose and
     fitness NaN); ``mode``: ``mapping`` (query, then insert) or ``localization`` (query
     only). At most ``top_k`` candidates under ``distance_threshold`` (``None`` = the back
     end's default) are kept, and with a verifier only the best ``max_verified`` are
@@ -125,7 +125,7 @@ class PlaceRecognizer:
 
     def __init__(
         self,
-        backend: Backend,
+        descriptor: Descriptor,
         database: Any,
         verifier: Any = None,
         *,
@@ -143,19 +143,18 @@ class PlaceRecognizer:
             raise RecognizerError(f"need top_k >= 1 and max_verified >= 1, got {top_k}, {max_verified}")
         if mode == "localization" and len(database) == 0:
             raise RecognizerError("localization mode needs a map: load a database with entries (database_path)")
-        self.backend = backend
+        self.descriptor = descriptor
         self.database = database
         self.verifier = verifier
         self.mode = mode
         self.top_k = int(top_k)
         self.distance_threshold = (
-            float(backend.default_distance_threshold) if distance_threshold is None else float(distance_threshold)
+            float(descriptor.default_distance_threshold) if distance_threshold is None else float(distance_threshold)
         )
         self.max_verified = int(max_verified)
         self.keyframes = keyframes or KeyframePolicy()
-        self.gate = gate or CloudGate(min_range=backend.sensor.min_range, max_range=backend.sensor.max_range)
+        self.gate = gate or CloudGate(min_range=descriptor.sensor.min_range, max_range=descriptor.sensor.max_range)
         self.lidar_to_base = np.eye(4) if lidar_to_base is None else np.asarray(lidar_to_base, dtype=np.float64)
-        self._base_from_lidar_inv = invert(self.lidar_to_base)
         self.stats = RecognizerStats()
         #: the id of the last keyframe ``describe`` made (None when the last cloud was none)
         self.last_keyframe_id: int | None = None
@@ -167,32 +166,32 @@ class PlaceRecognizer:
 
     @classmethod
     def from_config(cls, cfg: Any, log: Any = None, verifier_process: bool = False) -> PlaceRecognizer:
-        """Build from a ``config.RecognizerConfig``: the back end, the database (loaded from
+        """Build from a ``config.RecognizerConfig``: the descriptor, the database (loaded from
         ``database_path`` when that file exists; ``log(line)`` hears how the config changed a
         loaded map), the verifier and the gate. ``verifier_process``: GICP runs in a worker
         process (:class:`~mptf_ros.verify_worker.VerifierProcess`), as the live node needs it,
         so verification never holds the describe thread's GIL."""
-        from mptf_ros.backends import make_backend
         from mptf_ros.database import open_database
+        from mptf_ros.descriptors import make_descriptor
 
-        backend = make_backend(cfg)
-        database = open_database(cfg, backend, log)
+        descriptor = make_descriptor(cfg)
+        database = open_database(cfg, descriptor, log)
         verifier = None
         if cfg.verification.icp:
-            from mptf_ros.verification import Verifier
+            from mptf_ros.verification.verifier import Verifier
 
             if verifier_process:
-                from mptf_ros.verify_worker import VerifierProcess
+                from mptf_ros.verification.worker import VerifierProcess
 
-                verifier = VerifierProcess.from_config(cfg.verification, backend.sensor)
+                verifier = VerifierProcess.from_config(cfg.verification, descriptor.sensor)
             else:
-                verifier = Verifier.from_config(cfg.verification, backend.sensor)
+                verifier = Verifier.from_config(cfg.verification, descriptor.sensor)
             if cfg.database_path and len(database):
                 verifier.open_archive(cfg.database_path)  # a saved map's clouds: verifiable
         gate = CloudGate(cfg.min_points, cfg.min_extent, cfg.min_occupied_cells,
-                         backend.sensor.min_range, backend.sensor.max_range)
+                         descriptor.sensor.min_range, descriptor.sensor.max_range)
         return cls(
-            backend,
+            descriptor,
             database,
             verifier,
             mode=cfg.mode,
@@ -233,9 +232,9 @@ class PlaceRecognizer:
         self.stats.keyframes += 1
         ms: dict[str, float] = {}
         t0 = time.perf_counter()
-        inputs = self.backend.project(cloud)
+        inputs = self.descriptor.project(cloud)
         t1 = time.perf_counter()
-        descriptor, signature = self.backend.embed(inputs)
+        vector, signature = self.descriptor.embed(inputs)
         t2 = time.perf_counter()
         ms["projection"], ms["descriptor"] = (t1 - t0) * 1e3, (t2 - t1) * 1e3
         stamp = cloud.stamp_s
@@ -243,16 +242,16 @@ class PlaceRecognizer:
         if len(self.database):
             # localization: the map is another session whose clock may overlap ours
             matches = self.database.query(
-                descriptor, stamp, k=self.backend.search_k(self.top_k), exclude=self.mode == "mapping"
+                vector, stamp, k=self.descriptor.search_k(self.top_k), exclude=self.mode == "mapping"
             )
-        ranked = self.backend.rerank(descriptor, signature, matches)
+        ranked = self.descriptor.rerank(vector, signature, matches)
         limit = self.top_k if self.verifier is None else min(self.top_k, self.max_verified)
         accepted = [r for r in ranked if r[1] < self.distance_threshold][:limit]
         self.stats.rejected_by_threshold += min(len(ranked), limit) - len(accepted)
         t3 = time.perf_counter()
         ms["query"] = (t3 - t2) * 1e3
         if self.mode == "mapping":
-            keyframe_id = int(self.database.add(descriptor, stamp, pose=pose, signature=signature))
+            keyframe_id = int(self.database.add(vector, stamp, pose=pose, signature=signature))
             self.stats.inserted += 1
         else:
             keyframe_id = self._local_id
@@ -319,7 +318,7 @@ class PlaceRecognizer:
         if T is None:
             x = y = z = qx = qy = qz = qw = NAN
         else:
-            Tb = self.lidar_to_base @ T @ self._base_from_lidar_inv  # T_match_query of the base frame
+            Tb = relative_in_base(T, self.lidar_to_base)
             x, y, z = (float(v) for v in Tb[:3, 3])
             qx, qy, qz, qw = quat_from_matrix(Tb[:3, :3])
         return LoopCandidate(

@@ -27,17 +27,18 @@ from typing import Any
 
 import numpy as np
 
-from mptf_ros.config import RecognizerConfig
+from mptf_ros.config import CANDIDATES_TOPIC, RecognizerConfig
 from mptf_ros.config_files import render_yaml
 from mptf_ros.datasets.base import DatasetError
 from mptf_ros.datasets.rosbag import BagClouds
 from mptf_ros.evaluation.loops import evaluate, evaluate_localization, plot_trajectory
 from mptf_ros.loop_candidates import FIELDS, LoopCandidate
+from mptf_ros.poses import invert
+from mptf_ros.live import LivePipeline, PipelineCounters, run_counters
 from mptf_ros.recognizer import Keyframe, PlaceRecognizer
 
-__all__ = ["ReplayError", "ReplayResult", "replay", "evaluate", "write_results", "CANDIDATES_TOPIC"]
+__all__ = ["ReplayError", "ReplayResult", "replay", "write_results", "write_candidates_bag"]
 
-CANDIDATES_TOPIC = "/mptf/loop_candidates"
 
 
 class ReplayError(ValueError):
@@ -58,13 +59,13 @@ class ReplayResult:
 class _Collector:
     """Gathers what the recognizer produced, keyframe by keyframe (in keyframe order)."""
 
-    def __init__(self, base_from_lidar: np.ndarray) -> None:
+    def __init__(self, lidar_to_base: np.ndarray) -> None:
         self.result = ReplayResult()
         self.frames: list[tuple[int, list[LoopCandidate]]] = []
         self.odometry: list[tuple[float, np.ndarray]] = []  # base-frame poses, as the candidates are
         self.critical_ms: list[float] = []
         self.verify_ms: list[float] = []
-        self.base_from_lidar = base_from_lidar
+        self.lidar_to_base = lidar_to_base
         self.gt_poses: dict[int, np.ndarray] = {}  # keyframe id -> ground-truth LiDAR pose
 
     def __call__(self, keyframe: Keyframe, cands: list[LoopCandidate], verified: bool, poses: Any) -> None:
@@ -83,7 +84,7 @@ class _Collector:
 
     def pose(self, stamp_s: float, odom: np.ndarray | None) -> None:
         if odom is not None:
-            self.odometry.append((stamp_s, odom @ self.base_from_lidar))
+            self.odometry.append((stamp_s, odom @ invert(self.lidar_to_base)))
 
 
 def replay(
@@ -123,48 +124,48 @@ def replay(
         raise ReplayError(str(err)) from err
     detection = None
     if recognizer is None:
-        from mptf_ros.backends import resolve_sensor
+        from mptf_ros.sensors.resolve import resolve_sensor
 
         cfg, detection = resolve_sensor(cfg, source.first_messages())  # sensor: auto -> the preset found
         if log is not None:
             log(detection)
     # Paced like the node, verification runs in a worker process as the node's does.
     rec = recognizer or PlaceRecognizer.from_config(cfg, log, verifier_process=rate is not None)
-    collect = _Collector(np.linalg.inv(source.lidar_to_base))
+    collect = _Collector(source.lidar_to_base)
     iterator: Any = source
     if progress:
         from tqdm import tqdm
 
         iterator = tqdm(source, total=len(source), unit="cloud", desc="replay", dynamic_ncols=True)
     started = time.perf_counter()
-    live: dict[str, Any] = {}
     failures: list[str] = []
     if rate is None:
         failed = _replay_in_turn(rec, iterator, collect, failures)
+        counters = run_counters(rec.stats)
     else:
-        failed, live = _replay_paced(rec, iterator, collect, cfg, rate, failures)
+        pipeline = _replay_paced(rec, iterator, collect, cfg, rate, failures)
+        counters = run_counters(rec.stats, pipeline)
+        failed = counters.pop("failed")
+        counters.pop("malformed")  # the bag reader counts malformed clouds (malformed_clouds)
     elapsed = time.perf_counter() - started
     result = collect.result
-    stats = rec.stats.to_dict()
-    stats.pop("last_ms", None)
     summary: dict[str, Any] = {
         "bag": str(Path(bag)),
         "topic": source.topic,
         "odom_topic": source.odom_topic,
         "ground_truth_topic": source.gt_topic,
-        "descriptor": rec.backend.name,
+        "descriptor": rec.descriptor.name,
         "sensor": cfg.sensor,
-        "projection_geometry": rec.backend.sensor.name,
+        "projection_geometry": rec.descriptor.sensor.name,
         "sensor_detection": detection,
-        "model_sha256": rec.backend.model_sha256,
+        "model_sha256": rec.descriptor.model_sha256,
         "distance_threshold": rec.distance_threshold,
         "rate": rate,
         "clouds_in_bag": len(source),
         "malformed_clouds": source.bad,
         "failed_clouds": failed,
         "refused_poses": source.refused_poses,
-        **stats,
-        **live,
+        **counters,
         "database_size": len(rec.database),
         "seconds": round(elapsed, 3),
         **_percentiles("critical_path_ms", collect.critical_ms),
@@ -182,7 +183,7 @@ def replay(
     elif map_bag is not None and collect.gt_poses:
         summary["evaluation"] = evaluate_localization(collect.gt_poses, result.keyframes, rec.database,
                                                       BagClouds(map_bag, gt_topic=gt_topic), result.candidates,
-                                                      radius, base_from_lidar=collect.base_from_lidar)
+                                                      radius, lidar_to_base=collect.lidar_to_base)
     else:
         summary["evaluation"] = None  # matches are in another session's map: give map_bag
     if cfg.database_path and rec.mode == "mapping":
@@ -195,7 +196,7 @@ def replay(
         if collect.odometry and any(c.has_pose for c in result.candidates):
             summary["optimized_trajectory"] = str(write_optimized_trajectory(out, collect.odometry, result.candidates))
         if output_bag:
-            write_candidates_bag(out / "candidates_bag", collect.frames)
+            write_candidates_bag(out / "candidates_bag", collect.frames, cfg.candidates_topic)
             summary["output_bag"] = str(out / "candidates_bag")
         result.out_dir = write_results(out, result, cfg)
     if recognizer is None:
@@ -220,10 +221,8 @@ def _replay_in_turn(rec: PlaceRecognizer, clouds: Any, collect: _Collector, fail
 
 
 def _replay_paced(rec: PlaceRecognizer, clouds: Any, collect: _Collector, cfg: RecognizerConfig, rate: float,
-                  failures: list[str]) -> tuple[int, dict[str, Any]]:
-    """The clouds handed to the node's pipeline at ``rate`` times the bag's pace."""
-    from mptf_ros.live import LivePipeline
-
+                  failures: list[str]) -> PipelineCounters:
+    """The clouds handed to the node's pipeline at ``rate`` times the bag's pace; its counters."""
     def warn(text: str) -> None:
         if text.startswith(("processing", "verifying")) and len(failures) < 10:
             failures.append(text)
@@ -240,11 +239,7 @@ def _replay_paced(rec: PlaceRecognizer, clouds: Any, collect: _Collector, cfg: R
             time.sleep(delay)
         pipeline.submit((cloud, odom, (odom, gt)))
     pipeline.stop(drain=True, timeout=600.0)
-    p = pipeline.counters.to_dict()
-    live = {"dropped_clouds": p["dropped"], "verification_dropped": p["verification_dropped"],
-            "published_unverified": p["published_unverified"], "verification_queue_peak": p["queue_peak"],
-            "latency_ms_median": p["latency_ms_median"], "latency_ms_p95": p["latency_ms_p95"]}
-    return p["failed"], live
+    return pipeline.counters
 
 
 def _percentiles(name: str, values: list[float]) -> dict[str, float | None]:
@@ -256,7 +251,7 @@ def _percentiles(name: str, values: list[float]) -> dict[str, float | None]:
 def write_optimized_trajectory(out: Path, odometry: list[tuple[float, np.ndarray]], candidates: list[LoopCandidate]) -> Path:
     """Run the pose graph offline (odometry between-factors, robust loop factors from the
     verified candidates) and write the optimised keyframe trajectory as TUM (evo reads it)."""
-    from mptf_ros.loop_closure_graph import optimise_trajectory
+    from mptf_ros.mapping.loop_closure_graph import optimise_trajectory
 
     return optimise_trajectory(odometry, candidates).write_tum(out / "optimized_trajectory.tum")
 
@@ -285,9 +280,9 @@ def _csv_value(v: float) -> str:
     return repr(float(v))
 
 
-def write_candidates_bag(path: Path, frames: list[tuple[int, list[LoopCandidate]]]) -> None:
-    """A rosbag2 (MCAP) with one ``/mptf/loop_candidates`` message per keyframe with candidates,
-    stamped with the cloud's time."""
+def write_candidates_bag(path: Path, frames: list[tuple[int, list[LoopCandidate]]], topic: str = CANDIDATES_TOPIC) -> None:
+    """A rosbag2 (MCAP) with one loop-candidates message on ``topic`` per keyframe with
+    candidates, stamped with the cloud's time."""
     import shutil
 
     from rosbags.rosbag2 import StoragePlugin, Writer
@@ -301,7 +296,7 @@ def write_candidates_bag(path: Path, frames: list[tuple[int, list[LoopCandidate]
     if path.exists():
         shutil.rmtree(path)
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
-        conn = writer.add_connection(CANDIDATES_TOPIC, msgtype, typestore=ts)
+        conn = writer.add_connection(topic, msgtype, typestore=ts)
         for frame_ns, cands in frames:
             rows = to_rows(cands)
             k, nf = rows.shape
@@ -310,49 +305,3 @@ def write_candidates_bag(path: Path, frames: list[tuple[int, list[LoopCandidate]
             msg = T[msgtype](layout=T["std_msgs/msg/MultiArrayLayout"](dim=dims, data_offset=0),
                              data=rows.reshape(-1).astype(np.float64))
             writer.write(conn, int(frame_ns), ts.serialize_cdr(msg, msgtype))
-
-
-def read_candidates_bag(path: str | Path) -> list[LoopCandidate]:
-    """Every candidate of a bag's ``/mptf/loop_candidates`` topic (for tests and tools)."""
-    from rosbags.highlevel import AnyReader
-
-    from mptf_ros.loop_candidates import decode
-
-    out: list[LoopCandidate] = []
-    with AnyReader([Path(path)]) as reader:
-        conns = [c for c in reader.connections if c.topic == CANDIDATES_TOPIC]
-        for conn, _, raw in reader.messages(connections=conns):
-            out += decode(reader.deserialize(raw, conn.msgtype))
-    return out
-
-
-def print_summary(summary: dict[str, Any], echo: Callable[[str], Any] = print) -> None:
-    """The few lines a user reads after a replay."""
-    echo(f"{summary['descriptor']}: {summary['clouds']} clouds, {summary['keyframes']} keyframes, "
-         f"{summary['candidates']} candidates on {summary['keyframes_with_candidates']} keyframes "
-         f"(skipped: {summary['skipped_sparse']} sparse, {summary['skipped_degenerate']} degenerate, "
-         f"{summary['malformed_clouds']} malformed, {summary['failed_clouds']} failed)")
-    if summary.get("keyframe_ms_median") is not None:
-        echo(f"per keyframe: {summary['keyframe_ms_median']:.1f} ms median, {summary['keyframe_ms_p95']:.1f} ms p95 "
-             f"(critical path {summary['critical_path_ms_median']:.1f} / {summary['critical_path_ms_p95']:.1f} ms)")
-    if summary.get("rate") is not None:
-        lat = summary.get("latency_ms_median")
-        echo(f"at {summary['rate']:g}x the bag's pace: {summary['dropped_clouds']} clouds dropped, "
-             f"{summary['verification_dropped']} keyframes' candidates dropped unverified, "
-             f"{summary['published_unverified']} published unverified; candidate latency "
-             + ("n/a" if lat is None else f"{lat:.0f} ms median, {summary['latency_ms_p95']:.0f} ms p95"))
-    ev = summary.get("evaluation")
-    if ev:
-        fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
-        revisits = ev.get("keyframes_with_revisit", ev.get("queries_with_revisit"))
-        echo(f"against {ev['poses_from']} (true within {ev['radius_m']:g} m): top-1 precision {fmt(ev['precision'])}, "
-             f"recall {fmt(ev['recall'])} ({ev['true_positives']} true, {ev['false_positives']} false, "
-             f"{revisits} keyframes with a revisit)")
-        if ev.get("translation_error_median_m") is not None:
-            echo(f"verified poses of the true matches ({ev['true_with_pose']}): translation error "
-                 f"{ev['translation_error_median_m']:.2f} m median, {ev['translation_error_p95_m']:.2f} m p95; rotation "
-                 f"{ev['rotation_error_median_deg']:.2f} deg median")
-    elif ev is None and summary.get("ground_truth_topic") is None and summary.get("odom_topic") is None:
-        echo("no poses in the bag (give --odom-topic or --gt-topic): precision and recall not computed")
-    if summary.get("database_saved"):
-        echo(f"map saved to {summary['database_saved']} ({summary['database_size']} keyframes)")

@@ -7,7 +7,7 @@ Regenerate them only with that code first on the path (they must stay what it wr
     mkdir /tmp/db-old && git archive 81d0a65 | tar -x -C /tmp/db-old
     PYTHONPATH=/tmp/db-old .venv/bin/python test/database_golden.py   # says which code it ran
 
-``build`` uses only arguments both versions accept (the back end's name positionally).
+``build`` uses only arguments both versions accept (the descriptor's name positionally).
 """
 
 from __future__ import annotations

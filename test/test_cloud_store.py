@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mptf_ros.cloud_store import LOCK_NAME, KeyframeCloudStore, default_cache_root, reclaim_stale_folders
+from mptf_ros.verification.cloud_store import LOCK_NAME, KeyframeCloudStore, default_cache_root, reclaim_stale_folders
 
 
 def _cloud(k: int) -> np.ndarray:

@@ -163,7 +163,7 @@ def test_pose_graph_defaults_and_good_values() -> None:
 
 def test_pose_graph_kernels_are_the_graphs_but_gnc() -> None:
     from mptf_ros.config import POSE_GRAPH_KERNELS
-    from mptf_ros.pose_graph import ROBUST_KERNELS
+    from mptf_ros.mapping.pose_graph import ROBUST_KERNELS
 
     assert tuple(k for k in ROBUST_KERNELS if k != "gnc") == POSE_GRAPH_KERNELS
 
@@ -198,6 +198,6 @@ def test_launch_overrides_and_unknown_parameters_follow_the_pose_graph_schema() 
 
 def test_the_schema_knows_every_sensor_preset() -> None:
     from mptf_ros.config import SENSORS
-    from mptf_ros.projection import SENSOR_PRESETS
+    from mptf_ros.sensors.sensor_config import SENSOR_PRESETS
 
     assert ("auto", *SENSOR_PRESETS) == SENSORS

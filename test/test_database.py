@@ -141,7 +141,7 @@ def test_database_benchmark_runs_small() -> None:
 
 
 def test_deprecated_names_still_work_and_warn(rng: np.random.Generator, tmp_path: Path) -> None:
-    """``descriptor=`` (the back end's name) is now ``backend=`` and ``Match.index`` (a row)
+    """``descriptor=`` (the descriptor's name) is now ``backend=`` and ``Match.index`` (a row)
     ``Match.row``; the old spellings work for one release with a DeprecationWarning."""
     import dataclasses
 

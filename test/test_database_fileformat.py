@@ -26,7 +26,7 @@ def test_save_load_round_trip(rng: np.random.Generator, tmp_path: Path, kind: st
     assert kind != "ivf" or db.trained
     path = tmp_path / "map.mptfdb"
     db.save(path)
-    back = DescriptorDatabase.load(path, expected_model_sha256="a" * 64, expected_backend="mptf", expected_dim=16)
+    back = DescriptorDatabase.load(path, expected_model_sha256="a" * 64, expected_descriptor="mptf", expected_dim=16)
     assert len(back) == len(db) and back.index_type == kind and back.sensor == "kitti"
     assert back.next_keyframe_id == db.next_keyframe_id
     np.testing.assert_array_equal(back.keyframe_ids, db.keyframe_ids)
@@ -88,7 +88,7 @@ def test_flipped_byte_and_foreign_files_are_refused(rng: np.random.Generator, tm
     with pytest.raises(DatabaseError, match="another model"):
         DescriptorDatabase.load(path, expected_model_sha256="b" * 64)
     with pytest.raises(DatabaseError, match="scan_context"):
-        DescriptorDatabase.load(path, expected_backend="scan_context")
+        DescriptorDatabase.load(path, expected_descriptor="scan_context")
     with pytest.raises(DatabaseError, match="256-d"):
         DescriptorDatabase.load(path, expected_dim=256)
     with pytest.raises(DatabaseError, match="refusing to overwrite"):
@@ -227,7 +227,7 @@ def test_a_file_written_before_the_package_split_loads(kind: str) -> None:
     load with every column and answer queries as the same database built now."""
     old = DescriptorDatabase.load(golden_path(kind), expected_model_sha256=MODEL_SHA256, expected_dim=8)
     new = build(DescriptorDatabase, kind)
-    assert (old.index_type, old.backend_name, old.sensor, len(old)) == (kind, new.backend_name, new.sensor, len(new))
+    assert (old.index_type, old.descriptor_name, old.sensor, len(old)) == (kind, new.descriptor_name, new.sensor, len(new))
     assert (old.exclude_recent_s, old.exclude_recent_frames, old.next_keyframe_id) == (
         new.exclude_recent_s, new.exclude_recent_frames, new.next_keyframe_id)
     assert (old.nlist, old.nprobe, old.hnsw_m, old.ef_search, old.trained) == (

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import SHARED_DATA, real_scan_path
+
 from mptf_ros.datasets import DatasetError, EvalSplit, Sequence, load_dataset
 from mptf_ros.datasets.kitti import kitti_protocol, load_kitti_sequence
 from mptf_ros.datasets.nclt import load_nclt_session, nclt_protocol
@@ -23,15 +23,15 @@ from mptf_ros.datasets.nuscenes import (
     load_nuscenes_location,
     quaternion_matrix,
 )
-from mptf_ros.datasets.protocols import (
+from mptf_ros.datasets.rosbag import find_bags, load_rosbag_sequence, match_stamps
+from mptf_ros.datasets.splits import (
     causal_database,
     greedy_spacing,
     query_positives,
     session_split,
     within_radius,
 )
-from mptf_ros.datasets.rosbag import find_bags, load_rosbag_sequence, match_stamps
-from mptf_ros.projection import SensorConfig
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 
 def _no_scan(i: int):

@@ -1,4 +1,4 @@
-"""The mptf back end's device path (mptf_ros.model.device): torch views and the network on one
+"""The mptf descriptor's device path (mptf_ros.model.device): torch views and the network on one
 device, reduced precision only within tolerance, and the fall-back to the CPU on a device
 failure. On the CPU the same pipeline runs with device_pipeline=True; CUDA-marked tests run it
 on the GPU and skip without one."""
@@ -12,12 +12,13 @@ import pytest
 import torch
 from conftest import REAL_SCANS
 
-from mptf_ros.backends import MptfBackend
+from mptf_ros.bench.model import calibrate_batchnorm, project
+from mptf_ros.descriptors.device import PRECISION_TOLERANCE, DeviceError, DeviceInputs, DevicePipeline, warmup_cloud
+from mptf_ros.descriptors.mptf import MptfDescriptor
+from mptf_ros.descriptors.projection import rotate_z
 from mptf_ros.model import ModelConfig, MPTFNet, export_torchscript
-from mptf_ros.model.bench import calibrate_batchnorm, project
-from mptf_ros.model.device import PRECISION_TOLERANCE, DeviceError, DeviceInputs, DevicePipeline, warmup_cloud
-from mptf_ros.pointcloud import Cloud, load_scan
-from mptf_ros.projection import SensorConfig, rotate_z
+from mptf_ros.sensors.pointcloud import Cloud, load_scan
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 requires_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
@@ -45,15 +46,15 @@ def model_path(tmp_path_factory):
 
 
 def test_cpu_backend_keeps_the_numpy_path(model_path):
-    backend = MptfBackend(model_path, device="cpu")
-    assert backend._device_path is None
-    riv, bev, sig = backend.project(_clouds()[0])
+    descriptor = MptfDescriptor(model_path, device="cpu")
+    assert descriptor._device_path is None
+    riv, bev, sig = descriptor.project(_clouds()[0])
     assert isinstance(riv, np.ndarray) and isinstance(bev, np.ndarray) and sig.dtype == np.uint8
 
 
 def test_device_pipeline_gives_the_numpy_path_descriptor(model_path):
-    numpy_path = MptfBackend(model_path, device="cpu")
-    torch_path = MptfBackend(model_path, device="cpu", device_pipeline=True)
+    numpy_path = MptfDescriptor(model_path, device="cpu")
+    torch_path = MptfDescriptor(model_path, device="cpu", device_pipeline=True)
     assert torch_path._device_path is not None
     descriptors = []
     for cloud in _clouds():
@@ -70,7 +71,7 @@ def test_device_pipeline_gives_the_numpy_path_descriptor(model_path):
 
 
 def test_reduced_precision_only_within_tolerance(model_path, caplog):
-    model = MptfBackend(model_path, device="cpu").model
+    model = MptfDescriptor(model_path, device="cpu").model
     loose = DevicePipeline(model, 360, precision="bf16", tolerance=1.0)
     assert loose.precision == "bf16" and 0.0 < loose.precision_error <= 1.0
     fp32 = DevicePipeline(model, 360)
@@ -88,7 +89,7 @@ def test_reduced_precision_only_within_tolerance(model_path, caplog):
 
 
 def test_a_failing_reduced_precision_runs_fp32_on_the_device(model_path, caplog, monkeypatch):
-    import mptf_ros.model.device as device
+    import mptf_ros.descriptors.device as device
 
     real = device.precision_mode
 
@@ -98,7 +99,7 @@ def test_a_failing_reduced_precision_runs_fp32_on_the_device(model_path, caplog,
         return real(precision, device_type)
 
     monkeypatch.setattr(device, "precision_mode", no_half_kernels)
-    model = MptfBackend(model_path, device="cpu").model
+    model = MptfDescriptor(model_path, device="cpu").model
     with caplog.at_level(logging.WARNING, logger="mptf_ros.model.device"):
         pipeline = DevicePipeline(model, 360, precision="fp16")
     assert pipeline.precision == "fp32"
@@ -112,55 +113,55 @@ def _errors(caplog) -> list[str]:
 
 
 def test_network_failure_falls_back_to_the_cpu_once(model_path, caplog):
-    reference = MptfBackend(model_path, device="cpu")
-    backend = MptfBackend(model_path, device="cpu", device_pipeline=True)
+    reference = MptfDescriptor(model_path, device="cpu")
+    descriptor = MptfDescriptor(model_path, device="cpu", device_pipeline=True)
     cloud, other = _clouds()[:2]
-    inputs = backend.project(cloud)
+    inputs = descriptor.project(cloud)
     inputs.riv = inputs.riv.double()  # a real error inside the TorchScript network (float64 input)
-    with caplog.at_level(logging.ERROR, logger="mptf_ros.backends"):
-        d, s = backend.embed(inputs)
-        d2, _ = backend.describe(other)
+    with caplog.at_level(logging.ERROR, logger="mptf_ros.descriptors.mptf"):
+        d, s = descriptor.embed(inputs)
+        d2, _ = descriptor.describe(other)
     (line,) = _errors(caplog)
     assert "network failed" in line and "running on the CPU from now on" in line and "\n" not in line
-    assert backend._device_path is None and backend.device == "cpu"
-    # This keyframe and the next come from the CPU path, as the numpy back end gives them.
+    assert descriptor._device_path is None and descriptor.device == "cpu"
+    # This keyframe and the next come from the CPU path, as the numpy descriptor gives them.
     np.testing.assert_allclose(d, reference.describe(cloud)[0], atol=1e-6)
     np.testing.assert_array_equal(s, reference.describe(cloud)[1])
     np.testing.assert_allclose(d2, reference.describe(other)[0], atol=1e-6)
-    assert isinstance(backend.project(cloud), tuple)
+    assert isinstance(descriptor.project(cloud), tuple)
 
 
 def test_out_of_memory_in_the_projection_falls_back_to_the_cpu(model_path, caplog, monkeypatch):
-    import mptf_ros.model.device as device
+    import mptf_ros.descriptors.device as device
 
-    reference = MptfBackend(model_path, device="cpu")
-    backend = MptfBackend(model_path, device="cpu", device_pipeline=True)
+    reference = MptfDescriptor(model_path, device="cpu")
+    descriptor = MptfDescriptor(model_path, device="cpu", device_pipeline=True)
 
     def out_of_memory(*args, **kwargs):  # what torch raises when the device is full
         raise torch.cuda.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB\nmore detail")
 
     monkeypatch.setattr(device, "input_views_torch", out_of_memory)
     cloud = _clouds()[0]
-    with caplog.at_level(logging.ERROR, logger="mptf_ros.backends"):
-        d, _ = backend.describe(cloud)
-        backend.describe(cloud)
+    with caplog.at_level(logging.ERROR, logger="mptf_ros.descriptors.mptf"):
+        d, _ = descriptor.describe(cloud)
+        descriptor.describe(cloud)
     (line,) = _errors(caplog)
     assert "OutOfMemoryError: CUDA out of memory. Tried to allocate 2.00 GiB" in line and "more detail" not in line
     np.testing.assert_allclose(d, reference.describe(cloud)[0], atol=1e-6)
 
 
 def test_failure_during_warm_up_starts_on_the_cpu(model_path, caplog, monkeypatch):
-    import mptf_ros.model.device as device
+    import mptf_ros.descriptors.device as device
 
     def failing(*args, **kwargs):
         raise RuntimeError("CUDA error: an illegal memory access was encountered")
 
     monkeypatch.setattr(device, "azimuth_signature_torch", failing)
-    with caplog.at_level(logging.ERROR, logger="mptf_ros.backends"):
-        backend = MptfBackend(model_path, device="cpu", device_pipeline=True)
+    with caplog.at_level(logging.ERROR, logger="mptf_ros.descriptors.mptf"):
+        descriptor = MptfDescriptor(model_path, device="cpu", device_pipeline=True)
     (line,) = _errors(caplog)
     assert "warm-up: projection failed: RuntimeError: CUDA error: an illegal memory access" in line
-    assert backend._device_path is None and isinstance(backend.project(_clouds()[0]), tuple)
+    assert descriptor._device_path is None and isinstance(descriptor.project(_clouds()[0]), tuple)
 
 
 # ----------------------------------------------------------------------------- CUDA
@@ -170,15 +171,15 @@ def test_failure_during_warm_up_starts_on_the_cpu(model_path, caplog, monkeypatc
 @requires_cuda
 @pytest.mark.parametrize("precision", ["fp32", "bf16", "fp16"])
 def test_cuda_backend_runs_the_device_pipeline(model_path, precision):
-    reference = MptfBackend(model_path, device="cpu")
-    backend = MptfBackend(model_path, device="cuda", precision=precision)
-    path = backend._device_path
+    reference = MptfDescriptor(model_path, device="cpu")
+    descriptor = MptfDescriptor(model_path, device="cuda", precision=precision)
+    path = descriptor._device_path
     assert path is not None and path.device.type == "cuda"
     assert path.precision in (precision, "fp32")
     for cloud in _clouds():
-        inputs = backend.project(cloud)
+        inputs = descriptor.project(cloud)
         assert inputs.riv.is_cuda and inputs.bev.is_cuda
-        d, s = backend.embed(inputs)
+        d, s = descriptor.embed(inputs)
         d_ref, s_ref = reference.describe(cloud)
         limit = 1e-4 if path.precision == "fp32" else PRECISION_TOLERANCE * 2
         assert np.linalg.norm(d - d_ref) < limit, path.precision
@@ -188,7 +189,7 @@ def test_cuda_backend_runs_the_device_pipeline(model_path, precision):
 @pytest.mark.cuda
 @requires_cuda
 def test_cuda_out_of_memory_is_one_device_error():
-    from mptf_ros.model.device import _device_errors
+    from mptf_ros.descriptors.device import _device_errors
 
     with pytest.raises(DeviceError, match="OutOfMemoryError") as info, _device_errors("allocation"):
         torch.empty(1 << 48, dtype=torch.uint8, device="cuda")  # 256 TiB

@@ -10,14 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mptf_ros.backends import ScanContextBackend
 from mptf_ros.datasets.base import Sequence
-from mptf_ros.datasets.protocols import causal_split
+from mptf_ros.datasets.splits import causal_split
 from mptf_ros.datasets.synthetic import read_synthetic, synthetic_splits
-from mptf_ros.evaluation.evaluate import BackendDescriptor, evaluate_split, report
-from mptf_ros.evaluation.protocols import CATEGORIES, allowed_database, ground_truth, query_categories, rank_database
-from mptf_ros.projection import SensorConfig
-from mptf_ros.scan_context import sc_distance_matrix
+from mptf_ros.descriptors.scan_context import ScanContextDescriptor, sc_distance_matrix
+from mptf_ros.evaluation.evaluate import SplitRanker, evaluate_split, report
+from mptf_ros.evaluation.ground_truth import CATEGORIES, allowed_database, ground_truth, query_categories, rank_database
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 NARROW = dataclasses.replace(SensorConfig.nuscenes(), name="narrow", width=128)
 REQUIRED = ("recall@1", "recall@5", "recall@10", "recall@20", "max_f1", "auc", "queries")
@@ -55,7 +54,7 @@ def test_rank_database_matches_a_loop(rng: np.random.Generator) -> None:
 
 
 def test_sc_distance_matrix_matches_the_pairwise_loop(rng: np.random.Generator) -> None:
-    from mptf_ros.scan_context import sc_distance
+    from mptf_ros.descriptors.scan_context import sc_distance
 
     q = rng.random((4, 20, 60)) * (rng.random((4, 1, 60)) < 0.7)  # some empty sectors
     db = rng.random((5, 20, 60)) * (rng.random((5, 1, 60)) < 0.7)
@@ -121,7 +120,7 @@ def test_causal_protocol_database_is_older_than_the_gap() -> None:
 
 def test_scan_context_evaluation_on_the_tiny_town(town_root: Path) -> None:
     splits = synthetic_splits(town_root)
-    results = [evaluate_split(s, BackendDescriptor(ScanContextBackend()), k=20, categories=True) for s in splits]
+    results = [evaluate_split(s, SplitRanker(ScanContextDescriptor()), k=20, categories=True) for s in splits]
     for s, r in zip(splits, results):
         gt = ground_truth(s)
         for k in range(len(r.q_idx)):
@@ -182,12 +181,12 @@ def test_the_evaluation_ranks_what_the_node_queries(town_root: Path, exhaustive:
     ``exhaustive`` (the paper's protocol) drops the prefilter and agrees with it wherever the
     prefilter kept the best frame."""
     from mptf_ros.config import RecognizerConfig
-    from mptf_ros.pointcloud import Cloud
     from mptf_ros.recognizer import PlaceRecognizer
+    from mptf_ros.sensors.pointcloud import Cloud
 
     split = synthetic_splits(town_root)[0]
-    backend = ScanContextBackend(SensorConfig.nuscenes())
-    result = evaluate_split(split, BackendDescriptor(backend, exhaustive=exhaustive), k=20)
+    descriptor = ScanContextDescriptor(SensorConfig.nuscenes())
+    result = evaluate_split(split, SplitRanker(descriptor, exhaustive=exhaustive), k=20)
     cfg = RecognizerConfig(descriptor="scan_context", sensor="nuscenes", top_k=20, distance_threshold=2.5,
                            exclude_recent_s=0.0, exclude_recent_frames=0, verification={"icp": False})
     mapper = PlaceRecognizer.from_config(cfg)
@@ -195,7 +194,7 @@ def test_the_evaluation_ranks_what_the_node_queries(town_root: Path, exhaustive:
     for i in db_idx:
         c = split.database[int(i)]
         assert mapper.describe(Cloud(c.xyz, c.intensity, c.stamp_ns)) is not None
-    node = PlaceRecognizer(backend, mapper.database, mode="localization", top_k=20, distance_threshold=2.5)
+    node = PlaceRecognizer(descriptor, mapper.database, mode="localization", top_k=20, distance_threshold=2.5)
     agree = 0
     for k, i in enumerate(split.q_idx):
         c = split.queries[int(i)]

@@ -13,6 +13,7 @@ import torch
 import typer
 from typer.testing import CliRunner
 
+from mptf_ros.bench.model import calibrate_batchnorm
 from mptf_ros.model import (
     ModelConfig,
     MPTFNet,
@@ -22,10 +23,8 @@ from mptf_ros.model import (
     model_from_checkpoint,
     save_checkpoint,
 )
-from mptf_ros.model.bench import calibrate_batchnorm
 from mptf_ros.model.export import META_NAME
-from mptf_ros.projection import SensorConfig
-
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -223,8 +222,8 @@ def test_network_weights_of_a_whitened_fp16_file_and_of_a_checkpoint(model: MPTF
 def test_shipped_model_weights_rebuild_the_file(model: MPTFNet) -> None:
     """Each shipped file's weights and whitening, put into an eager MPTFNet, give the file's
     descriptors (how the shipped models are fine-tuned: mptf train --init-weights)."""
-    from mptf_ros.config import shipped_models
     from mptf_ros.model import network_weights
+    from mptf_ros.model.shipped import shipped_models
     from mptf_ros.training.whitening import whiten_network
 
     files = shipped_models()

@@ -6,10 +6,10 @@ import math
 
 import numpy as np
 import pytest
-
 from conftest import SHARED_DATA, real_scan_path
+
 from mptf_ros.gate import DEGENERATE, SPARSE, CloudGate
-from mptf_ros.pointcloud import Cloud, load_scan
+from mptf_ros.sensors.pointcloud import Cloud, load_scan
 
 
 def _cloud(xyz: np.ndarray) -> Cloud:
@@ -48,7 +48,7 @@ def test_real_scans_pass(fmt: str) -> None:
 def test_real_ouster_frames_pass() -> None:
     from rosbags.highlevel import AnyReader
 
-    from mptf_ros.pointcloud import cloud_from_msg
+    from mptf_ros.sensors.pointcloud import cloud_from_msg
 
     gate = CloudGate()
     for name in ("os0_32_bag", "os2_128_bag"):

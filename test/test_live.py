@@ -7,12 +7,12 @@ import time
 
 import numpy as np
 import pytest
+from test_recognizer import drive_clouds
 
 from mptf_ros.config import RecognizerConfig
 from mptf_ros.live import LivePipeline
-from mptf_ros.pointcloud import Cloud
 from mptf_ros.recognizer import PlaceRecognizer
-from test_recognizer import drive_clouds
+from mptf_ros.sensors.pointcloud import Cloud
 
 CFG = RecognizerConfig(descriptor="scan_context", exclude_recent_s=20.0, exclude_recent_frames=10)
 

@@ -10,8 +10,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from mptf_ros.bench.model import calibrate_batchnorm
 from mptf_ros.model import ModelConfig, MPTFNet
-from mptf_ros.model.bench import calibrate_batchnorm
 from mptf_ros.model.backbone import AzConv, BlurPool
 from mptf_ros.model.fusion import ColumnAttention, CrossViewFusion, NoFusion
 from mptf_ros.model.netvlad import NetVLAD
@@ -265,8 +265,9 @@ def _timed(model: MPTFNet, riv: torch.Tensor, bev: torch.Tensor, time: object) -
 def test_real_scan_descriptor_is_finite_and_unit() -> None:
     from conftest import real_scan_path
 
-    from mptf_ros.pointcloud import load_scan
-    from mptf_ros.projection import SensorConfig, ndt_bev, range_image
+    from mptf_ros.descriptors.projection import ndt_bev, range_image
+    from mptf_ros.sensors.pointcloud import load_scan
+    from mptf_ros.sensors.sensor_config import SensorConfig
 
     cloud = load_scan(real_scan_path("nuscenes"), "nuscenes")
     sensor = SensorConfig.nuscenes()

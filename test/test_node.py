@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from test_recognizer import drive_clouds  # noqa: E402  (the tiny box-world drive)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -269,7 +268,7 @@ def test_missing_model_stops_the_node_with_one_line(ros_env: dict[str, str], tmp
     import torch
 
     from mptf_ros.model import ModelConfig, MPTFNet, export_torchscript
-    from mptf_ros.projection import SensorConfig
+    from mptf_ros.sensors.sensor_config import SensorConfig
 
     net = MPTFNet(ModelConfig.small()).eval()
     with torch.no_grad():
@@ -291,11 +290,12 @@ def test_fault_injection_counts_every_bad_input_exactly(ros_env: dict[str, str],
     """A long interleaved stream of good, malformed, degenerate and sparse clouds and
     non-finite odometry: every one is counted where it belongs, nothing degenerate enters the
     map, and the candidates are those of the same clouds processed in turn."""
+    from test_gate import degenerate_clouds
+
     from mptf_ros.config import RecognizerConfig
     from mptf_ros.loop_candidates import decode, to_rows
-    from mptf_ros.pointcloud import Cloud
     from mptf_ros.recognizer import PlaceRecognizer
-    from test_gate import degenerate_clouds
+    from mptf_ros.sensors.pointcloud import Cloud
 
     clouds, poses = drive
     params = dict(descriptor="scan_context", odom_topic="/odom", exclude_recent_s=20.0, exclude_recent_frames=10,
@@ -412,11 +412,12 @@ def test_live_node_keeps_up_with_the_shipped_model(ros_env: dict[str, str], tmp_
     """The shipped model with verification on, fed a short synthetic drive at 10 Hz over DDS
     (every cloud a keyframe): the node keeps up (the README's figure is the long drive of
     `mptf bench live`), and finds what an offline replay of the same bag finds."""
+    from mptf_ros.bench.live import run_live_bench
     from mptf_ros.cli.replay import demo_frames
-    from mptf_ros.config import RecognizerConfig, shipped_model_path
-    from mptf_ros.projection import SensorConfig
+    from mptf_ros.config import RecognizerConfig
+    from mptf_ros.model.shipped import shipped_model_path
     from mptf_ros.replay import replay
-    from mptf_ros.ros.live_bench import run_live_bench
+    from mptf_ros.sensors.sensor_config import SensorConfig
     from mptf_ros.world import write_rosbag
 
     if not shipped_model_path().is_file():
@@ -436,8 +437,9 @@ def test_the_first_cloud_settles_the_sensor(ros_env: dict[str, str]) -> None:
     """sensor: auto detects the preset from the first cloud and says so; an explicit preset
     the clouds do not fit stops the node with one line instead of projecting them wrongly."""
     from conftest import real_scan_path
-    from mptf_ros.pointcloud import load_scan
+
     from mptf_ros.ros.conversions import cloud_to_msg
+    from mptf_ros.sensors.pointcloud import load_scan
 
     kitti = load_scan(real_scan_path("kitti"), "kitti")
     msg = cloud_to_msg(kitti.xyz, kitti.intensity, 1_000_000_000)

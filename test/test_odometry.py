@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from test_pointcloud import LAYOUTS, pack, random_points, rclpy_msg, rosbags_msg
 
-from mptf_ros.odometry import LidarOdometry, point_times
-from mptf_ros.pointcloud import cloud_from_msg
-from mptf_ros.pose_graph import ate_rmse
+from mptf_ros.mapping.odometry import LidarOdometry, point_times
+from mptf_ros.mapping.pose_graph import ate_rmse
 from mptf_ros.poses import interpolate_pose
-from mptf_ros.projection import SensorConfig
+from mptf_ros.sensors.pointcloud import cloud_from_msg
+from mptf_ros.sensors.sensor_config import SensorConfig
 from mptf_ros.world import Town, drive, simulate_drive
 
 STAMP = (1_767_603_600, 250_000_000)  # header stamp (s, ns)
@@ -113,7 +113,7 @@ def test_a_compensated_sweep_with_constant_times_is_not_deskewed(raw_sweeps) -> 
 
 
 def test_bad_input_is_refused_with_one_line(raw_sweeps) -> None:
-    from mptf_ros.odometry import OdometryError
+    from mptf_ros.mapping.odometry import OdometryError
 
     odometry = LidarOdometry(max_threads=1)
     f = raw_sweeps[0]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from conftest import SHARED_DATA, real_scan_path
 
-from mptf_ros.pointcloud import cloud_from_msg, load_scan
+from mptf_ros.sensors.pointcloud import cloud_from_msg, load_scan
 
 F32, F64, U8, U16, U32, I16, I32 = 7, 8, 2, 4, 6, 3, 5
 NP = {F32: "f4", F64: "f8", U8: "u1", U16: "u2", U32: "u4", I16: "i2", I32: "i4"}
@@ -123,7 +123,7 @@ def test_big_endian_row_padding_float64_and_int_fields(builder, rng):
 
 
 def test_missing_intensity_gives_zeros_and_one_warning(rng, caplog):
-    import mptf_ros.pointcloud as pc
+    import mptf_ros.sensors.pointcloud as pc
 
     pc._warned_missing_intensity.clear()
     fields = [("x", 0, F32), ("y", 4, F32), ("z", 8, F32)]

@@ -14,10 +14,9 @@ import numpy as np
 import pytest
 
 from mptf_ros.loop_candidates import LoopCandidate
-from mptf_ros.loop_closure_graph import LoopClosureGraph, optimise_trajectory
-from mptf_ros.pose_graph import PoseGraph, ate_rmse
-from mptf_ros.poses import interpolate_pose
-from mptf_ros.verification import yaw_matrix
+from mptf_ros.mapping.loop_closure_graph import LoopClosureGraph, optimise_trajectory
+from mptf_ros.mapping.pose_graph import PoseGraph, ate_rmse
+from mptf_ros.poses import interpolate_pose, yaw_matrix
 
 # ---------------------------------------------------------------- the synthetic drive
 

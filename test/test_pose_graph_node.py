@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_pose_graph import _candidate, _drive
 
 from mptf_ros.loop_candidates import encode
-from mptf_ros.pose_graph import ate_rmse
+from mptf_ros.mapping.pose_graph import ate_rmse
 from mptf_ros.poses import pose_from_xyzquat, quat_from_matrix
-from test_pose_graph import _candidate, _drive
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -71,14 +71,15 @@ def odometry_msg(stamp: float, T: np.ndarray) -> object:
 def test_pose_graph_node_optimises_a_drifting_drive(ros_env: dict[str, str], tmp_path: Path) -> None:
     import rclpy
     from geometry_msgs.msg import TransformStamped
-    from nav_msgs.msg import Odometry, Path as PathMsg
+    from nav_msgs.msg import Odometry
+    from nav_msgs.msg import Path as PathMsg
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
     from std_msgs.msg import Float64MultiArray, MultiArrayDimension
     from std_srvs.srv import Trigger
     from visualization_msgs.msg import MarkerArray
 
-    from mptf_ros.pointcloud import cloud_from_msg
+    from mptf_ros.sensors.pointcloud import cloud_from_msg
 
     drive = _drive(laps=2, step=1.0, every=10, outlier_rate=0.2)
     stamps = 0.1 * np.arange(len(drive.truth))
@@ -212,15 +213,16 @@ def test_pose_graph_node_optimises_a_drifting_drive(ros_env: dict[str, str], tmp
 def test_pose_graph_node_fed_by_a_running_place_recognizer(ros_env: dict[str, str], tmp_path: Path) -> None:
     """place_recognizer (Scan Context + GICP) -> /mptf/loop_candidates -> pose_graph -> Path."""
     import rclpy
-    from nav_msgs.msg import Odometry, Path as PathMsg
+    from nav_msgs.msg import Odometry
+    from nav_msgs.msg import Path as PathMsg
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
     from sensor_msgs.msg import PointCloud2
     from std_msgs.msg import Float64MultiArray
+    from test_recognizer import drive_clouds
     from visualization_msgs.msg import MarkerArray
 
     from mptf_ros.loop_candidates import decode
     from mptf_ros.ros.conversions import cloud_to_msg
-    from test_recognizer import drive_clouds
 
     clouds, truth = drive_clouds(laps=2, side=30.0)
     # Odometry of the LiDAR with a yaw-rate bias: 0.006 rad per 2 m step.

@@ -9,11 +9,9 @@ import numpy as np
 import pytest
 from conftest import real_scan_path
 
-from mptf_ros.pointcloud import load_scan
-from mptf_ros.projection import (
+from mptf_ros.descriptors.projection import (
     EPS_IT,
     EPS_P,
-    SensorConfig,
     azimuth_columns,
     input_views,
     ndt_bev,
@@ -21,6 +19,8 @@ from mptf_ros.projection import (
     rotate_z,
     standard_bev,
 )
+from mptf_ros.sensors.pointcloud import load_scan
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 EDGE = 1e-4  # points this close (in bin units) to a bin edge may fall either side
 

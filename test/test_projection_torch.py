@@ -12,18 +12,8 @@ import pytest
 import torch
 from conftest import SHARED_DATA
 
-from mptf_ros.pointcloud import cloud_from_msg, load_scan
-from mptf_ros.projection import (
-    SensorConfig,
-    azimuth_columns,
-    azimuth_signature,
-    bev_cells,
-    input_views,
-    ndt_bev,
-    range_image,
-    standard_bev,
-)
-from mptf_ros.projection_torch import (
+from mptf_ros.descriptors.projection import azimuth_columns, bev_cells, input_views, ndt_bev, range_image, standard_bev
+from mptf_ros.descriptors.projection_torch import (
     azimuth_columns_torch,
     azimuth_signature_torch,
     bev_cells_torch,
@@ -32,6 +22,9 @@ from mptf_ros.projection_torch import (
     range_image_torch,
     standard_bev_torch,
 )
+from mptf_ros.descriptors.signature import azimuth_signature
+from mptf_ros.sensors.pointcloud import cloud_from_msg, load_scan
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -10,10 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mptf_ros.backends import BackendError, ScanContextBackend, make_backend
 from mptf_ros.config import RecognizerConfig, config_from_dict, flatten, load_config, parameter_help
-from mptf_ros.pointcloud import Cloud
+from mptf_ros.descriptors import make_descriptor
+from mptf_ros.descriptors.base import DescriptorError
+from mptf_ros.descriptors.scan_context import ScanContextDescriptor
 from mptf_ros.recognizer import PlaceRecognizer, RecognizerError
+from mptf_ros.sensors.pointcloud import Cloud
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -182,12 +184,12 @@ def test_gicp_verification_fills_the_pose(drive) -> None:  # noqa: ANN001
 def test_bad_settings_are_refused(tmp_path: Path) -> None:
     from mptf_ros.database import DescriptorDatabase
 
-    backend = ScanContextBackend()
-    empty = DescriptorDatabase(backend.dim, backend=backend.name)
+    descriptor = ScanContextDescriptor()
+    empty = DescriptorDatabase(descriptor.dim, descriptor=descriptor.name)
     with pytest.raises(RecognizerError, match="localization"):
-        PlaceRecognizer(backend, empty, mode="localization")
+        PlaceRecognizer(descriptor, empty, mode="localization")
     with pytest.raises(RecognizerError, match="mode"):
-        PlaceRecognizer(backend, empty, mode="slam")
+        PlaceRecognizer(descriptor, empty, mode="slam")
     with pytest.raises(ValueError, match="localization"):
         sc_recognizer(mode="localization")  # the same through the config: no map to localise in
     with pytest.raises(ValueError, match="mode must be one of mapping, localization"):
@@ -200,31 +202,31 @@ def test_bad_settings_are_refused(tmp_path: Path) -> None:
         config_from_dict({"top_k": "3"})
     with pytest.raises(ValueError, match="lidar_to_base"):
         RecognizerConfig(lidar_to_base=[0.0, 1.0])
-    with pytest.raises(BackendError, match="not found"):
-        make_backend(RecognizerConfig(model_path=str(tmp_path / "none.pt")))
+    with pytest.raises(DescriptorError, match="not found"):
+        make_descriptor(RecognizerConfig(model_path=str(tmp_path / "none.pt")))
     broken = tmp_path / "broken.pt"
     broken.write_bytes(b"not a model")
-    with pytest.raises(BackendError, match="cannot load model"):
-        make_backend(RecognizerConfig(model_path=str(broken)))
+    with pytest.raises(DescriptorError, match="cannot load model"):
+        make_descriptor(RecognizerConfig(model_path=str(broken)))
 
 
 def test_mptf_backend_with_a_tiny_exported_model(drive, tmp_path: Path) -> None:  # noqa: ANN001
     pytest.importorskip("torch")
     from mptf_ros.model import ModelConfig, MPTFNet, export_torchscript
-    from mptf_ros.projection import SensorConfig
+    from mptf_ros.sensors.sensor_config import SensorConfig
 
     path = tmp_path / "tiny.pt"
     export_torchscript(MPTFNet(ModelConfig.small()).eval(), path, SensorConfig.nuscenes())
     cfg = RecognizerConfig(descriptor="mptf", model_path=str(path), device="cpu", exclude_recent_s=1.0,
                            exclude_recent_frames=0, distance_threshold=2.5, verification={"icp": False})
     rec = PlaceRecognizer.from_config(cfg)
-    assert rec.backend.dim == 256 and len(rec.backend.model_sha256) == 64
+    assert rec.descriptor.dim == 256 and len(rec.descriptor.model_sha256) == 64
     clouds, _ = drive
     rec.process(clouds[0])
     cands = rec.process(Cloud(clouds[0].xyz, clouds[0].intensity, stamp_ns=clouds[0].stamp_ns + 5_000_000_000))
     assert len(cands) == 1 and cands[0].distance < 1e-3 and abs(cands[0].yaw) < 0.02
-    with pytest.raises(BackendError, match="kitti"):
-        make_backend(cfg.replace(sensor="kitti"))
+    with pytest.raises(DescriptorError, match="kitti"):
+        make_descriptor(cfg.replace(sensor="kitti"))
 
 
 def test_the_yaml_holds_every_setting_with_its_default_and_a_comment() -> None:
@@ -241,21 +243,21 @@ def test_the_yaml_holds_every_setting_with_its_default_and_a_comment() -> None:
 
 
 def test_core_imports_no_ros() -> None:
-    code = "import sys, mptf_ros.recognizer, mptf_ros.replay, mptf_ros.backends; assert 'rclpy' not in sys.modules, 'rclpy'"
+    code = "import sys, mptf_ros.recognizer, mptf_ros.replay, mptf_ros.descriptors; assert 'rclpy' not in sys.modules, 'rclpy'"
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
 
 
 def test_shipped_model_is_looked_up_in_the_checkout_first() -> None:
-    from mptf_ros.config import SHIPPED_MODEL_NAME, shipped_model_path
+    from mptf_ros.model.shipped import SHIPPED_MODEL_NAME, shipped_model_path
 
     path = shipped_model_path()
     assert path.name == SHIPPED_MODEL_NAME
     if (REPO / "models" / SHIPPED_MODEL_NAME).is_file():
         assert path == REPO / "models" / SHIPPED_MODEL_NAME
-    else:  # not shipped yet: the default back end fails with one clear line
+    else:  # not shipped yet: the default descriptor fails with one clear line
         assert path.parent == REPO / "models"
-        with pytest.raises(BackendError, match="shipped model .* is not installed"):
-            make_backend(RecognizerConfig())
+        with pytest.raises(DescriptorError, match="shipped model .* is not installed"):
+            make_descriptor(RecognizerConfig())
 
 
 def test_degenerate_clouds_are_skipped_never_inserted_nor_queried(drive) -> None:  # noqa: ANN001

@@ -8,19 +8,32 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_recognizer import drive_clouds  # noqa: E402  (the tiny box-world drive)
 
 from mptf_ros.config import RecognizerConfig, load_config
 from mptf_ros.loop_candidates import FIELDS, to_rows
-from mptf_ros.pointcloud import Cloud
 from mptf_ros.poses import quat_from_matrix
 from mptf_ros.recognizer import PlaceRecognizer
-from mptf_ros.replay import ReplayError, read_candidates_bag, replay
-
-from test_recognizer import drive_clouds  # noqa: E402  (the tiny box-world drive)
+from mptf_ros.config import CANDIDATES_TOPIC
+from mptf_ros.loop_candidates import LoopCandidate, decode
+from mptf_ros.replay import ReplayError, replay
+from mptf_ros.sensors.pointcloud import Cloud
 
 CFG = RecognizerConfig(descriptor="scan_context", exclude_recent_s=20.0, exclude_recent_frames=10,
                        verification={"icp": False})
 
+
+
+def read_candidates_bag(path: str | Path) -> list[LoopCandidate]:
+    """Every candidate of a bag's ``/mptf/loop_candidates`` topic (for tests and tools)."""
+    from rosbags.highlevel import AnyReader
+
+    out: list[LoopCandidate] = []
+    with AnyReader([Path(path)]) as reader:
+        conns = [c for c in reader.connections if c.topic == CANDIDATES_TOPIC]
+        for conn, _, raw in reader.messages(connections=conns):
+            out += decode(reader.deserialize(raw, conn.msgtype))
+    return out
 
 def _typestore(ros1: bool):  # noqa: ANN202
     from rosbags.typesys import Stores, get_typestore
@@ -196,7 +209,7 @@ def test_demo_on_the_synthetic_world_matches_a_direct_feed(tmp_path: Path) -> No
 
     from mptf_ros.cli.main import app
     from mptf_ros.cli.replay import demo_frames
-    from mptf_ros.projection import SensorConfig
+    from mptf_ros.sensors.sensor_config import SensorConfig
     from mptf_ros.world import write_rosbag
 
     frames = demo_frames(140)  # revisits start after about 110 frames
@@ -219,7 +232,7 @@ def test_demo_on_the_synthetic_world_matches_a_direct_feed(tmp_path: Path) -> No
 def test_replay_writes_the_optimised_trajectory(tmp_path: Path) -> None:
     """Drifting odometry (a yaw-rate bias) plus GICP-verified loops: the pose graph written by
     the replay lies closer to the ground truth than the odometry does."""
-    from mptf_ros.pose_graph import ate_rmse
+    from mptf_ros.mapping.pose_graph import ate_rmse
     from mptf_ros.poses import pose_from_xyzrpy
 
     clouds, poses = drive_clouds(laps=2)
@@ -261,9 +274,9 @@ def test_replay_skips_and_counts_clouds_it_cannot_process(drive, tmp_path: Path)
     """A cloud of points all at the origin used to kill ``mptf replay`` with the network (an
     int64 sum in the NDT view) and write nothing; now it is skipped as sparse. A cloud that
     makes a step raise is skipped and counted, and the replay goes on."""
-    from mptf_ros.backends import ScanContextBackend
+    from mptf_ros.descriptors.scan_context import ScanContextDescriptor
     from mptf_ros.model import ModelConfig, MPTFNet, export_torchscript
-    from mptf_ros.projection import SensorConfig
+    from mptf_ros.sensors.sensor_config import SensorConfig
 
     clouds, poses = drive
     zeros = Cloud(np.zeros((5000, 3), np.float32), np.zeros(5000, np.float32), stamp_ns=clouds[3].stamp_ns)
@@ -276,7 +289,7 @@ def test_replay_skips_and_counts_clouds_it_cannot_process(drive, tmp_path: Path)
     assert result.summary["skipped_sparse"] == 1 and result.summary["keyframes"] == 11
     assert (tmp_path / "out" / "candidates.csv").exists()
 
-    class Failing(ScanContextBackend):
+    class Failing(ScanContextDescriptor):
         def project(self, cloud: Cloud):  # noqa: ANN201
             if cloud.stamp_ns in (clouds[5].stamp_ns, clouds[7].stamp_ns):
                 raise RuntimeError("this step broke")
@@ -284,8 +297,8 @@ def test_replay_skips_and_counts_clouds_it_cannot_process(drive, tmp_path: Path)
 
     from mptf_ros.database import DescriptorDatabase
 
-    backend = Failing()
-    rec = PlaceRecognizer(backend, DescriptorDatabase(backend.dim, backend=backend.name))
+    descriptor = Failing()
+    rec = PlaceRecognizer(descriptor, DescriptorDatabase(descriptor.dim, descriptor=descriptor.name))
     result = replay(bag, CFG, tmp_path / "out2", progress=False, recognizer=rec)
     assert result.summary["failed_clouds"] == 2 and result.summary["keyframes"] == 11
     assert result.summary["inserted"] == 9 and "RuntimeError: this step broke" in result.summary["failure_examples"][0]
@@ -326,10 +339,10 @@ def test_replay_at_a_rate_goes_through_the_live_pipeline(drive, direct, mcap_bag
     result = replay(mcap_bag, CFG, tmp_path / "out", progress=False, rate=50.0)
     s = result.summary
     assert s["rate"] == 50.0 and s["clouds_in_bag"] == len(clouds)
-    assert s["clouds"] + s["dropped_clouds"] == len(clouds)  # every cloud described or dropped
+    assert s["clouds"] + s["dropped"] == len(clouds)  # every cloud described or dropped
     assert s["latency_ms_median"] is not None and s["latency_ms_p95"] >= s["latency_ms_median"]
     assert s["verification_dropped"] == 0  # no verifier (icp off): nothing waits
-    if s["dropped_clouds"] == 0:
+    if s["dropped"] == 0:
         same_rows(result.candidates, direct)
     with pytest.raises(ReplayError, match="--rate must be a positive number"):
         replay(mcap_bag, CFG, progress=False, rate=0.0)

@@ -18,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from test_node import Peer, wait_for
 from test_recognizer import drive_clouds
 

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from mptf_ros import scan_context as sc
-from mptf_ros.projection import rotate_z
+from mptf_ros.descriptors import scan_context as sc
+from mptf_ros.descriptors.projection import rotate_z
 
 
 def street(rng: np.random.Generator, n_boxes: int = 25, spread: float = 40.0) -> np.ndarray:

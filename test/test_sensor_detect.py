@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from conftest import SHARED_DATA, real_scan_path
 
-from mptf_ros.pointcloud import Cloud, cloud_from_msg, load_scan
-from mptf_ros.projection import SensorConfig
-from mptf_ros.sensor_detect import CloudLayout, check_model_fits, detect_from_msgs, detect_sensor, ring_values
+from mptf_ros.sensors.detect import CloudLayout, check_model_fits, detect_from_msgs, detect_sensor, ring_values
+from mptf_ros.sensors.pointcloud import Cloud, cloud_from_msg, load_scan
+from mptf_ros.sensors.sensor_config import SensorConfig
 from mptf_ros.world import Town, simulate_drive, write_rosbag
 from mptf_ros.world.sensor import WORLD_SENSORS
 

@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 from conftest import SHARED_DATA
 
-from mptf_ros.lidar_specs import LIDAR_SPECS
-from mptf_ros.pointcloud import cloud_from_msg
-from mptf_ros.projection import SENSOR_PRESETS, SensorConfig, range_image
-from mptf_ros.sensor_detect import ring_values
+from mptf_ros.descriptors.projection import range_image
+from mptf_ros.sensors.detect import ring_values
+from mptf_ros.sensors.lidar_specs import LIDAR_SPECS
+from mptf_ros.sensors.pointcloud import cloud_from_msg
+from mptf_ros.sensors.sensor_config import SENSOR_PRESETS, SensorConfig
 from mptf_ros.world import LidarModel, WorldError
 from mptf_ros.world.sensor import WORLD_SENSORS
 

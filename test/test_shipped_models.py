@@ -13,7 +13,7 @@ torch = pytest.importorskip("torch")
 from mptf_ros import config as config_module  # noqa: E402
 from mptf_ros.config import RecognizerConfig  # noqa: E402
 from mptf_ros.model import ModelConfig, MPTFNet, export_torchscript, load_model  # noqa: E402
-from mptf_ros.projection import SensorConfig  # noqa: E402
+from mptf_ros.sensors.sensor_config import SensorConfig  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -28,17 +28,17 @@ def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_the_model_that_fits_the_sensor_is_picked(tiny_models: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from mptf_ros.backends import _shipped_model_for
+    from mptf_ros.model.shipped import shipped_model_for
 
     monkeypatch.setattr(config_module, "_model_folders", lambda: [tiny_models])
-    assert _shipped_model_for(None).name == "mptf_synthetic.pt"
+    assert shipped_model_for(None).name == "mptf_synthetic.pt"
     for preset, name in (("nuscenes", "mptf_synthetic.pt"), ("hdl32e", "mptf_synthetic.pt"),
                          ("kitti", "mptf_synthetic_kitti.pt"), ("hdl64e", "mptf_synthetic_kitti.pt")):
-        assert _shipped_model_for(SensorConfig.preset(preset)).name == name, preset
-    from mptf_ros.backends import BackendError
+        assert shipped_model_for(SensorConfig.preset(preset)).name == name, preset
+    from mptf_ros.descriptors.base import DescriptorError
 
-    with pytest.raises(BackendError, match="no shipped model fits sensor vlp16"):
-        _shipped_model_for(SensorConfig.preset("vlp16"))
+    with pytest.raises(DescriptorError, match="no shipped model fits sensor vlp16"):
+        shipped_model_for(SensorConfig.preset("vlp16"))
 
 
 def test_replay_of_a_kitti_preset_bag_without_a_sensor_runs_the_kitti_model(
@@ -60,8 +60,7 @@ def test_replay_of_a_kitti_preset_bag_without_a_sensor_runs_the_kitti_model(
 def test_each_shipped_file_serves_its_preset() -> None:
     """The real files: models/mptf_synthetic.pt for the nuScenes preset (32 rows) and
     models/mptf_synthetic_kitti.pt for the KITTI preset (64 rows), each under 25 MB."""
-    from mptf_ros.backends import _shipped_model_for
-    from mptf_ros.config import shipped_models
+    from mptf_ros.model.shipped import shipped_model_for, shipped_models
 
     files = {p.name: p for p in shipped_models()}
     if "mptf_synthetic_kitti.pt" not in files or "mptf_synthetic.pt" not in files:
@@ -71,4 +70,4 @@ def test_each_shipped_file_serves_its_preset() -> None:
         assert path.stat().st_size < 25 * 2**20, name
         model = load_model(path, sensor=SensorConfig.preset(preset))
         assert model.config.rows == rows and model.config.whitening and model.file_dtype == "float16"
-        assert _shipped_model_for(SensorConfig.preset(preset)) == path
+        assert shipped_model_for(SensorConfig.preset(preset)) == path

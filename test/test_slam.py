@@ -13,7 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from mptf_ros.cli.main import app
-from mptf_ros.pose_graph import PoseGraph, ate_rmse
+from mptf_ros.mapping.pose_graph import PoseGraph, ate_rmse
 from mptf_ros.world import Town, simulate_drive, write_rosbag
 
 pytestmark = pytest.mark.timeout(300)
@@ -37,7 +37,7 @@ def _read_clouds(bag: Path) -> list:
 
 
 def test_raw_sweeps_carry_their_firing_time_and_compensated_ones_zero(town: Town, tmp_path: Path) -> None:
-    from mptf_ros.odometry import point_times
+    from mptf_ros.mapping.odometry import point_times
 
     raw = simulate_drive(town, "nuscenes", frames=2, traffic=False, motion_distortion=True)
     msg = _read_clouds(write_rosbag(tmp_path / "raw", raw, "nuscenes"))[1]
@@ -101,7 +101,7 @@ def test_mptf_slam_closes_loops_of_a_drifting_drive(town: Town, tmp_path: Path) 
     # the TUM files are evo's: the same APE from the files
     from evo.tools import file_interface
 
-    from mptf_ros.slam import trajectory_metrics
+    from mptf_ros.mapping.slam import trajectory_metrics
 
     ref = file_interface.read_tum_trajectory_file(str(out / "ground_truth.tum"))
     est = file_interface.read_tum_trajectory_file(str(out / "optimized.tum"))
@@ -194,7 +194,7 @@ def test_a_second_odometry_chain_is_placed_by_its_loops() -> None:
 
 
 def test_keyframe_edges_register_nearby_keyframes_and_drop_what_the_odometry_cannot_explain(town: Town) -> None:
-    from mptf_ros.slam import KeyframeEdges
+    from mptf_ros.mapping.slam import KeyframeEdges
 
     frames = simulate_drive(town, "nuscenes", frames=7, stride=3, traffic=False)  # about 1.4 m apart
     edges = KeyframeEdges(gaps=(1, 3), voxel=0.4)

@@ -14,8 +14,9 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from mptf_ros.datasets.synthetic import read_synthetic  # noqa: E402
+from mptf_ros.descriptors.projection import input_views  # noqa: E402
 from mptf_ros.model import ModelConfig, MPTFNet, load_checkpoint  # noqa: E402
-from mptf_ros.projection import SensorConfig, input_views  # noqa: E402
+from mptf_ros.sensors.sensor_config import SensorConfig  # noqa: E402
 from mptf_ros.training import (  # noqa: E402
     FramePool,
     InputCache,

@@ -8,19 +8,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import SHARED_DATA, real_scan_path
-from mptf_ros.pointcloud import load_scan
-from mptf_ros.projection import SensorConfig, rotate_z
-from mptf_ros.verification import (
-    VerificationError,
-    Verifier,
-    azimuth_signature,
-    refine,
-    relative_yaw,
-    yaw_from_signatures,
-    yaw_matrix,
-)
+
+from mptf_ros.descriptors.projection import rotate_z
+from mptf_ros.descriptors.signature import azimuth_signature, yaw_from_signatures
+from mptf_ros.poses import yaw_matrix
+from mptf_ros.sensors.pointcloud import load_scan
+from mptf_ros.sensors.sensor_config import SensorConfig
+from mptf_ros.verification.verifier import VerificationError, Verifier, refine, relative_yaw
 
 KITTI = SHARED_DATA / "kitti00"
 PRESETS = {"kitti": SensorConfig.kitti(), "nuscenes": SensorConfig.nuscenes(), "nclt": SensorConfig.nclt()}
@@ -116,7 +111,7 @@ def test_yaw_of_real_scans_rotated_by_arbitrary_angles(fmt: str) -> None:
 def test_scan_context_sector_shift_gives_yaw_within_one_sector(fmt: str) -> None:
     if importlib.util.find_spec("mptf_ros.scan_context") is None:
         pytest.skip("mptf_ros.scan_context is not in this checkout (written by another helper)")
-    from mptf_ros import scan_context as sc
+    from mptf_ros.descriptors import scan_context as sc
 
     xyz = load_scan(real_scan_path(fmt), fmt).xyz
     cfg = sc.ScanContextConfig()
@@ -293,7 +288,7 @@ def test_a_wrong_candidate_is_rejected_early_and_cheaply() -> None:
 
 
 def test_bev_shift_is_the_brute_force_best_overlay(rng: np.random.Generator) -> None:
-    from mptf_ros.registration import BEV_SHIFT_MAX, _occupancy, bev_shift
+    from mptf_ros.verification.registration import BEV_SHIFT_MAX, _occupancy, bev_shift
 
     world = rng.uniform(-40, 40, (4000, 3))
     for true_shift in ([5.0, -3.0], [-11.0, 7.0], [0.0, 0.0]):

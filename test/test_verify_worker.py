@@ -8,13 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_recognizer import drive_clouds
 
 from mptf_ros.config import RecognizerConfig
-from mptf_ros.projection import SensorConfig
 from mptf_ros.recognizer import PlaceRecognizer
-from mptf_ros.verification import VerificationError, VerificationResult, Verifier
-from mptf_ros.verify_worker import VerifierProcess
-from test_recognizer import drive_clouds
+from mptf_ros.sensors.sensor_config import SensorConfig
+from mptf_ros.verification.verifier import VerificationError, VerificationResult, Verifier
+from mptf_ros.verification.worker import VerifierProcess
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from conftest import real_scan_path
 
-from mptf_ros.pointcloud import cloud_from_msg, load_scan
-from mptf_ros.projection import SensorConfig
+from mptf_ros.sensors.pointcloud import cloud_from_msg, load_scan
+from mptf_ros.sensors.sensor_config import SensorConfig
 from mptf_ros.world import (
     Kind,
     LidarModel,

@@ -135,7 +135,7 @@ def run_cuda_tests(timeout_s: float) -> dict[str, Any]:
 def _clouds(n: int) -> list[Any]:
     """Generated street clouds, and the real scans when ../shared/data is here."""
     from mptf_ros.bench.preprocess import synthetic_cloud
-    from mptf_ros.pointcloud import Cloud, load_scan
+    from mptf_ros.sensors.pointcloud import Cloud, load_scan
 
     clouds = [Cloud(*synthetic_cloud(34_688, seed=s)) for s in range(n)]
     real = SHARED_DATA / "nuscenes" / "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin"
@@ -148,29 +148,29 @@ def run_precision_check(model_path: Path | None, places: int = 24, seed: int = 0
     """GPU descriptors against the CPU path (strict fp32), and bf16 / fp16 against strict fp32:
     the largest L2 distance, and whether the top-1 of rotated, jittered queries among the
     places stays the same (exact search in numpy)."""
-    from mptf_ros.backends import MptfBackend
-    from mptf_ros.model.device import PRECISION_TOLERANCE
-    from mptf_ros.pointcloud import Cloud
-    from mptf_ros.projection import rotate_z
+    from mptf_ros.descriptors.device import PRECISION_TOLERANCE
+    from mptf_ros.descriptors.mptf import MptfDescriptor
+    from mptf_ros.descriptors.projection import rotate_z
+    from mptf_ros.sensors.pointcloud import Cloud
 
     path = model_path or REPO / "models" / "mptf_synthetic.pt"
     rng = np.random.default_rng(seed)
     clouds = _clouds(places)
     queries = [Cloud(rotate_z(c.xyz, float(rng.uniform(-math.pi, math.pi))) + rng.normal(0, 0.03, c.xyz.shape).astype(np.float32),
                      c.intensity) for c in clouds]
-    cpu = MptfBackend(path, device="cpu")
+    cpu = MptfDescriptor(path, device="cpu")
     db = np.stack([cpu.describe(c)[0] for c in clouds])
     out: dict[str, Any] = {"model": path.name, "places": len(clouds), "tolerance_l2": PRECISION_TOLERANCE}
     ref_q = np.stack([cpu.describe(q)[0] for q in queries])
     ref_top1 = np.argmin(((ref_q[:, None, :] - db[None]) ** 2).sum(-1), axis=1)
     out["cpu_recall_at_1"] = float(np.mean(ref_top1 == np.arange(len(clouds))))
     for precision in ("fp32", "bf16", "fp16"):
-        gpu = MptfBackend(path, device=device, device_pipeline=True, precision=precision)
+        gpu = MptfDescriptor(path, device=device, device_pipeline=True, precision=precision)
         pipeline = gpu._device_path
         entry: dict[str, Any] = {"used": None if pipeline is None else pipeline.precision,
                                  "warmup_l2": None if pipeline is None else pipeline.precision_error}
         if pipeline is not None and pipeline.precision != precision:
-            # The back end refused it; measure the precision anyway to say by how much.
+            # The descriptor refused it; measure the precision anyway to say by how much.
             pipeline.precision = precision
         q = np.stack([gpu.describe(c)[0] for c in queries])
         d = np.stack([gpu.describe(c)[0] for c in clouds])
@@ -203,8 +203,8 @@ def run_preprocess(repeats: int, device: str = "cuda") -> dict[str, Any]:
 
 
 def run_model(repeats: int, configs: tuple[str, ...] = ("paper", "shipped"), device: str = "cuda") -> dict[str, Any]:
-    from mptf_ros.model.bench import _cuda_bench, run_model_bench
-    from mptf_ros.projection import SensorConfig
+    from mptf_ros.bench.model import _cuda_bench, run_model_bench
+    from mptf_ros.sensors.sensor_config import SensorConfig
 
     lines, echo = _capture()
     if device == "cuda":

@@ -7,7 +7,7 @@ The *critical path* (decode, projection, descriptor, query, insert) is what the 
 cloud; verification runs in its own thread and is timed apart with ``icp``: per keyframe, the
 preparation of its cloud for later checks, and per candidate the GICP check, on a realistic
 mix of true candidates (the scan seen again from 0-6 m away, another yaw, 70 % of its points)
-and wrong ones (a quarter: other real places, the KITTI and NCLT scans). The ``mptf`` back end
+and wrong ones (a quarter: other real places, the KITTI and NCLT scans). The ``mptf`` descriptor
 runs the paper-size network (untrained weights: the timing does not depend on them) unless a
 model file is given.
 """
@@ -24,8 +24,8 @@ from types import SimpleNamespace
 import numpy as np
 
 from mptf_ros.bench.preprocess import synthetic_cloud
-from mptf_ros.pointcloud import cloud_from_msg, load_scan
-from mptf_ros.projection import rotate_z
+from mptf_ros.descriptors.projection import rotate_z
+from mptf_ros.sensors.pointcloud import cloud_from_msg, load_scan
 
 SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 REAL_NUSCENES = SHARED_DATA / "nuscenes" / "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin"
@@ -57,14 +57,14 @@ def _base_cloud() -> tuple[str, np.ndarray, np.ndarray]:
 
 def _prefill(rec, n: int, xyz: np.ndarray, it: np.ndarray, rng: np.random.Generator) -> None:  # noqa: ANN001
     """``n`` entries: descriptors of a few rotated scans, replicated with small perturbations."""
-    from mptf_ros.pointcloud import Cloud
+    from mptf_ros.sensors.pointcloud import Cloud
 
-    base = [rec.backend.describe(Cloud(rotate_z(xyz, a), it)) for a in np.linspace(0, 2 * math.pi, 4, endpoint=False)]
+    base = [rec.descriptor.describe(Cloud(rotate_z(xyz, a), it)) for a in np.linspace(0, 2 * math.pi, 4, endpoint=False)]
     descs, sigs = [], []
     for i in range(n):
         d, s = base[i % len(base)]
         d = d + rng.normal(0, 0.02 * (float(np.abs(d).mean()) + 1e-6), d.shape).astype(np.float32)
-        if rec.backend.name == "mptf":
+        if rec.descriptor.name == "mptf":
             d /= np.linalg.norm(d)
         descs.append(d)
         sigs.append(s)
@@ -74,7 +74,7 @@ def _prefill(rec, n: int, xyz: np.ndarray, it: np.ndarray, rng: np.random.Genera
 def run_pipeline_bench(keyframes: int = 60, database: int = 2000, descriptors: list[str] | None = None,
                        model: Path | None = None, device: str = "cpu", icp: bool = False,
                        echo: Callable[[str], None] = print, network: str = "paper", cpu_threads: int = 0) -> list[dict]:
-    """Time every back end; print one table row per back end (and with ``icp`` the
+    """Time every descriptor; print one table row per descriptor (and with ``icp`` the
     verification table) and return the rows."""
     from mptf_ros.bench.timing import cuda_missing, peak_gpu_mb, reset_peak_gpu
     from mptf_ros.config import RecognizerConfig
@@ -105,7 +105,7 @@ def run_pipeline_bench(keyframes: int = 60, database: int = 2000, descriptors: l
                     import torch
 
                     from mptf_ros.model import ModelConfig, MPTFNet, export_torchscript
-                    from mptf_ros.projection import SensorConfig
+                    from mptf_ros.sensors.sensor_config import SensorConfig
 
                     torch.manual_seed(0)
                     if network not in ("paper", "shipped", "small"):
@@ -131,8 +131,8 @@ def run_pipeline_bench(keyframes: int = 60, database: int = 2000, descriptors: l
                 for s in STEPS[1:]:
                     per_step[s].append(rec.stats.last_ms.get(s, 0.0))
                 total.append((t2 - t0) * 1e3)
-            on_device = getattr(rec.backend, "_device_path", None) is not None
-            row = {"backend": what, "device": str(getattr(rec.backend, "device", "cpu")),
+            on_device = getattr(rec.descriptor, "_device_path", None) is not None
+            row = {"descriptor": what, "device": str(getattr(rec.descriptor, "device", "cpu")),
                    "views": "torch" if on_device else "numpy", "peak_gpu_mb": peak_gpu_mb(device) if on_device else None,
                    "median_ms": float(np.median(total)), "p95_ms": float(np.percentile(total, 95)),
                    **{f"{s}_ms": float(np.median(v)) for s, v in per_step.items()}}
@@ -142,13 +142,13 @@ def run_pipeline_bench(keyframes: int = 60, database: int = 2000, descriptors: l
         import torch
 
         echo(f"GPU: {torch.cuda.get_device_name(device)}, torch {torch.__version__}")
-    head = (f"{'back end':24s} {'device':6s} {'views':5s} {'median':>8s} {'p95':>8s} {'peak MB':>7s}  "
+    head = (f"{'descriptor':24s} {'device':6s} {'views':5s} {'median':>8s} {'p95':>8s} {'peak MB':>7s}  "
             + " ".join(f"{s:>10s}" for s in STEPS))
     echo("critical path per keyframe (what the node runs per cloud):")
     echo(head)
     for r in rows:
         peak = "-" if r["peak_gpu_mb"] is None else f"{r['peak_gpu_mb']:.0f}"
-        echo(f"{r['backend']:24s} {r['device']:6s} {r['views']:5s} {r['median_ms']:8.2f} {r['p95_ms']:8.2f} {peak:>7s}  "
+        echo(f"{r['descriptor']:24s} {r['device']:6s} {r['views']:5s} {r['median_ms']:8.2f} {r['p95_ms']:8.2f} {peak:>7s}  "
              + " ".join(f"{r[s + '_ms']:10.2f}" for s in STEPS))
     note = ("; on CUDA the kernels run asynchronously, so the projection / descriptor split is by host time (the total "
             "is exact); peak MB: GPU memory allocated by torch" if device.startswith("cuda") else "")
@@ -185,8 +185,9 @@ def run_verification_bench(xyz: np.ndarray, keyframes: int, rng: np.random.Gener
     keyframe the preparation of its cloud (``Verifier.add_cloud``), per candidate the check
     from the signature yaw, a quarter of the candidates wrong."""
     from mptf_ros.config import RecognizerConfig
-    from mptf_ros.projection import SensorConfig, azimuth_signature
-    from mptf_ros.verification import Verifier, yaw_from_signatures
+    from mptf_ros.descriptors.signature import azimuth_signature, yaw_from_signatures
+    from mptf_ros.sensors.sensor_config import SensorConfig
+    from mptf_ros.verification.verifier import Verifier
 
     cfg = RecognizerConfig()
     sensor = SensorConfig.nuscenes()
@@ -217,7 +218,7 @@ def run_verification_bench(xyz: np.ndarray, keyframes: int, rng: np.random.Gener
             accepted[true] += result.accepted
     verifier.close()
     kinds_a, ms = np.array(kinds), np.array(check_ms)
-    row = {"backend": "verification", "candidates": len(ms), "wrong": int((~kinds_a).sum()),
+    row = {"descriptor": "verification", "candidates": len(ms), "wrong": int((~kinds_a).sum()),
            "check_median_ms": float(np.median(ms)), "check_p95_ms": float(np.percentile(ms, 95)),
            "true_median_ms": float(np.median(ms[kinds_a])), "wrong_median_ms": float(np.median(ms[~kinds_a])) if (~kinds_a).any() else math.nan,
            "prepare_median_ms": float(np.median(prepare_ms)), "prepare_p95_ms": float(np.percentile(prepare_ms, 95)),

@@ -9,8 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mptf_ros.pointcloud import load_scan
-from mptf_ros.projection import SensorConfig, input_views, ndt_bev, range_image
+from mptf_ros.descriptors.projection import input_views, ndt_bev, range_image
+from mptf_ros.sensors.pointcloud import load_scan
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 REAL = [
     ("nuscenes", "nuscenes/n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin"),
@@ -47,11 +48,11 @@ def _cases(data: Path, echo: Callable[[str], None]) -> list[tuple[str, SensorCon
 
 def _torch_calls(xyz: np.ndarray, it: np.ndarray, cfg: SensorConfig, device: str) -> dict[str, Callable[[], object]]:
     """The torch views of one cloud on ``device``: from points already there, and (``from
-    host``) from the host arrays through the back end's pinned upload."""
+    host``) from the host arrays through the descriptor's pinned upload."""
     import torch
 
-    from mptf_ros.model.device import PointUpload
-    from mptf_ros.projection_torch import input_views_torch, ndt_bev_torch, range_image_torch
+    from mptf_ros.descriptors.device import PointUpload
+    from mptf_ros.descriptors.projection_torch import input_views_torch, ndt_bev_torch, range_image_torch
 
     xt = torch.from_numpy(xyz).to(device)
     itt = torch.from_numpy(it).to(device)
@@ -127,5 +128,5 @@ def run_preprocess_bench(data: Path, repeats: int, echo: Callable[[str], None] =
     finally:
         torch.set_num_threads(old_threads)
     echo("both: input_views (RIV + NDT-BEV, one shared column pass); from host: the same from host arrays "
-         "(torch: through the back end's pinned upload); vs numpy: numpy's 'both' over this row's")
+         "(torch: through the descriptor's pinned upload); vs numpy: numpy's 'both' over this row's")
     return rows

@@ -67,7 +67,7 @@ def synthetic_base(places: int, model_path: Path, seed: int = 0, log: Any = prin
     median descriptor distance between keyframes of the two drives less than 3 m apart.
     Returns (descriptors (places, D), spread, a line saying what made them).
     """
-    from mptf_ros.projection import input_views
+    from mptf_ros.descriptors.projection import input_views
     from mptf_ros.world import simulate_drive
     from mptf_ros.world.town import Town
 
@@ -105,7 +105,7 @@ def _encoder(model_path: Path, log: Any) -> tuple[Any, Any, str]:
     """(riv, bev) -> descriptor function, its SensorConfig and a description line."""
     import torch
 
-    from mptf_ros.projection import SensorConfig
+    from mptf_ros.sensors.sensor_config import SensorConfig
 
     if model_path.is_file():
         from mptf_ros.model import load_model

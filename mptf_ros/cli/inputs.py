@@ -21,9 +21,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
         Example: mptf show ../shared/data/kitti00/velodyne/000000.bin --out kitti_views.png
         """
-        from mptf_ros.pointcloud import load_scan
-        from mptf_ros.projection import SensorConfig
-        from mptf_ros.visualize import render_input_views
+        from mptf_ros.descriptors.pictures import render_input_views
+        from mptf_ros.sensors.pointcloud import load_scan
+        from mptf_ros.sensors.sensor_config import SensorConfig
 
         fmt = fmt or guess_format(scan)
         cfg = SensorConfig.preset(sensor or fmt)

@@ -52,11 +52,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         """
         import json
 
-        from mptf_ros.model.bench import run_model_bench
-        from mptf_ros.pointcloud import load_scan
-        from mptf_ros.projection import SensorConfig
-
+        from mptf_ros.bench.model import run_model_bench
         from mptf_ros.bench.timing import cuda_missing
+        from mptf_ros.sensors.pointcloud import load_scan
+        from mptf_ros.sensors.sensor_config import SensorConfig
 
         if device not in ("auto", "cpu", "cuda"):
             raise typer.BadParameter(f"unknown device {device!r}; choose auto, cpu or cuda")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -61,14 +62,14 @@ def replay_cmd(
 
       mptf replay drive.mcap --rate 1   # as the live node would see it: dropped clouds, latency
     """
-    from mptf_ros.backends import BackendError
-    from mptf_ros.replay import ReplayError, print_summary, replay
+    from mptf_ros.descriptors.base import DescriptorError
+    from mptf_ros.replay import ReplayError, replay
 
     try:
         cfg = _config(config, descriptor, model, sensor)
         result = replay(bag, cfg, out, topic, odom_topic, gt_topic, output_bag, radius, progress, rate=rate,
                         log=typer.echo, map_bag=map_bag)
-    except (BackendError, ReplayError, ValueError, OSError) as err:
+    except (DescriptorError, ReplayError, ValueError, OSError) as err:
         typer.echo(f"error: {err}", err=True)
         raise typer.Exit(2) from err
     print_summary(result.summary, typer.echo)
@@ -89,8 +90,9 @@ def demo_cmd(
 
       mptf demo --out demo_out
     """
-    from mptf_ros.config import RecognizerConfig, shipped_model_path
-    from mptf_ros.replay import print_summary, replay
+    from mptf_ros.config import RecognizerConfig
+    from mptf_ros.model.shipped import shipped_model_path
+    from mptf_ros.replay import replay
 
     bag = out / "demo_bag"
     if not (bag / "metadata.yaml").exists():
@@ -101,7 +103,7 @@ def demo_cmd(
     if descriptor is None:
         descriptor = "mptf" if shipped_model_path().is_file() else "scan_context"
         if descriptor == "scan_context":
-            typer.echo(f"no shipped model at {shipped_model_path()}: using the training-free Scan Context back end")
+            typer.echo(f"no shipped model at {shipped_model_path()}: using the training-free Scan Context descriptor")
     cfg = RecognizerConfig(descriptor=descriptor, sensor="nuscenes", odom_topic="/odom")
     result = replay(bag, cfg, out / "results", odom_topic="/odom", gt_topic="/ground_truth", progress=progress)
     summary = result.summary
@@ -137,7 +139,7 @@ def demo_frames(frames: int = DEMO_FRAMES) -> list:
 def _build_demo_bag(bag: Path, frames: int) -> None:
     import shutil
 
-    from mptf_ros.projection import SensorConfig
+    from mptf_ros.sensors.sensor_config import SensorConfig
     from mptf_ros.world import write_rosbag
 
     drive = demo_frames(frames)
@@ -150,9 +152,9 @@ def _build_demo_bag(bag: Path, frames: int) -> None:
 
 
 def bench_pipeline_cmd(
-    keyframes: int = typer.Option(60, "--keyframes", help="keyframes timed per back end"),
+    keyframes: int = typer.Option(60, "--keyframes", help="keyframes timed per descriptor"),
     database: int = typer.Option(2000, "--database", help="entries in the database before timing"),
-    descriptors: str = typer.Option("scan_context,mptf", "--descriptors", help="comma-separated back ends"),
+    descriptors: str = typer.Option("scan_context,mptf", "--descriptors", help="comma-separated descriptors"),
     model: Path | None = typer.Option(None, "--model", help="TorchScript model (default: the paper config, untrained, exported to a temp file)"),
     device: str = typer.Option("cpu", "--device", help="torch device for mptf: cpu (numpy views) | cuda[:N] (the device pipeline: torch views, network, descriptor back)"),
     icp: bool = typer.Option(False, "--icp/--no-icp", help="include GICP verification of candidates"),
@@ -160,7 +162,7 @@ def bench_pipeline_cmd(
     threads: int = typer.Option(0, "--threads", help="torch CPU threads (the node's cpu_threads; 0: torch's default)"),
 ) -> None:
     """Per-keyframe milliseconds end to end (decode, projections, descriptor, query, insert),
-    median and p95, for each back end, on the real nuScenes scan when ../shared/data has it.
+    median and p95, for each descriptor, on the real nuScenes scan when ../shared/data has it.
 
     Example:
 
@@ -203,7 +205,7 @@ def bench_live_cmd(
 
       mptf bench live /tmp/town/session_1 --config loc.yaml --map-bag /tmp/town/session_0
     """
-    from mptf_ros.ros.live_bench import run_live_bench
+    from mptf_ros.bench.live import run_live_bench
 
     try:
         cfg = _config(config, descriptor, model, sensor)
@@ -211,3 +213,35 @@ def bench_live_cmd(
     except (ValueError, RuntimeError, OSError) as err:
         typer.echo(f"error: {err}", err=True)
         raise typer.Exit(2) from err
+
+
+def print_summary(summary: dict[str, Any], echo: Any = print) -> None:
+    """The few lines a user reads after a replay."""
+    echo(f"{summary['descriptor']}: {summary['clouds']} clouds, {summary['keyframes']} keyframes, "
+         f"{summary['candidates']} candidates on {summary['keyframes_with_candidates']} keyframes "
+         f"(skipped: {summary['skipped_sparse']} sparse, {summary['skipped_degenerate']} degenerate, "
+         f"{summary['malformed_clouds']} malformed, {summary['failed_clouds']} failed)")
+    if summary.get("keyframe_ms_median") is not None:
+        echo(f"per keyframe: {summary['keyframe_ms_median']:.1f} ms median, {summary['keyframe_ms_p95']:.1f} ms p95 "
+             f"(critical path {summary['critical_path_ms_median']:.1f} / {summary['critical_path_ms_p95']:.1f} ms)")
+    if summary.get("rate") is not None:
+        lat = summary.get("latency_ms_median")
+        echo(f"at {summary['rate']:g}x the bag's pace: {summary['dropped']} clouds dropped, "
+             f"{summary['verification_dropped']} keyframes' candidates dropped unverified, "
+             f"{summary['published_unverified']} published unverified; candidate latency "
+             + ("n/a" if lat is None else f"{lat:.0f} ms median, {summary['latency_ms_p95']:.0f} ms p95"))
+    ev = summary.get("evaluation")
+    if ev:
+        fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
+        revisits = ev.get("keyframes_with_revisit", ev.get("queries_with_revisit"))
+        echo(f"against {ev['poses_from']} (true within {ev['radius_m']:g} m): top-1 precision {fmt(ev['precision'])}, "
+             f"recall {fmt(ev['recall'])} ({ev['true_positives']} true, {ev['false_positives']} false, "
+             f"{revisits} keyframes with a revisit)")
+        if ev.get("translation_error_median_m") is not None:
+            echo(f"verified poses of the true matches ({ev['true_with_pose']}): translation error "
+                 f"{ev['translation_error_median_m']:.2f} m median, {ev['translation_error_p95_m']:.2f} m p95; rotation "
+                 f"{ev['rotation_error_median_deg']:.2f} deg median")
+    elif ev is None and summary.get("ground_truth_topic") is None and summary.get("odom_topic") is None:
+        echo("no poses in the bag (give --odom-topic or --gt-topic): precision and recall not computed")
+    if summary.get("database_saved"):
+        echo(f"map saved to {summary['database_saved']} ({summary['database_size']} keyframes)")

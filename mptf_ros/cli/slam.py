@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from mptf_ros.slam import SlamSettings
+from mptf_ros.mapping.slam import SlamSettings
 
 _DEFAULT = SlamSettings()
 
@@ -52,11 +52,11 @@ def slam_cmd(
 
       evo_ape tum slam_out/ground_truth.tum slam_out/optimized.tum -a
     """
-    from mptf_ros.backends import BackendError
     from mptf_ros.cli.replay import _config
-    from mptf_ros.odometry import OdometryError
+    from mptf_ros.descriptors.base import DescriptorError
+    from mptf_ros.mapping.odometry import OdometryError
+    from mptf_ros.mapping.slam import SlamError, slam
     from mptf_ros.replay import ReplayError
-    from mptf_ros.slam import SlamError, slam
 
     try:
         cfg = _config(config, descriptor, model, sensor)
@@ -64,7 +64,7 @@ def slam_cmd(
         settings = SlamSettings(keyframe_distance=keyframe_distance, map_voxel=map_voxel, robust=robust,
                                 session_loops=session_loops, deskew=deskew, odometry_threads=threads, keyframe_edges=gaps)
         result = slam(bags, cfg, out, settings, topic, odom_topic, gt_topic, progress)
-    except (BackendError, ReplayError, SlamError, OdometryError, ValueError) as err:
+    except (DescriptorError, ReplayError, SlamError, OdometryError, ValueError) as err:
         typer.echo(f"error: {err}", err=True)
         raise typer.Exit(2) from err
     s = result.summary

@@ -56,11 +56,10 @@ def _training_sequences(dataset: str, roots: list[Path], dataset_args: dict[str,
             for root in _synthetic_roots(roots):
                 pairs.extend((s, str(root.resolve())) for s in read_synthetic(root))
             return pairs
-        from mptf_ros.datasets.registry import load_dataset
-
         import numpy as np
 
         from mptf_ros.datasets.base import Sequence
+        from mptf_ros.datasets.registry import load_dataset
 
         # Train on exactly the frames the requested splits use (the LCPR train split of the
         # Boston drive, not its test part): per sequence, the union of database and query frames.
@@ -220,7 +219,14 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
         import torch
 
         from mptf_ros.model import ModelConfig, MPTFNet
-        from mptf_ros.training import InputCache, MiningConfig, TrainConfig, Trainer, TrainingError, overlap_positive_lists
+        from mptf_ros.training import (
+            InputCache,
+            MiningConfig,
+            TrainConfig,
+            Trainer,
+            TrainingError,
+            overlap_positive_lists,
+        )
 
         if dataset not in DATASET_NAMES:
             raise typer.BadParameter(f"--dataset must be one of {DATASET_NAMES}, got {dataset!r}")
@@ -445,12 +451,19 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
             return
         if dataset is None or root is None:
             raise typer.BadParameter("give --dataset and --root (or --route-drive DRIVE)")
-        from mptf_ros.datasets.base import DatasetError
-        from mptf_ros.datasets.registry import load_dataset
         from types import SimpleNamespace
 
-        from mptf_ros.backends import BackendError, make_backend
-        from mptf_ros.evaluation.evaluate import BackendDescriptor, DescriptorStore, evaluate_split, report, write_results
+        from mptf_ros.datasets.base import DatasetError
+        from mptf_ros.datasets.registry import load_dataset
+        from mptf_ros.descriptors import make_descriptor
+        from mptf_ros.descriptors.base import DescriptorError
+        from mptf_ros.evaluation.evaluate import (
+            SplitRanker,
+            DescriptorStore,
+            evaluate_split,
+            report,
+            write_results,
+        )
 
         if dataset not in DATASET_NAMES:
             raise typer.BadParameter(f"--dataset must be one of {DATASET_NAMES}, got {dataset!r}")
@@ -478,13 +491,13 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
             typer.echo(f"error: {root}: the {dataset} protocol gave no split with queries", err=True)
             raise typer.Exit(2)
         sensor = splits[0].queries.sensor
-        try:  # the back end the node runs, with the dataset's sensor
-            backend = make_backend(SimpleNamespace(descriptor=descriptor or "mptf", model_path=str(model or ""),
+        try:  # the descriptor the node runs, with the dataset's sensor
+            descriptor = make_descriptor(SimpleNamespace(descriptor=descriptor or "mptf", model_path=str(model or ""),
                                                    device=device, sensor=sensor, cpu_threads=threads))
-        except BackendError as err:
+        except DescriptorError as err:
             typer.echo(f"error: {err}", err=True)
             raise typer.Exit(2) from err
-        desc = BackendDescriptor(backend, exhaustive=exhaustive, batch=batch)
+        desc = SplitRanker(descriptor, exhaustive=exhaustive, batch=batch)
         store = DescriptorStore(descriptor_cache)
         synthetic = dataset == "synthetic"
         drop = all(s.causal_gap_frames is None for s in splits)
@@ -505,9 +518,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
             "dataset_args": _parse_kv(dataset_arg),
             "descriptor": desc.name,
             "model": str(model) if model else None,
-            "model_sha256": backend.model_sha256 or None,
-            "model_config": backend.model.config.to_dict() if model else None,
-            "ranking": "exhaustive" if exhaustive and backend.name == "scan_context" else "as the node queries",
+            "model_sha256": descriptor.model_sha256 or None,
+            "model_config": descriptor.model.config.to_dict() if model else None,
+            "ranking": "exhaustive" if exhaustive and descriptor.name == "scan_context" else "as the node queries",
             "sensor": sensor.to_dict(),
             "yaw_deg": yaw,
             "yaw_sweep": sweep,

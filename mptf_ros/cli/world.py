@@ -33,10 +33,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         import numpy as np
         from tqdm import tqdm
 
-        from ..projection import SensorConfig
-        from ..world import OdomDrift, Town, WorldError, revisit_pairs, simulate_drive, write_kitti, write_rosbag
-        from ..world.sensor import WORLD_SENSORS
-        from ..world.writers import clear_dir
+        from mptf_ros.sensors.sensor_config import SensorConfig
+        from mptf_ros.world import OdomDrift, Town, WorldError, revisit_pairs, simulate_drive, write_kitti, write_rosbag
+        from mptf_ros.world.sensor import WORLD_SENSORS
+        from mptf_ros.world.writers import clear_dir
 
         if fmt not in ("kitti", "rosbag"):
             raise typer.BadParameter(f"--format must be kitti or rosbag, got {fmt!r}")
@@ -79,7 +79,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
         import numpy as np
 
-        from ..world import LidarModel, Town, drive, scan
+        from mptf_ros.world import LidarModel, Town, drive, scan
 
         t0 = time.perf_counter()
         town = Town.generate(town_seed)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import os
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,23 +36,6 @@ class Match:
     pose: np.ndarray | None
     signature: np.ndarray | None
     row: int
-
-    @property
-    def index(self) -> int:
-        """Deprecated alias of ``row`` (``index`` names the FAISS index type elsewhere)."""
-        warnings.warn("Match.index is deprecated: use Match.row", DeprecationWarning, stacklevel=2)
-        return self.row
-
-
-def _backend_alias(backend: str, descriptor: str | None, new: str, old: str, default: str | None) -> Any:
-    """``backend`` unless the deprecated spelling ``descriptor`` was given (then that, with a
-    DeprecationWarning); TypeError when both were given and differ."""
-    if descriptor is None:
-        return backend
-    warnings.warn(f"{old}= is deprecated: use {new}= (the back end's name)", DeprecationWarning, stacklevel=3)
-    if backend != default and backend != descriptor:
-        raise TypeError(f"give {new}= only ({old}= is its deprecated alias): got {backend!r} and {descriptor!r}")
-    return descriptor
 
 
 def _check_settings(
@@ -140,7 +122,7 @@ class DescriptorDatabase:
         exclude_recent_s: a query ignores entries newer than this many seconds before its stamp.
         exclude_recent_frames: a query ignores the last this many entries.
         model_sha256: hash of the model file that made the descriptors (saved and checked).
-        backend: name of the back end that made them (``mptf`` or ``scan_context``).
+        descriptor: name of the descriptor that made them (``mptf`` or ``scan_context``).
         sensor: name of the sensor preset.
         nlist: IVF lists; None: ``4 * sqrt(N)`` chosen when training, retrained as N grows 4x.
         nprobe: IVF lists visited per query.
@@ -148,7 +130,6 @@ class DescriptorDatabase:
         ef_search: HNSW search breadth.
         exact_stages: search a flat index through the first stages of ``exact.py`` (the
             results are the same; False runs the plain FAISS scan alone).
-        descriptor: deprecated alias of ``backend``.
     """
 
     nlist = _delegate("_index", "nlist", "IVF lists (None: chosen from N when training).", writable=True)
@@ -167,7 +148,7 @@ class DescriptorDatabase:
         exclude_recent_s: float = 30.0,
         exclude_recent_frames: int = 50,
         model_sha256: str = "",
-        backend: str = "mptf",
+        descriptor: str = "mptf",
         sensor: str = "",
         nlist: int | None = None,
         nprobe: int = 32,
@@ -175,16 +156,14 @@ class DescriptorDatabase:
         ef_search: int = 128,
         *,
         exact_stages: bool = True,
-        descriptor: str | None = None,
     ) -> None:
-        backend = _backend_alias(backend, descriptor, "backend", "descriptor", "mptf")
         _check_settings(dim, index, exclude_recent_s, exclude_recent_frames, nlist, nprobe, hnsw_m, ef_search)
         self.dim = int(dim)
         self.index_type = index
         self.exclude_recent_s = float(exclude_recent_s)
         self.exclude_recent_frames = int(exclude_recent_frames)
         self.model_sha256 = str(model_sha256)
-        self.backend_name = str(backend)
+        self.descriptor_name = str(descriptor)
         self.sensor = str(sensor)
         self._store = EntryStore()
         self._index = VectorIndex(self.dim, index, nlist, int(nprobe), int(hnsw_m), int(ef_search))
@@ -199,12 +178,6 @@ class DescriptorDatabase:
     def exact_stages(self) -> bool:
         """Whether a flat index is searched through the first stages (set at construction)."""
         return self._exact_stages
-
-    @property
-    def descriptor_name(self) -> str:
-        """Deprecated alias of ``backend_name``."""
-        warnings.warn("descriptor_name is deprecated: use backend_name", DeprecationWarning, stacklevel=2)
-        return self.backend_name
 
     def train_ivf(self, nlist: int | None = None, seed: int = 1234) -> None:
         """Build the IVF now from all entries (see ``VectorIndex.train_ivf``)."""
@@ -349,7 +322,7 @@ class DescriptorDatabase:
     def with_index(self, index: str) -> DescriptorDatabase:
         """A copy of this database's entries in an index of another type."""
         out = DescriptorDatabase(
-            self.dim, index, self.exclude_recent_s, self.exclude_recent_frames, self.model_sha256, self.backend_name,
+            self.dim, index, self.exclude_recent_s, self.exclude_recent_frames, self.model_sha256, self.descriptor_name,
             self.sensor, self.nlist, self.nprobe, self.hnsw_m, self.ef_search, exact_stages=self.exact_stages,
         )
         n = len(self)
@@ -376,12 +349,12 @@ class DescriptorDatabase:
         """Write the database atomically to ``path`` (temp file in the same folder, fsync, rename).
 
         An existing file is replaced only when it is a valid database of the same model,
-        back end and dim (or the file this object last saved or loaded), unless ``overwrite``.
+        descriptor and dim (or the file this object last saved or loaded), unless ``overwrite``.
         """
-        target = fileformat.prepare_target(Path(path), overwrite, self._file, self.model_sha256, self.backend_name, self.dim)
+        target = fileformat.prepare_target(Path(path), overwrite, self._file, self.model_sha256, self.descriptor_name, self.dim)
         fields = {
             "model_sha256": self.model_sha256,
-            "descriptor": self.backend_name,
+            "descriptor": self.descriptor_name,
             "sensor": self.sensor,
             "dim": self.dim,
             "exclude_recent_s": self.exclude_recent_s,
@@ -397,24 +370,21 @@ class DescriptorDatabase:
         cls,
         path: str | os.PathLike[str],
         expected_model_sha256: str | None = None,
-        expected_backend: str | None = None,
+        expected_descriptor: str | None = None,
         expected_dim: int | None = None,
         exclude_recent_s: float | None = None,
         exclude_recent_frames: int | None = None,
         *,
         exact_stages: bool = True,
-        expected_descriptor: str | None = None,
     ) -> DescriptorDatabase:
         """Read a database written by ``save``; never modifies the file.
 
         Raises DatabaseError for a missing, truncated or corrupt file, an unknown format
-        version, or a file made by another model (sha256), back end or dim. The exclusion
-        windows saved in the file can be overridden. ``expected_descriptor`` is a deprecated
-        alias of ``expected_backend``.
+        version, or a file made by another model (sha256), descriptor or dim. The exclusion
+        windows saved in the file can be overridden.
         """
-        expected_backend = _backend_alias(expected_backend, expected_descriptor, "expected_backend", "expected_descriptor", None)
         path = Path(path)
-        header, payload = fileformat.check_file(path, expected_model_sha256, expected_backend, expected_dim, True)
+        header, payload = fileformat.check_file(path, expected_model_sha256, expected_descriptor, expected_dim, True)
         try:
             db = _from_file(cls, header, payload, exact_stages)
         except (KeyError, TypeError, ValueError, RuntimeError) as err:
@@ -433,7 +403,7 @@ def _from_file(cls: type[DescriptorDatabase], h: dict[str, Any], payload: bytes,
     db = cls(
         dim=int(h["dim"]), index=h["index"], exclude_recent_s=float(h["exclude_recent_s"]),
         exclude_recent_frames=int(h["exclude_recent_frames"]), model_sha256=h["model_sha256"],
-        backend=h["descriptor"], sensor=h["sensor"], nlist=h["nlist"], nprobe=int(h["nprobe"]),
+        descriptor=h["descriptor"], sensor=h["sensor"], nlist=h["nlist"], nprobe=int(h["nprobe"]),
         hnsw_m=int(h["hnsw_m"]), ef_search=int(h["ef_search"]), exact_stages=exact_stages,
     )
     arrays = fileformat.decode_arrays(h, payload)
@@ -453,9 +423,9 @@ def _from_file(cls: type[DescriptorDatabase], h: dict[str, Any], payload: bytes,
     return db
 
 
-def open_database(cfg: Any, backend: Any, log: Any = None) -> DescriptorDatabase:
+def open_database(cfg: Any, descriptor: Any, log: Any = None) -> DescriptorDatabase:
     """The database a ``RecognizerConfig`` asks for: loaded from ``database_path`` when that
-    file exists (checked against the back end's model, name and dim), else a new one.
+    file exists (checked against the descriptor's model, name and dim), else a new one.
 
     The config applies to a loaded map: its exclusion windows replace the file's, and a map
     saved with another ``index`` is rebuilt into the configured one (its next save writes
@@ -465,12 +435,12 @@ def open_database(cfg: Any, backend: Any, log: Any = None) -> DescriptorDatabase
     path = Path(cfg.database_path) if cfg.database_path else None
     if path is None or not path.exists():  # a dangling link: a new map, saved to its target
         return DescriptorDatabase(
-            backend.dim, index=cfg.index, exclude_recent_s=cfg.exclude_recent_s,
-            exclude_recent_frames=cfg.exclude_recent_frames, model_sha256=backend.model_sha256,
-            backend=backend.name, sensor=backend.sensor.name,
+            descriptor.dim, index=cfg.index, exclude_recent_s=cfg.exclude_recent_s,
+            exclude_recent_frames=cfg.exclude_recent_frames, model_sha256=descriptor.model_sha256,
+            descriptor=descriptor.name, sensor=descriptor.sensor.name,
         )
-    db = DescriptorDatabase.load(path, expected_model_sha256=backend.model_sha256,
-                                 expected_backend=backend.name, expected_dim=backend.dim)
+    db = DescriptorDatabase.load(path, expected_model_sha256=descriptor.model_sha256,
+                                 expected_descriptor=descriptor.name, expected_dim=descriptor.dim)
     for name in ("exclude_recent_s", "exclude_recent_frames"):
         saved, wanted = getattr(db, name), getattr(cfg, name)
         if saved != wanted:

@@ -4,14 +4,14 @@ One file::
 
     b"MPTFDB\\r\\n"  | uint64 LE header length | sha256(header) (32 bytes) | JSON header | payload
 
-The JSON header (keys sorted) names the format version, the model sha256, the back end
+The JSON header (keys sorted) names the format version, the model sha256, the descriptor
 (key ``descriptor``), sensor, dim, index type and the payload arrays (name, dtype, shape,
 offset); the payload is the raw arrays back to back, the FAISS index in FAISS's own
 serialisation, and its sha256 is in the header. No pickle.
 
 A save writes a temporary file in the same folder, fsyncs it and renames it over the target,
 so a crash leaves either the old or the new file; it refuses to replace a file that is not a
-valid database of the same model, back end and dim. Reading never writes. A path that is not
+valid database of the same model, descriptor and dim. Reading never writes. A path that is not
 a regular file (a FIFO would hang a read) is refused; a save through a symbolic link replaces
 the link's target.
 """
@@ -121,7 +121,7 @@ def _check_match(
     path: Path,
     header: dict[str, Any],
     model_sha256: str | None,
-    backend: str | None,
+    descriptor: str | None,
     dim: int | None,
 ) -> None:
     if model_sha256 is not None and header.get("model_sha256") != model_sha256:
@@ -129,8 +129,8 @@ def _check_match(
             f"{path} was made by another model (sha256 {str(header.get('model_sha256'))[:12] or 'none'}..., "
             f"this model {model_sha256[:12] or 'none'}...): its descriptors are not comparable"
         )
-    if backend is not None and header.get("descriptor") != backend:
-        raise DatabaseError(f"{path} holds {header.get('descriptor')!r} descriptors, expected {backend!r}")
+    if descriptor is not None and header.get("descriptor") != descriptor:
+        raise DatabaseError(f"{path} holds {header.get('descriptor')!r} descriptors, expected {descriptor!r}")
     if dim is not None and header.get("dim") != dim:
         raise DatabaseError(f"{path} holds {header.get('dim')}-d descriptors, expected {dim}-d")
 
@@ -138,13 +138,13 @@ def _check_match(
 def check_file(
     path: Path,
     expected_model_sha256: str | None,
-    expected_backend: str | None,
+    expected_descriptor: str | None,
     expected_dim: int | None,
     verify_payload: bool,
 ) -> tuple[dict[str, Any], bytes]:
     """Read and check a file; returns its header and (when verified) its payload bytes."""
     header, offset, size = _read_header(path)
-    _check_match(path, header, expected_model_sha256, expected_backend, expected_dim)
+    _check_match(path, header, expected_model_sha256, expected_descriptor, expected_dim)
     if not verify_payload:
         return header, b""
     with open(path, "rb") as f:
@@ -188,18 +188,18 @@ class FileIdentity:
 
 
 def prepare_target(
-    path: Path, overwrite: bool, own: FileIdentity, model_sha256: str, backend: str, dim: int
+    path: Path, overwrite: bool, own: FileIdentity, model_sha256: str, descriptor: str, dim: int
 ) -> Path:
     """The file a save to ``path`` writes (a symbolic link followed), its folder created and
     stale temporary files of earlier saves removed; DatabaseError when an existing file there
-    is not a regular file, or not a valid database of the same model, back end and dim (unless
+    is not a regular file, or not a valid database of the same model, descriptor and dim (unless
     ``overwrite``, or it is the file ``own`` remembers)."""
     path = _resolve_target(path)
     if path.exists():
         require_regular(path, path.stat())
     if path.exists() and not overwrite and not own.is_same(path):
         try:
-            check_file(path, model_sha256, backend, dim, verify_payload=True)
+            check_file(path, model_sha256, descriptor, dim, verify_payload=True)
         except DatabaseError as err:
             raise DatabaseError(f"refusing to overwrite {path}: {err}") from err
     _folder(path).mkdir(parents=True, exist_ok=True)

@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mptf_ros.pointcloud import Cloud
-from mptf_ros.projection import SensorConfig
+from mptf_ros.sensors.pointcloud import Cloud
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 __all__ = ["Sequence", "EvalSplit", "DatasetError"]
 

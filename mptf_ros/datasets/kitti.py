@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from mptf_ros.datasets.base import DatasetError, EvalSplit, Sequence
-from mptf_ros.datasets.protocols import causal_split
 from mptf_ros.datasets.scanfiles import ScanFiles
-from mptf_ros.projection import SensorConfig
+from mptf_ros.datasets.splits import causal_split
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 __all__ = ["read_poses_txt", "read_calib_tr", "kitti_lidar_poses", "load_kitti_sequence", "kitti_protocol"]
 

@@ -30,10 +30,10 @@ from pathlib import Path
 import numpy as np
 
 from mptf_ros.datasets.base import DatasetError, EvalSplit, Sequence
-from mptf_ros.datasets.protocols import session_split
 from mptf_ros.datasets.scanfiles import ScanFiles
+from mptf_ros.datasets.splits import session_split
 from mptf_ros.poses import interpolate_poses
-from mptf_ros.projection import SensorConfig
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 __all__ = [
     "NED_TO_ZUP",

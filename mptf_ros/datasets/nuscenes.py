@@ -37,10 +37,10 @@ from typing import Any
 import numpy as np
 
 from mptf_ros.datasets.base import DatasetError, EvalSplit, Sequence
-from mptf_ros.datasets.protocols import greedy_spacing, planar, within_radius
 from mptf_ros.datasets.scanfiles import ScanFiles
+from mptf_ros.datasets.splits import greedy_spacing, planar, within_radius
 from mptf_ros.poses import rotation_from_quat
-from mptf_ros.projection import SensorConfig
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 __all__ = [
     "LOCATIONS",

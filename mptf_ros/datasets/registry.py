@@ -67,8 +67,8 @@ def _rosbag(
     query_spacing: float | None = None,
     **kw: Any,
 ) -> list[EvalSplit]:
-    from mptf_ros.datasets.protocols import causal_split, session_split
     from mptf_ros.datasets.rosbag import find_bags, load_rosbag_sequence
+    from mptf_ros.datasets.splits import causal_split, session_split
 
     seqs = [load_rosbag_sequence(b, **kw) for b in find_bags(root)]
     if len(seqs) == 1:

@@ -33,9 +33,9 @@ from typing import Any
 import numpy as np
 
 from mptf_ros.datasets.base import DatasetError, Sequence
-from mptf_ros.pointcloud import Cloud, cloud_from_msg
 from mptf_ros.poses import ODOM_TOLERANCE_S, PoseBuffer, pose_from_xyzrpy, pose_of_msg, stamp_ns
-from mptf_ros.projection import SensorConfig
+from mptf_ros.sensors.pointcloud import Cloud, cloud_from_msg
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 __all__ = [
     "POINTCLOUD2",

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mptf_ros.pointcloud import Cloud, load_scan
+from mptf_ros.sensors.pointcloud import Cloud, load_scan
 
 __all__ = ["ScanFiles"]
 

@@ -17,9 +17,9 @@ import numpy as np
 
 from mptf_ros.datasets.base import DatasetError, EvalSplit, Sequence
 from mptf_ros.datasets.kitti import kitti_lidar_poses, read_calib_tr, read_poses_txt
-from mptf_ros.pointcloud import Cloud
-from mptf_ros.projection import SensorConfig
-from mptf_ros.sensor_config import read_sensor_yaml as _read_sensor_yaml
+from mptf_ros.sensors.pointcloud import Cloud
+from mptf_ros.sensors.sensor_config import SensorConfig
+from mptf_ros.sensors.sensor_config import read_sensor_yaml as _read_sensor_yaml
 
 __all__ = [
     "read_sensor_yaml",
@@ -150,7 +150,7 @@ def synthetic_splits(root: Path | list[Sequence], positive_radius: float = 9.0) 
     seqs = read_synthetic(Path(root)) if not isinstance(root, list) else root
     if len(seqs) < 2:
         raise DatasetError("the synthetic protocol needs at least two sessions (session 0 is the database)")
-    from mptf_ros.datasets.protocols import session_split
+    from mptf_ros.datasets.splits import session_split
 
     db = seqs[0]
     return [session_split(db, q, positive_radius, drop_unmatched=True, name=f"synthetic:{q.name}") for q in seqs[1:]]

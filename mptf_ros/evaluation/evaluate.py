@@ -17,15 +17,15 @@ from typing import Any
 
 import numpy as np
 
-from mptf_ros.backends import Backend
 from mptf_ros.datasets.base import EvalSplit, Sequence
+from mptf_ros.descriptors.base import Descriptor
+from mptf_ros.descriptors.projection import rotate_z
 from mptf_ros.evaluation import metrics as M
-from mptf_ros.evaluation.protocols import CATEGORIES, allowed_database, ground_truth, query_categories, rank_database
-from mptf_ros.pointcloud import Cloud
-from mptf_ros.projection import rotate_z
+from mptf_ros.evaluation.ground_truth import CATEGORIES, allowed_database, ground_truth, query_categories, rank_database
+from mptf_ros.sensors.pointcloud import Cloud
 
 __all__ = [
-    "BackendDescriptor",
+    "SplitRanker",
     "DescriptorStore",
     "QueryResults",
     "evaluate_split",
@@ -53,50 +53,50 @@ def _cloud(seq: Sequence, i: int, yaw_deg: float) -> Cloud:
     return Cloud(xyz, c.intensity, c.stamp_ns, c.frame_id)
 
 
-class BackendDescriptor:
-    """A split described and ranked by a :mod:`mptf_ros.backends` back end: the node's own
-    ``describe`` and the ranking of its database query (``Backend.distances``), so the
+class SplitRanker:
+    """A split described and ranked by a :mod:`mptf_ros.descriptors` descriptor: the node's own
+    ``describe`` and the ranking of its database query (``Descriptor.distances``), so the
     figures are those of what runs. ``exhaustive``: Scan Context's paper protocol instead (the
     exact distance against every database frame). ``key`` names it for the descriptor cache."""
 
-    def __init__(self, backend: Backend, exhaustive: bool = False, batch: int = 16) -> None:
-        self.backend = backend
+    def __init__(self, descriptor: Descriptor, exhaustive: bool = False, batch: int = 16) -> None:
+        self.descriptor = descriptor
         self.exhaustive = bool(exhaustive)
         self.batch = int(batch)
-        self.name = backend.name
-        identity = backend.model_sha256 or repr(getattr(backend, "config", ""))
-        self.key = f"{backend.name}-{hashlib.sha1(identity.encode()).hexdigest()[:16]}"
+        self.name = descriptor.name
+        identity = descriptor.model_sha256 or repr(getattr(descriptor, "config", ""))
+        self.key = f"{descriptor.name}-{hashlib.sha1(identity.encode()).hexdigest()[:16]}"
 
     def describe(self, seq: Sequence, idx: np.ndarray, yaw_deg: float = 0.0, progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """``(descriptors, signatures)`` of the frames ``idx`` (rotated by ``yaw_deg`` first)."""
-        if self.backend.name == "mptf":
-            s = self.backend.sensor
+        if self.descriptor.name == "mptf":
+            s = self.descriptor.sensor
             if (seq.sensor.height, seq.sensor.width) != (s.height, s.width):
                 raise ValueError(f"{seq.name}: sensor {seq.sensor.name} ({seq.sensor.height}x{seq.sensor.width}) "
                                  f"does not match the model's {s.name} ({s.height}x{s.width})")
         clouds = (_cloud(seq, i, yaw_deg) for i in _frames(seq, idx, progress, f"describe {seq.name}"))
-        if self.backend.name == "mptf":
-            return self.backend.describe_many(clouds, batch=self.batch)  # type: ignore[call-arg]
-        return self.backend.describe_many(clouds)
+        if self.descriptor.name == "mptf":
+            return self.descriptor.describe_many(clouds, batch=self.batch)  # type: ignore[call-arg]
+        return self.descriptor.describe_many(clouds)
 
     def distances(self, q: tuple[np.ndarray, np.ndarray], db: tuple[np.ndarray, np.ndarray],
                   allowed: np.ndarray | None = None, fetch: int = 25) -> np.ndarray:
-        return self.backend.distances(q, db, allowed, exhaustive=self.exhaustive, fetch=fetch)
+        return self.descriptor.distances(q, db, allowed, exhaustive=self.exhaustive, fetch=fetch)
 
 
 class DescriptorStore:
-    """Descriptors cached on disk per (back end, sequence, frames, yaw), so the database of a
+    """Descriptors cached on disk per (descriptor, sequence, frames, yaw), so the database of a
     split is described once across ``--yaw`` runs. ``folder=None`` caches in memory only."""
 
     def __init__(self, folder: Path | None = None) -> None:
         self.folder = Path(folder) if folder else None
         self._mem: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
-    def get(self, descriptor: BackendDescriptor, seq: Sequence, idx: np.ndarray, yaw_deg: float,
+    def get(self, ranker: SplitRanker, seq: Sequence, idx: np.ndarray, yaw_deg: float,
             progress: bool) -> tuple[np.ndarray, np.ndarray]:
         idx = np.asarray(idx, dtype=np.int64)
         src = str(seq.meta.get("folder", seq.meta.get("root", seq.name)))
-        h = hashlib.sha1(f"{descriptor.key}|{src}|{seq.name}|{yaw_deg:.6f}|".encode() + idx.tobytes()).hexdigest()[:20]
+        h = hashlib.sha1(f"{ranker.key}|{src}|{seq.name}|{yaw_deg:.6f}|".encode() + idx.tobytes()).hexdigest()[:20]
         if h in self._mem:
             return self._mem[h]
         path = self.folder / f"{h}.npz" if self.folder else None
@@ -104,7 +104,7 @@ class DescriptorStore:
             with np.load(path) as f:
                 pair = (f["descriptors"], f["signatures"])
         else:
-            pair = descriptor.describe(seq, idx, yaw_deg, progress)
+            pair = ranker.describe(seq, idx, yaw_deg, progress)
             if path is not None:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tmp = path.with_suffix(".tmp.npz")
@@ -134,7 +134,7 @@ class QueryResults:
 
 def evaluate_split(
     split: EvalSplit,
-    descriptor: BackendDescriptor,
+    ranker: SplitRanker,
     yaw_deg: float = 0.0,
     k: int = TOP_K,
     store: DescriptorStore | None = None,
@@ -148,15 +148,15 @@ def evaluate_split(
     if len(db_idx) == 0 or len(q_idx) == 0:
         raise ValueError(f"{split.name}: empty database ({len(db_idx)}) or query set ({len(q_idx)})")
     gt = ground_truth(split)
-    db_desc = store.get(descriptor, split.database, db_idx, 0.0, progress)
-    q_desc = store.get(descriptor, split.queries, q_idx, float(yaw_deg), progress)
+    db_desc = store.get(ranker, split.database, db_idx, 0.0, progress)
+    q_desc = store.get(ranker, split.queries, q_idx, float(yaw_deg), progress)
     allowed = allowed_database(split)
     cols = np.full((len(q_idx), k), -1, dtype=np.int64)
     dists = np.full((len(q_idx), k), np.inf)
     for start in range(0, len(q_idx), 1024):
         sl = slice(start, start + 1024)
         ok = None if allowed is None else allowed[sl]
-        d = descriptor.distances((q_desc[0][sl], q_desc[1][sl]), db_desc, ok, fetch=k)
+        d = ranker.distances((q_desc[0][sl], q_desc[1][sl]), db_desc, ok, fetch=k)
         cols[sl], dists[sl] = rank_database(d, k, ok)
     top_idx = np.where(cols >= 0, db_idx[np.maximum(cols, 0)], -1)
     hits = np.zeros(top_idx.shape, dtype=bool)
@@ -177,8 +177,8 @@ def evaluate_split(
     )
 
 
-def evaluate_splits(splits: list[EvalSplit], descriptor: BackendDescriptor, **kw: Any) -> list[QueryResults]:
-    return [evaluate_split(s, descriptor, **kw) for s in splits]
+def evaluate_splits(splits: list[EvalSplit], ranker: SplitRanker, **kw: Any) -> list[QueryResults]:
+    return [evaluate_split(s, ranker, **kw) for s in splits]
 
 
 def _block(hits: np.ndarray, has_pos: np.ndarray, top1: np.ndarray) -> dict[str, float]:

@@ -8,12 +8,14 @@ ground truth.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from mptf_ros.loop_candidates import LoopCandidate
+from mptf_ros.poses import relative_in_lidar, rotation_angle
 
 __all__ = ["top1_labels", "evaluate", "evaluate_localization", "plot_trajectory"]
 
@@ -80,10 +82,11 @@ def evaluate(keyframes: list[tuple[int, float, np.ndarray | None]], candidates: 
 
 def evaluate_localization(query_gt: dict[int, np.ndarray], keyframes: list[tuple[int, float, np.ndarray | None]],
                           database: Any, map_source: Any, candidates: list[LoopCandidate], radius: float = 9.0,
-                          base_from_lidar: np.ndarray | None = None) -> dict[str, Any] | None:
+                          lidar_to_base: np.ndarray | None = None) -> dict[str, Any] | None:
     """Top-1 precision and recall of a localisation run against a map, and the error of the
     verified poses, from the ground truth of both sessions (the map's by the stamps of its
-    keyframes). A query *has a revisit* when a map keyframe lies within ``radius``."""
+    keyframes). A query *has a revisit* when a map keyframe lies within ``radius``.
+    ``lidar_to_base``: the LiDAR's pose in the base frame the candidates' poses are given in."""
     if map_source.gt_topic is None:
         return None
     map_ids = [int(k) for k in database.keyframe_ids]
@@ -96,7 +99,6 @@ def evaluate_localization(query_gt: dict[int, np.ndarray], keyframes: list[tuple
     top1: dict[int, LoopCandidate] = {}
     for c in candidates:
         top1.setdefault(int(c.query_id), c)
-    lidar_from_base = np.linalg.inv(base_from_lidar) if base_from_lidar is not None else np.eye(4)
     tp = fp = 0
     t_err: list[float] = []
     r_err: list[float] = []
@@ -109,10 +111,10 @@ def evaluate_localization(query_gt: dict[int, np.ndarray], keyframes: list[tuple
         fp += not ok
         T = c.transform()
         if T is not None and ok:
-            T_lidar = base_from_lidar @ T @ lidar_from_base if base_from_lidar is not None else T
+            T_lidar = relative_in_lidar(T, lidar_to_base) if lidar_to_base is not None else T
             E = np.linalg.inv(np.linalg.inv(map_gt[m]) @ query_gt[q]) @ T_lidar
             t_err.append(float(np.linalg.norm(E[:3, 3])))
-            r_err.append(float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))))
+            r_err.append(math.degrees(rotation_angle(E)))
     return {
         "poses_from": "ground_truth of both bags",
         "radius_m": radius,

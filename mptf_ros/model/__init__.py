@@ -5,8 +5,8 @@
 
 from __future__ import annotations
 
-from .config import ModelConfig
-from .export import (
+from mptf_ros.model.config import ModelConfig
+from mptf_ros.model.export import (
     LoadedModel,
     ModelFileError,
     export_torchscript,
@@ -16,7 +16,7 @@ from .export import (
     network_weights,
     save_checkpoint,
 )
-from .network import MPTFNet
+from mptf_ros.model.network import MPTFNet
 
 __all__ = [
     "ModelConfig",

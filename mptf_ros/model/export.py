@@ -24,9 +24,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..projection import SensorConfig
-from .config import ModelConfig
-from .network import MPTFNet
+from mptf_ros.model.config import ModelConfig
+from mptf_ros.model.network import MPTFNet
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 __all__ = [
     "ModelFileError",

@@ -7,10 +7,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .backbone import Stage, Stem
-from .config import ModelConfig
-from .fusion import CrossViewFusion, NoFusion
-from .netvlad import NetVLAD
+from mptf_ros.model.backbone import Stage, Stem
+from mptf_ros.model.config import ModelConfig
+from mptf_ros.model.fusion import CrossViewFusion, NoFusion
+from mptf_ros.model.netvlad import NetVLAD
 
 __all__ = ["MPTFNet", "Backbone"]
 

@@ -7,6 +7,12 @@ is counted as dropped), a describe thread runs the critical path (decode, gate, 
 query, insert) and a verify thread checks the candidates off it and publishes them in
 keyframe order. Parameters are the fields of ``mptf_ros.config.RecognizerConfig`` with the
 same names (``config/place_recognizer.yaml``).
+
+The sensor is settled before the pipeline starts, as replay settles it: the first cloud is
+checked against the configured preset (or, for ``sensor: auto``, tells it). The recognizer is
+built at start, so a missing or broken model or map stops the node at once, unless what it
+is built from depends on the sensor (``sensor: auto`` choosing among several shipped models):
+then it is built once, after the first cloud.
 """
 
 from __future__ import annotations
@@ -28,16 +34,17 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
-from mptf_ros.backends import BackendError, backend_differs, resolve_sensor
 from mptf_ros.config import RecognizerConfig, config_from_dict, flatten, parameter_help, unknown_parameters
-from mptf_ros.live import LivePipeline
+from mptf_ros.descriptors import needs_sensor
+from mptf_ros.live import LivePipeline, run_counters
 from mptf_ros.loop_candidates import LoopCandidate
-from mptf_ros.pointcloud import Cloud, cloud_from_msg
 from mptf_ros.poses import PoseBuffer, pose_from_xyzrpy, pose_of_msg, stamp_ns
 from mptf_ros.recognizer import Keyframe, PlaceRecognizer
-from mptf_ros.verification import VerificationError
-from mptf_ros import sensor_detect
 from mptf_ros.ros import conversions as conv
+from mptf_ros.sensors import detect as sensor_detect
+from mptf_ros.sensors.pointcloud import Cloud, cloud_from_msg
+from mptf_ros.sensors.resolve import SensorError, resolve_sensor
+from mptf_ros.verification import VerificationError
 
 __all__ = ["PlaceRecognizerNode", "main", "OUTPUT_QOS"]
 
@@ -58,7 +65,9 @@ class PlaceRecognizerNode(Node):
         super().__init__("place_recognizer", **kwargs)
         self.cfg = self._read_parameters()
         self._warn_unknown_parameters()
-        self.recognizer = PlaceRecognizer.from_config(self.cfg, log=self.get_logger().info, verifier_process=True)
+        self.recognizer: PlaceRecognizer | None = None
+        if not needs_sensor(self.cfg):
+            self.recognizer = self._build(self.cfg)
         sensor_detect.preload()  # the first cloud's sensor check must not wait for imports
         self.lidar_to_base = pose_from_xyzrpy(self.cfg.lidar_to_base)
         self.counters = {"odom_refused": 0, "no_pose": 0, "published": 0, "saves": 0, "save_failures": 0}
@@ -73,35 +82,43 @@ class PlaceRecognizerNode(Node):
         self._problem_seen: dict[str, float] = {}
         self._stopping = threading.Event()
         self._inserted = 0
-        self._sensor_settled = False
         self._fatal: str | None = None
 
-        self.pub = self.create_publisher(Float64MultiArray, "/mptf/loop_candidates", OUTPUT_QOS)
+        self.pub = self.create_publisher(Float64MultiArray, self.cfg.candidates_topic, OUTPUT_QOS)
         self.pub_lio = (self.create_publisher(Float64MultiArray, "lio_loop/loop_closure_detection", OUTPUT_QOS)
                         if self.cfg.lio_sam_compat else None)
         self.pub_markers = None
         if self.cfg.publish_markers and self.cfg.odom_topic:
             from visualization_msgs.msg import MarkerArray
 
-            self.pub_markers = self.create_publisher(MarkerArray, "/mptf/loop_markers", OUTPUT_QOS)
+            self.pub_markers = self.create_publisher(MarkerArray, self.cfg.markers_topic, OUTPUT_QOS)
         self.pub_diag = None
         if self.cfg.publish_diagnostics:
             from diagnostic_msgs.msg import DiagnosticArray
 
             self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", OUTPUT_QOS)
             self.create_timer(self.cfg.diagnostics_period_s, self._publish_diagnostics)
-        v = self.cfg.verification
-        self.pipeline = LivePipeline(self.recognizer, self._load, self._on_keyframe, queue_size=v.queue_size,
-                                     on_overflow=v.on_overflow, warn=self._warn, lock=self._db_lock).start()
-        self.create_subscription(PointCloud2, self.cfg.cloud_topic, self.pipeline.submit, qos_profile_sensor_data)
+        self.pipeline: LivePipeline | None = None  # started by the first cloud, once the sensor is settled
+        self.create_subscription(PointCloud2, self.cfg.cloud_topic, self._on_cloud, qos_profile_sensor_data)
         if self.cfg.odom_topic:
             self.create_subscription(Odometry, self.cfg.odom_topic, self._on_odom, ODOM_QOS)
         self.create_service(Trigger, "~/save_database", self._on_save)
         self.add_on_set_parameters_callback(self._refuse_changes)
-        db = self.recognizer.database
+        if self.recognizer is None:
+            self.get_logger().info(f"listening on {self.cfg.cloud_topic}; the first cloud tells the sensor, "
+                                   "then the recognizer is built")
+        else:
+            self._log_ready()
+
+    def _build(self, cfg: RecognizerConfig) -> PlaceRecognizer:
+        return PlaceRecognizer.from_config(cfg, log=self.get_logger().info, verifier_process=True)
+
+    def _log_ready(self) -> None:
+        rec = self.recognizer
+        db = rec.database
         self.get_logger().info(
-            f"{self.recognizer.backend.name} back end, sensor {self.cfg.sensor}, mode {self.cfg.mode}, "
-            f"threshold {self.recognizer.distance_threshold:g}; database {self.cfg.database_path or '(in memory)'} "
+            f"{rec.descriptor.name} descriptor, sensor {self.cfg.sensor}, mode {self.cfg.mode}, "
+            f"threshold {rec.distance_threshold:g}; database {self.cfg.database_path or '(in memory)'} "
             f"with {len(db)} keyframes, next id {db.next_keyframe_id}; listening on {self.cfg.cloud_topic}"
         )
 
@@ -130,34 +147,39 @@ class PlaceRecognizerNode(Node):
 
     # -- inputs -------------------------------------------------------------------------
 
-    def _load(self, msg: PointCloud2) -> tuple[Cloud, np.ndarray | None, None]:
-        """Decode a cloud and find its pose (the pipeline's describe thread)."""
-        cloud = cloud_from_msg(msg, self.cfg.intensity_field or None)
-        if not self._sensor_settled:
-            self._settle_sensor(msg)
-        pose = self._pose_for(cloud.stamp_s) if self.cfg.odom_topic else None
-        return cloud, pose, None
+    def _on_cloud(self, msg: PointCloud2) -> None:
+        if self.pipeline is not None:
+            self.pipeline.submit(msg)
+        elif self._fatal is None and not self._stopping.is_set():
+            self._start(msg)
 
-    def _settle_sensor(self, msg: PointCloud2) -> None:
-        """On the first cloud: detect the sensor (``sensor: auto``) or check the configured
-        preset against it, and rebuild the recognizer when the detected preset asks for
-        another model or range limits. Clouds that fit neither stop the node with one line."""
-        self._sensor_settled = True
+    def _start(self, msg: PointCloud2) -> None:
+        """The first cloud: settle the sensor (detect it for ``sensor: auto``, or check the
+        configured preset against it), build the recognizer if it waited for that, and start
+        the pipeline with this cloud. Clouds that fit no preset, or not the configured one,
+        stop the node with one line (exit status 1)."""
         try:
             cfg, note = resolve_sensor(self.cfg, [msg])
-        except BackendError as err:
+            self.get_logger().info(note)
+            if self.recognizer is None:
+                self.recognizer = self._build(cfg)
+                self._log_ready()
+        except (SensorError, ValueError, OSError) as err:
             self._fatal = str(err)
             self.get_logger().error(self._fatal)
             rclpy.try_shutdown()  # spin returns; main exits with status 1
-            raise
-        self.get_logger().info(note)
-        if backend_differs(self.recognizer.backend, cfg):
-            rebuilt = PlaceRecognizer.from_config(cfg, log=self.get_logger().info, verifier_process=True)
-            old, self.recognizer, self.pipeline.recognizer = self.recognizer, rebuilt, rebuilt
-            old.close()
-            self.get_logger().info(f"sensor {cfg.sensor}: {rebuilt.backend.name} back end with the "
-                                   f"{rebuilt.backend.sensor.name} projection geometry")
+            return
         self.cfg = cfg
+        v = cfg.verification
+        self.pipeline = LivePipeline(self.recognizer, self._load, self._on_keyframe, queue_size=v.queue_size,
+                                     on_overflow=v.on_overflow, warn=self._warn, lock=self._db_lock).start()
+        self.pipeline.submit(msg)
+
+    def _load(self, msg: PointCloud2) -> tuple[Cloud, np.ndarray | None, None]:
+        """Decode a cloud and find its pose (the pipeline's describe thread)."""
+        cloud = cloud_from_msg(msg, self.cfg.intensity_field or None)
+        pose = self._pose_for(cloud.stamp_s) if self.cfg.odom_topic else None
+        return cloud, pose, None
 
     def _on_odom(self, msg: Odometry) -> None:
         try:
@@ -225,6 +247,9 @@ class PlaceRecognizerNode(Node):
         if not self.cfg.database_path:
             response.success, response.message = False, "database_path is empty: the database lives in memory only"
             return response
+        if self.recognizer is None:
+            response.success, response.message = False, "no cloud yet: the recognizer waits for the first cloud"
+            return response
         error = self._try_save("save on request")
         if error is not None:
             response.success, response.message = False, error
@@ -257,19 +282,15 @@ class PlaceRecognizerNode(Node):
         self.get_logger().warning(text, throttle_duration_sec=self.cfg.log_throttle_s)
 
     def _diagnostics_values(self) -> dict[str, object]:
-        s, p = self.recognizer.stats, self.pipeline.counters
-        values: dict[str, object] = {
-            "received": p.received, "dropped": p.dropped, "malformed": p.malformed, "failed": p.failed,
-            **self.counters,
-            "clouds": s.clouds, "keyframes": s.keyframes, "skipped_sparse": s.skipped_sparse,
-            "skipped_degenerate": s.skipped_degenerate, "candidates": s.candidates,
-            "rejected_by_verification": s.rejected_by_verification,
-            "rejected_degenerate_registration": s.rejected_degenerate_registration, "unverified": s.unverified,
-            "verification_queue": self.pipeline.queue_length, "verification_queue_peak": p.queue_peak,
-            "verification_dropped": p.verification_dropped, "published_unverified": p.published_unverified,
-            "database_size": len(self.recognizer.database), "descriptor": self.recognizer.backend.name,
-        }
-        verifier = self.recognizer.verifier
+        rec, pipeline = self.recognizer, self.pipeline
+        values: dict[str, object] = {"received": 0, "dropped": 0, "malformed": 0, "failed": 0, "clouds": 0}
+        if rec is not None:
+            values.update(run_counters(rec.stats, pipeline.counters if pipeline is not None else None))
+        values.update(self.counters)
+        values["verification_queue"] = pipeline.queue_length if pipeline is not None else 0
+        values["database_size"] = len(rec.database) if rec is not None else 0
+        values["descriptor"] = rec.descriptor.name if rec is not None else self.cfg.descriptor
+        verifier = rec.verifier if rec is not None else None
         if verifier is not None:
             try:
                 stats = verifier.stats()
@@ -278,9 +299,9 @@ class PlaceRecognizerNode(Node):
             for key in ("clouds_evicted", "prepared_misses"):
                 if key in stats:
                     values[key] = stats[key]
-        for key, ms in p.latency_summary().items():
-            values[key] = math.nan if ms is None else float(ms)
-        for step, ms in s.last_ms.items():
+        for key in ("latency_ms_median", "latency_ms_p95"):
+            values[key] = math.nan if values.get(key) is None else float(values[key])  # type: ignore[arg-type]
+        for step, ms in (rec.stats.last_ms.items() if rec is not None else ()):
             values[f"last_{step}_ms"] = float(ms)
         return values
 
@@ -289,8 +310,9 @@ class PlaceRecognizerNode(Node):
         counter that grew in the last ``WARN_WINDOW_S`` seconds."""
         if self._save_error is not None:
             return self._save_error
-        if self.recognizer.verification_failure is not None:  # sticky: no check can run any more
-            return f"verification unavailable, candidates go out unverified: {self.recognizer.verification_failure}"
+        failure = self.recognizer.verification_failure if self.recognizer is not None else None
+        if failure is not None:  # sticky: no check can run any more
+            return f"verification unavailable, candidates go out unverified: {failure}"
         now = time.monotonic()
         for key in ("malformed", "failed", "skipped_sparse", "skipped_degenerate", "odom_refused", "no_pose",
                     "dropped", "verification_dropped", "published_unverified"):
@@ -313,7 +335,10 @@ class PlaceRecognizerNode(Node):
         """Stop the pipeline (after the cloud in hand and the waiting keyframes) and save the
         database; returns False when the final save failed."""
         self._stopping.set()
-        self.pipeline.stop(drain=True, timeout=30.0)
+        if self.pipeline is not None:
+            self.pipeline.stop(drain=True, timeout=30.0)
+        if self.recognizer is None:
+            return True
         ok = True
         if self.cfg.database_path and self.cfg.mode == "mapping":
             try:

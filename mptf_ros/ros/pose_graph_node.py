@@ -39,10 +39,11 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from mptf_ros.config import PoseGraphConfig, config_from_dict, flatten, parameter_help, unknown_parameters
 from mptf_ros.loop_candidates import decode
-from mptf_ros.loop_closure_graph import LoopClosureGraph
-from mptf_ros.pose_graph import PoseGraph
+from mptf_ros.mapping.loop_closure_graph import LoopClosureGraph
+from mptf_ros.mapping.pose_graph import PoseGraph
 from mptf_ros.poses import pose_from_xyzquat, quat_from_matrix, stamp_ns
 from mptf_ros.ros.conversions import cloud_to_msg
+
 
 def _to_stamp(msg_stamp: Any, seconds: float) -> None:
     sec = math.floor(seconds)
@@ -171,7 +172,7 @@ class PoseGraphNode(Node):
         """Write the optimised keyframe centres to ``map_path`` (binary PLY)."""
         from pathlib import Path as FilePath
 
-        from mptf_ros.slam_files import write_ply
+        from mptf_ros.mapping.slam_files import write_ply
 
         trajectory = self.driver.trajectory()
         if not trajectory:

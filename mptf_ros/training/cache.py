@@ -17,12 +17,13 @@ from pathlib import Path
 import numpy as np
 
 from mptf_ros.datasets.base import Sequence
-from mptf_ros.projection import SensorConfig, input_views
+from mptf_ros.descriptors.projection import input_views
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 __all__ = ["InputCache", "CacheError", "CACHE_VERSION", "BEV_KINDS"]
 
 CACHE_VERSION = 1
-#: The BEV kinds a cache holds (``projection.input_views``, the views the node's back end makes).
+#: The BEV kinds a cache holds (``projection.input_views``, the views the node's descriptor makes).
 BEV_KINDS = ("ndt", "standard")
 
 

@@ -16,7 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mptf_ros.projection import SensorConfig, range_image
+from mptf_ros.descriptors.projection import range_image
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 __all__ = [
     "range_overlap",

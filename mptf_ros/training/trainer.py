@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from mptf_ros.projection import SensorConfig
+from mptf_ros.sensors.sensor_config import SensorConfig
 from mptf_ros.training.cache import InputCache
 from mptf_ros.training.losses import TripletStats, triplet_margin_loss
 from mptf_ros.training.mining import Batch, FramePool, MiningConfig

@@ -3,12 +3,12 @@ revisits, and writers for KITTI folders and rosbag2 bags (SPEC 9)."""
 
 from __future__ import annotations
 
-from .materials import Kind, Mat
-from .sensor import WORLD_SENSORS, LidarModel, Scan, scan
-from .simulate import SimFrame, drive, simulate_drive
-from .town import Road, Scene, Town, WorldError
-from .trajectory import OdomDrift, drift_odometry, query_category, revisit_pairs
-from .writers import read_kitti_poses, read_sensor_yaml, write_kitti, write_rosbag
+from mptf_ros.world.materials import Kind, Mat
+from mptf_ros.world.sensor import WORLD_SENSORS, LidarModel, Scan, scan
+from mptf_ros.world.simulate import SimFrame, drive, simulate_drive
+from mptf_ros.world.town import Road, Scene, Town, WorldError
+from mptf_ros.world.trajectory import OdomDrift, drift_odometry, query_category, revisit_pairs
+from mptf_ros.world.writers import read_kitti_poses, read_sensor_yaml, write_kitti, write_rosbag
 
 __all__ = [
     "Town",

@@ -21,9 +21,9 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..lidar_specs import LIDAR_SPECS
-from .materials import DROPOUT, REFLECTIVITY, RETRO, Kind, Mat
-from .town import Scene, Town, WorldError
+from mptf_ros.sensors.lidar_specs import LIDAR_SPECS
+from mptf_ros.world.materials import DROPOUT, REFLECTIVITY, RETRO, Kind, Mat
+from mptf_ros.world.town import Scene, Town, WorldError
 
 __all__ = ["LidarModel", "Scan", "scan", "WORLD_SENSORS"]
 

@@ -6,9 +6,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .sensor import LidarModel, scan
-from .town import Town, WorldError
-from .trajectory import OdomDrift, build_path, drift_odometry, drive_poses, plan_route
+from mptf_ros.world.sensor import LidarModel, scan
+from mptf_ros.world.town import Town, WorldError
+from mptf_ros.world.trajectory import OdomDrift, build_path, drift_odometry, drive_poses, plan_route
 
 __all__ = ["SimFrame", "simulate_drive", "drive", "lidar_model", "MOUNT_HEIGHT_RANGE", "EPOCH_NS", "SESSION_GAP_NS"]
 

@@ -22,12 +22,12 @@ from typing import Any
 
 import numpy as np
 
-from .materials import Kind, Mat
-from .mesh import MeshBuilder, grid
-from .town_cars import add_car, car_states, traffic_cars, traffic_mesh
-from .town_furniture import furnish_streets
-from .town_lots import fill_lots
-from .town_parts import CURB_HEIGHT, _Part, _Removable
+from mptf_ros.world.materials import Kind, Mat
+from mptf_ros.world.mesh import MeshBuilder, grid
+from mptf_ros.world.town_cars import add_car, car_states, traffic_cars, traffic_mesh
+from mptf_ros.world.town_furniture import furnish_streets
+from mptf_ros.world.town_lots import fill_lots
+from mptf_ros.world.town_parts import CURB_HEIGHT, _Part, _Removable
 
 __all__ = ["Town", "Scene", "Road", "WorldError"]
 

@@ -8,11 +8,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .materials import PAINTS, Mat
-from .mesh import _BOX_FACES, MeshBuilder, box
+from mptf_ros.world.materials import PAINTS, Mat
+from mptf_ros.world.mesh import _BOX_FACES, MeshBuilder, box
 
 if TYPE_CHECKING:  # town imports this module, so only for annotations
-    from .town import Town
+    from mptf_ros.world.town import Town
 
 __all__ = ["CarState", "car_states", "traffic_cars", "traffic_mesh", "add_car"]
 

@@ -8,12 +8,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .materials import Kind, Mat
-from .mesh import MeshBuilder, box, ellipsoid, prism
-from .town_parts import CURB_HEIGHT, _Part, _Removable
+from mptf_ros.world.materials import Kind, Mat
+from mptf_ros.world.mesh import MeshBuilder, box, ellipsoid, prism
+from mptf_ros.world.town_parts import CURB_HEIGHT, _Part, _Removable
 
 if TYPE_CHECKING:  # the generator imports this module, so only for annotations
-    from .town import Road, _Generator
+    from mptf_ros.world.town import Road, _Generator
 
 __all__ = ["furnish_streets", "tree", "fence"]
 

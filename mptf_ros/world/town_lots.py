@@ -9,13 +9,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .materials import Kind, Mat
-from .mesh import box, ellipsoid
-from .town_furniture import fence, tree
-from .town_parts import CURB_HEIGHT
+from mptf_ros.world.materials import Kind, Mat
+from mptf_ros.world.mesh import box, ellipsoid
+from mptf_ros.world.town_furniture import fence, tree
+from mptf_ros.world.town_parts import CURB_HEIGHT
 
 if TYPE_CHECKING:  # the generator imports this module, so only for annotations
-    from .town import _Generator
+    from mptf_ros.world.town import _Generator
 
 __all__ = ["fill_lots"]
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .town import LANES_PER_DIR, Town, WorldError
+from mptf_ros.world.town import LANES_PER_DIR, Town, WorldError
 
 __all__ = ["OdomDrift", "Path", "plan_route", "drive_poses", "drift_odometry", "revisit_pairs", "query_category",
            "ROUTES"]

@@ -21,11 +21,11 @@ from typing import Any
 
 import numpy as np
 
-from ..poses import quat_from_matrix
-from ..projection import SensorConfig
-from .simulate import SimFrame
-from .town import WorldError
-from .trajectory import OdomDrift, drift_odometry
+from mptf_ros.poses import quat_from_matrix
+from mptf_ros.sensors.sensor_config import SensorConfig
+from mptf_ros.world.simulate import SimFrame
+from mptf_ros.world.town import WorldError
+from mptf_ros.world.trajectory import OdomDrift, drift_odometry
 
 __all__ = ["write_kitti", "write_rosbag", "read_sensor_yaml", "read_kitti_poses", "POINTS_TOPIC", "ODOM_TOPIC",
            "GT_TOPIC"]
@@ -69,7 +69,7 @@ def write_sensor_yaml(path: Path, cfg: SensorConfig) -> None:
 def read_sensor_yaml(path: str | Path) -> SensorConfig:
     """The ``SensorConfig`` of a session's ``sensor.yaml`` (the folder or the file):
     :func:`mptf_ros.sensor_config.read_sensor_yaml`, failing with a ``WorldError``."""
-    from mptf_ros.sensor_config import read_sensor_yaml as read
+    from mptf_ros.sensors.sensor_config import read_sensor_yaml as read
 
     try:
         return read(path)
@@ -120,7 +120,7 @@ _POINTFIELD_TYPES = {"f4": 7, "f8": 8, "u2": 4, "u4": 6}
 
 
 def _layout(cfg: SensorConfig) -> str:
-    from ..lidar_specs import LIDAR_SPECS
+    from mptf_ros.sensors.lidar_specs import LIDAR_SPECS
 
     if cfg.name == "nuscenes":
         return "nuscenes"
@@ -148,7 +148,7 @@ def _cloud_fields(cfg: SensorConfig, f: SimFrame) -> tuple[list[tuple[str, int, 
         # organized as ouster-ros publishes it: one row per beam (0 = top), one column per firing,
         # NaN where a beam had no return; `intensity` is the signal (photon counts, falling with
         # range), `reflectivity` the calibrated 0..255 value the scan carries
-        from .sensor import LidarModel
+        from mptf_ros.world.sensor import LidarModel
 
         model = LidarModel.preset(cfg.name)
         height, width = model.beams, model.azimuth_steps

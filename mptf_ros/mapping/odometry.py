@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from mptf_ros.pointcloud import POINTFIELD_DTYPES
 from mptf_ros.poses import stamp_ns
-from mptf_ros.projection import SensorConfig
+from mptf_ros.sensors.pointcloud import POINTFIELD_DTYPES
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 __all__ = ["LidarOdometry", "OdometryError", "point_times", "TIME_FIELDS"]
 

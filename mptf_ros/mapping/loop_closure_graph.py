@@ -13,14 +13,10 @@ from typing import Any
 
 import numpy as np
 
-from mptf_ros.pose_graph import PoseGraph, _check_pose
-from mptf_ros.poses import interpolate_pose
+from mptf_ros.mapping.pose_graph import PoseGraph, _check_pose
+from mptf_ros.poses import interpolate_pose, rotation_angle
 
 __all__ = ["LoopClosureGraph", "optimise_trajectory"]
-
-
-def _rotation_angle(R: np.ndarray) -> float:
-    return math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
 
 
 class LoopClosureGraph:
@@ -110,7 +106,7 @@ class LoopClosureGraph:
         if not self._kf_stamps:
             return True
         rel = np.linalg.inv(self._kf_odom[-1]) @ T
-        if np.linalg.norm(rel[:3, 3]) >= self.keyframe_distance or _rotation_angle(rel[:3, :3]) >= self.keyframe_angle:
+        if np.linalg.norm(rel[:3, 3]) >= self.keyframe_distance or rotation_angle(rel) >= self.keyframe_angle:
             return True
         return self.keyframe_interval > 0 and stamp - self._kf_stamps[-1] >= self.keyframe_interval
 
@@ -191,7 +187,7 @@ class LoopClosureGraph:
                 rel = np.linalg.inv(poses[i - 1]) @ poses[i]
                 if (
                     np.linalg.norm(rel[:3, 3]) > 10.0 * self.keyframe_distance
-                    or _rotation_angle(rel[:3, :3]) > self.keyframe_angle
+                    or rotation_angle(rel) > self.keyframe_angle
                 ):
                     continue  # a gap here; the keyframes may still cover it
                 return interpolate_pose(stamp, stamps[i - 1], poses[i - 1], stamps[i], poses[i])

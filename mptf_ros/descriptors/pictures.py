@@ -6,7 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mptf_ros.projection import SensorConfig, input_views
+from mptf_ros.descriptors.projection import input_views
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 CHANNELS = [
     ("RIV range / max_range", 0),

@@ -20,10 +20,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..projection import SensorConfig, input_views, rotate_z
-from .config import ModelConfig
-from .export import export_torchscript, load_model
-from .network import MPTFNet
+from mptf_ros.descriptors.projection import input_views, rotate_z
+from mptf_ros.model.config import ModelConfig
+from mptf_ros.model.export import export_torchscript, load_model
+from mptf_ros.model.network import MPTFNet
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 __all__ = [
     "PAPER_PARAMS",
@@ -61,7 +62,7 @@ def count_macs(model: MPTFNet, rows: int, width: int) -> int:
 
 
 def project(xyz: np.ndarray, intensity: np.ndarray, sensor: SensorConfig, bev: str = "ndt") -> tuple[np.ndarray, np.ndarray]:
-    """The network's two inputs for one cloud (``projection.input_views``, as the back end)."""
+    """The network's two inputs for one cloud (``projection.input_views``, as the descriptor)."""
     return input_views(xyz, intensity, sensor, bev=bev)
 
 
@@ -265,13 +266,12 @@ def _cuda_bench(
     models: dict[str, MPTFNet], riv: torch.Tensor, bev: torch.Tensor, sensor: SensorConfig, repeats: int,
     results: dict[str, Any], echo: Callable[[str], None], device: str = "cuda",
 ) -> None:
-    """Batch-1 forwards on the GPU: the TorchScript file as the back end's device pipeline runs it
+    """Batch-1 forwards on the GPU: the TorchScript file as the descriptor's device pipeline runs it
     (strict fp32, bf16 / fp16 autocast), with torch's default TF32 convolutions, and eager
     references; median and p95 ms, peak MB, and each descriptor's L2 distance from strict fp32.
     (``device`` cpu runs the same table on the CPU, for the tests.)"""
     from mptf_ros.bench.timing import cuda_sync, interleaved_ms, median_p95, peak_gpu_mb, reset_peak_gpu
-
-    from .device import PRECISION_TOLERANCE, precision_mode
+    from mptf_ros.descriptors.device import PRECISION_TOLERANCE, precision_mode
 
     dev = torch.device(device)
     name_of = torch.cuda.get_device_name(dev) if dev.type == "cuda" else "the CPU"
@@ -312,5 +312,5 @@ def _cuda_bench(
                 results["configs"][name]["latency"][key] = {"wall_ms": med, "p95_ms": p95, "peak_mb": peak, "l2_vs_fp32": l2}
                 echo(f"{name:8s} {case:26s} {med:8.2f} {p95:8.2f} {'-' if peak is None else f'{peak:.0f}':>8s} {l2:10.2e}")
             model.cpu()
-    echo(f"Target: paper config <= 4 ms (paper: 11.70 ms on an RTX 4090). bf16 / fp16 run in the back end only "
+    echo(f"Target: paper config <= 4 ms (paper: 11.70 ms on an RTX 4090). bf16 / fp16 run in the descriptor only "
          f"within L2 {PRECISION_TOLERANCE} of strict fp32.")

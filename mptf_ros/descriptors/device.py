@@ -1,11 +1,11 @@
-"""The per-keyframe device path of the ``mptf`` back end (the GPU path of the design card).
+"""The per-keyframe device path of the ``mptf`` descriptor (the GPU path of the design card).
 
 One cloud goes through one copy and one device: its points are written into a pinned host
 buffer and copied to the device once, both views and the azimuth signature are computed there
 by ``mptf_ros.projection_torch``, the TorchScript network runs on them, and only the descriptor
 and the signature come back to the host (for FAISS). Warm-up passes at start make the first real
 cloud as fast as the rest. Any CUDA error or out-of-memory becomes one :class:`DeviceError`,
-on which the back end falls back to the CPU.
+on which the descriptor falls back to the CPU.
 
 Precision: ``fp32`` by default, strict (no TF32 in cuDNN's convolutions). ``bf16`` or ``fp16``
 run the network under ``torch.autocast`` only when, at start, the descriptor of the warm-up
@@ -26,9 +26,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..pointcloud import Cloud
-from ..projection_torch import azimuth_signature_torch, input_views_torch
-from .export import LoadedModel
+from mptf_ros.descriptors.projection_torch import azimuth_signature_torch, input_views_torch
+from mptf_ros.model.export import LoadedModel
+from mptf_ros.sensors.pointcloud import Cloud
 
 __all__ = [
     "DeviceError",
@@ -45,7 +45,7 @@ log = logging.getLogger(__name__)
 
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 #: Largest L2 distance between the reduced-precision and the fp32 unit descriptor accepted for
-#: bf16 / fp16: about 1 % of the back end's default distance threshold (0.8), a fifth of the
+#: bf16 / fp16: about 1 % of the descriptor's default distance threshold (0.8), a fifth of the
 #: 0.06 spread of a query's 25 nearest places before whitening (models/README.md).
 PRECISION_TOLERANCE = 0.01
 #: Warm-up forwards at start: TorchScript's profiling executor specialises on the second call.
@@ -55,7 +55,7 @@ PINNED_POINTS = 1 << 17
 
 
 class DeviceError(RuntimeError):
-    """The device failed (CUDA error, out of memory): the back end falls back to the CPU."""
+    """The device failed (CUDA error, out of memory): the descriptor falls back to the CPU."""
 
 
 @dataclass
@@ -145,7 +145,7 @@ class PointUpload:
 class DevicePipeline:
     """Cloud -> device views -> TorchScript network -> host descriptor, on ``model.device``.
 
-    ``model`` is a ``LoadedModel`` already on the device; ``signature_width`` the back end's
+    ``model`` is a ``LoadedModel`` already on the device; ``signature_width`` the descriptor's
     yaw signature width; ``precision`` one of ``PRECISIONS``; ``tolerance`` the largest L2
     deviation from fp32 a reduced precision may show on the warm-up cloud.
     """
@@ -180,13 +180,13 @@ class DevicePipeline:
             for _ in range(max(1, passes)):
                 reduced = self.embed(self.project(cloud))[0]
         except DeviceError as err:  # the reduced precision itself failed: fp32 still works
-            log.warning("mptf back end: %s failed on the warm-up cloud (%s): running fp32", precision, err)
+            log.warning("mptf descriptor: %s failed on the warm-up cloud (%s): running fp32", precision, err)
             self.precision = "fp32"
             self.embed(self.project(cloud))  # a device broken by the failure shows here, as a DeviceError
             return
         self.precision_error = float(np.linalg.norm(reduced.astype(np.float64) - reference))
         if not self.precision_error <= tolerance:
-            log.warning("mptf back end: %s descriptor is %.4f from fp32 on the warm-up cloud (tolerance %g): "
+            log.warning("mptf descriptor: %s descriptor is %.4f from fp32 on the warm-up cloud (tolerance %g): "
                         "running fp32", precision, self.precision_error, tolerance)
             self.precision = "fp32"
 

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from mptf_ros.verification import VerificationError, VerificationResult, Verifier
+from mptf_ros.verification.verifier import VerificationError, VerificationResult, Verifier
 
 __all__ = ["VerifierProcess"]
 

@@ -16,7 +16,7 @@ from mptf_ros.config_files import render_yaml
 
 if TYPE_CHECKING:
     from mptf_ros.config import RecognizerConfig
-    from mptf_ros.slam import SlamResult, SlamSettings
+    from mptf_ros.mapping.slam import SlamResult, SlamSettings
 
 __all__ = ["write_results", "write_ply", "plot_trajectories", "voxelise"]
 

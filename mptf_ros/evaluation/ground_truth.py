@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mptf_ros.datasets.base import EvalSplit
-from mptf_ros.datasets.protocols import frame_ids, query_positives
+from mptf_ros.datasets.splits import frame_ids, query_positives
 
 __all__ = ["GroundTruth", "ground_truth", "allowed_database", "rank_database", "query_categories", "CATEGORIES"]
 

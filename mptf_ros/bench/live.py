@@ -22,11 +22,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from mptf_ros.config import RecognizerConfig, flatten
-from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.datasets.rosbag import BagClouds
+from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.replay import evaluate
 
 __all__ = ["run_live_bench"]
@@ -82,7 +80,7 @@ def run_live_bench(bag: str | Path, cfg: RecognizerConfig, rate: float = 1.0, ra
     node = rclpy.create_node("mptf_live_bench")
     lock = threading.Lock()
     got: dict[str, list] = {"cands": [], "diag": []}
-    node.create_subscription(Float64MultiArray, "/mptf/loop_candidates",
+    node.create_subscription(Float64MultiArray, cfg.candidates_topic,
                              lambda m: got["cands"].append((time.monotonic(), m)), OUTPUT_QOS)
     node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: got["diag"].append(m), OUTPUT_QOS)
     pub = node.create_publisher(PointCloud2, cfg.cloud_topic, qos_profile_sensor_data)
@@ -145,7 +143,7 @@ def run_live_bench(bag: str | Path, cfg: RecognizerConfig, rate: float = 1.0, ra
                   for c in candidates if round(c.query_stamp, 6) in index]
         evaluation = evaluate_localization({i: gt for i, (_, gt) in enumerate(clouds)}, keyframes,
                                            DescriptorDatabase.load(cfg.database_path), BagClouds(map_bag), graded,
-                                           radius, base_from_lidar=np.linalg.inv(pose_from_xyzrpy(cfg.lidar_to_base)))
+                                           radius, lidar_to_base=pose_from_xyzrpy(cfg.lidar_to_base))
     summary: dict[str, Any] = {
         "bag": str(bag), "rate": rate, "clouds_in_bag": len(clouds), "descriptor": cfg.descriptor,
         "received": int(state["received"]), "dropped": int(state["dropped"]),

@@ -35,38 +35,21 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from mptf_ros.cloud_store import CloudStoreError, KeyframeCloudStore
 from mptf_ros.config import VerificationConfig as _DEFAULTS
-from mptf_ros.projection import SensorConfig, azimuth_signature
-from mptf_ros.registration import (
-    REASONS,
+from mptf_ros.descriptors.signature import azimuth_signature, yaw_from_signatures
+from mptf_ros.sensors.sensor_config import SensorConfig
+from mptf_ros.verification.cloud_store import CloudStoreError, KeyframeCloudStore
+from mptf_ros.verification.registration import (
     PreparedCloud,
     Registrar,
     VerificationError,
     VerificationResult,
-    _wrap,
-    bev_shift,
-    translation_constraint,
-    yaw_matrix,
 )
 
 if TYPE_CHECKING:
     from mptf_ros.config import VerificationConfig as VerificationConfigT
 
-__all__ = [
-    "VerificationError",
-    "VerificationResult",
-    "PreparedCloud",
-    "Verifier",
-    "azimuth_signature",
-    "yaw_from_signatures",
-    "relative_yaw",
-    "refine",
-    "yaw_matrix",
-    "REASONS",
-    "bev_shift",
-    "translation_constraint",
-]
+__all__ = ["Verifier", "relative_yaw", "refine"]
 
 
 def _check_xyz(xyz: np.ndarray, name: str = "xyz") -> np.ndarray:
@@ -74,28 +57,6 @@ def _check_xyz(xyz: np.ndarray, name: str = "xyz") -> np.ndarray:
     if arr.ndim != 2 or arr.shape[1] < 3:
         raise ValueError(f"{name} must be an (N, 3) array of points, got shape {arr.shape}")
     return arr[:, :3]
-
-
-def yaw_from_signatures(sig_query: np.ndarray, sig_match: np.ndarray) -> float:
-    """Yaw (rad, in [-pi, pi)) taking the query scan onto the match scan, from two signatures.
-
-    The signatures are centred and circularly cross-correlated with an FFT; the best shift k
-    satisfies ``sig_match[u] ~= sig_query[u + k]``, i.e. the match is the query rotated by
-    ``+k * 2pi / W``. The peak is refined by a parabola through its neighbours.
-    """
-    q = np.asarray(sig_query, dtype=np.float64)
-    m = np.asarray(sig_match, dtype=np.float64)
-    if q.ndim != 1 or q.shape != m.shape or q.size < 3:
-        raise ValueError(f"signatures must be 1-D of the same length >= 3, got {q.shape} and {m.shape}")
-    w = q.size
-    q = q - q.mean()
-    m = m - m.mean()
-    corr = np.fft.irfft(np.conj(np.fft.rfft(m)) * np.fft.rfft(q), n=w)
-    k = int(np.argmax(corr))
-    left, mid, right = corr[(k - 1) % w], corr[k], corr[(k + 1) % w]
-    denom = left - 2.0 * mid + right
-    delta = 0.5 * (left - right) / denom if denom < 0 else 0.0
-    return _wrap((k + delta) * 2.0 * math.pi / w)
 
 
 def relative_yaw(
@@ -262,7 +223,7 @@ class Verifier(Registrar):
 
     def open_archive(self, map_path: str | Path) -> None:
         """Read clouds the store does not hold from a saved map's ``<map>.clouds/``."""
-        from mptf_ros.cloud_store import MapClouds
+        from mptf_ros.verification.cloud_store import MapClouds
 
         self.store.archive = MapClouds.open(map_path)
 

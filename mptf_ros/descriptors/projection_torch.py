@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from mptf_ros.projection import (
+from mptf_ros.descriptors.projection import (
     COLUMN_EDGE_F32,
     EN_IT_MAX,
     EN_IT_MIN,
@@ -39,8 +39,8 @@ from mptf_ros.projection import (
     PDS_REF,
     STD_BEV_Z_MAX,
     STD_BEV_Z_MIN,
-    SensorConfig,
 )
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 __all__ = [
     "azimuth_columns_torch",

@@ -37,12 +37,12 @@ from typing import Any
 import numpy as np
 
 from mptf_ros.config import RecognizerConfig
-from mptf_ros.loop_candidates import LoopCandidate
-from mptf_ros.pointcloud import Cloud
-from mptf_ros.pose_graph import PoseGraph
-from mptf_ros.poses import interpolate_pose, invert, pose_from_xyzrpy
 from mptf_ros.datasets.rosbag import BagClouds
-from mptf_ros.slam_files import voxelise, write_results
+from mptf_ros.loop_candidates import LoopCandidate
+from mptf_ros.mapping.pose_graph import PoseGraph
+from mptf_ros.mapping.slam_files import voxelise, write_results
+from mptf_ros.poses import interpolate_pose, invert, pose_from_xyzrpy, relative_in_lidar, rotation_angle
+from mptf_ros.sensors.pointcloud import Cloud
 
 __all__ = ["SlamSettings", "SlamResult", "SlamError", "slam", "trajectory_metrics"]
 
@@ -169,7 +169,7 @@ class KeyframeEdges:
             T = np.asarray(res.T_target_source)
             D = invert(guess) @ T
             if (not res.converged or np.linalg.norm(D[:3, 3]) > 0.5 + 0.05 * np.linalg.norm(guess[:3, 3])
-                    or _angle(D[:3, :3]) > math.radians(2.0)):
+                    or rotation_angle(D) > math.radians(2.0)):
                 self.rejected += 1
                 continue
             edges.append(Edge(key_j, key, T))
@@ -213,7 +213,7 @@ def _scans_with_times(source: BagClouds) -> Iterator[tuple[Cloud, np.ndarray | N
     """``(cloud, per-point times or None, ground-truth pose or None)`` of a bag, malformed clouds
     counted in ``source.bad`` and skipped (:meth:`BagClouds.messages` plus the per-point times
     that deskewing needs)."""
-    from mptf_ros.odometry import point_times
+    from mptf_ros.mapping.odometry import point_times
 
     for msg, cloud, _, gt in source.messages():
         try:
@@ -222,10 +222,6 @@ def _scans_with_times(source: BagClouds) -> Iterator[tuple[Cloud, np.ndarray | N
             source.count_malformed(err)
             continue
         yield cloud, times, gt
-
-
-def _angle(R: np.ndarray) -> float:
-    return math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
 
 
 def slam(
@@ -254,13 +250,12 @@ def slam(
     # every bag is checked (topics, odometry) before the model loads
     sources = [BagClouds(bag, topic, odom_topic or None, gt_topic, cfg.intensity_field or None,
                          cfg.odom_tolerance_s, cfg.lidar_to_base) for bag in bags]
-    from mptf_ros.backends import resolve_sensor
+    from mptf_ros.sensors.resolve import resolve_sensor
 
     cfg, detection = resolve_sensor(cfg, sources[0].first_messages())  # sensor: auto -> the preset found
     rec = PlaceRecognizer.from_config(cfg)
-    sensor = rec.backend.sensor
+    sensor = rec.descriptor.sensor
     lidar_to_base = pose_from_xyzrpy(cfg.lidar_to_base)
-    base_to_lidar = invert(lidar_to_base)
     sessions: list[Session] = []
     keyframes: dict[int, Keyframe] = {}
     candidates: list[LoopCandidate] = []
@@ -297,7 +292,7 @@ def slam(
         rec.close()
     if not keyframes:
         raise SlamError("no keyframe: no cloud with odometry and enough points in " + ", ".join(map(str, bags)))
-    loops = [Loop(c, int(c.query_id), int(c.match_id), base_to_lidar @ c.transform() @ lidar_to_base)
+    loops = [Loop(c, int(c.query_id), int(c.match_id), relative_in_lidar(c.transform(), lidar_to_base))
              for c in candidates if int(c.query_id) in keyframes and int(c.match_id) in keyframes]
     graph = _optimise(sessions, keyframes, loops, edges, settings)
     optimized = {k: graph.pose(k) for k in graph.keys}
@@ -320,7 +315,7 @@ def _session_stream(source: BagClouds, sensor: Any, settings: SlamSettings, sess
     if source.odom_topic:
         stream = source
     else:
-        from mptf_ros.odometry import LidarOdometry
+        from mptf_ros.mapping.odometry import LidarOdometry
 
         odometry = LidarOdometry.for_sensor(sensor, deskew=settings.deskew, max_threads=settings.odometry_threads)
 
@@ -392,7 +387,7 @@ def _session_offset(graph: PoseGraph, keyframes: dict[int, Keyframe], into: list
         n = 0
         for B in proposals:
             D = invert(A) @ B
-            n += float(np.linalg.norm(A[:3, 3] - B[:3, 3])) < 3.0 and _angle(D[:3, :3]) < math.radians(3.0)
+            n += float(np.linalg.norm(A[:3, 3] - B[:3, 3])) < 3.0 and rotation_angle(D) < math.radians(3.0)
         support.append(n)
     best = int(np.argmax(support))
     if support[best] < needed:
@@ -482,7 +477,7 @@ def _summary(result: SlamResult, cfg: RecognizerConfig, settings: SlamSettings, 
     kept = [lp for lp in loops if lp.kept]
     summary: dict[str, Any] = {
         "bags": [s.bag for s in result.sessions],
-        "descriptor": rec.backend.name,
+        "descriptor": rec.descriptor.name,
         "sessions": [
             {"bag": s.bag, "odometry": s.odometry_source, **s.counts, "placed": s.placed, **({"placement": s.placement} if s.placement else {})}
             for s in result.sessions

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from mptf_ros.config import VerificationConfig as _DEFAULTS
+from mptf_ros.poses import yaw_matrix, yaw_of
 
 __all__ = [
     "Registrar",
@@ -26,7 +27,6 @@ __all__ = [
     "bev_shift",
     "bev_shifts",
     "translation_constraint",
-    "yaw_matrix",
 ]
 
 #: Why a check ended the way it did (``VerificationResult.reason``).
@@ -56,20 +56,7 @@ class VerificationResult:
     @property
     def yaw(self) -> float:
         """Yaw (rad) of ``T``: the rotation about z that takes the query onto the match."""
-        return math.atan2(float(self.T[1, 0]), float(self.T[0, 0]))
-
-
-def _wrap(angle: float) -> float:
-    """``angle`` wrapped to [-pi, pi)."""
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def yaw_matrix(yaw: float) -> np.ndarray:
-    """4x4 homogeneous rotation by ``yaw`` radians about z."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    T = np.eye(4)
-    T[:2, :2] = [[c, -s], [s, c]]
-    return T
+        return yaw_of(self.T)
 
 
 # --------------------------------------------------------------------------- GICP

@@ -28,9 +28,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from mptf_ros.lidar_specs import LIDAR_SPECS
-from mptf_ros.pointcloud import POINTFIELD_DTYPES, Cloud
-from mptf_ros.projection import SENSOR_PRESETS, SensorConfig
+from mptf_ros.sensors.lidar_specs import LIDAR_SPECS
+from mptf_ros.sensors.pointcloud import POINTFIELD_DTYPES, Cloud
+from mptf_ros.sensors.sensor_config import SENSOR_PRESETS, SensorConfig
 
 __all__ = ["Detection", "CloudLayout", "RING_FIELDS", "ring_values", "detect_sensor", "detect_from_msgs",
            "check_model_fits", "preload"]
@@ -296,7 +296,7 @@ def detect_sensor(clouds: Cloud | Sequence[Cloud], rings: np.ndarray | Sequence[
 
 def detect_from_msgs(msgs: Sequence[Any], intensity_field: str | None = "intensity") -> Detection:
     """:func:`detect_sensor` on the first PointCloud2 messages of a stream (rclpy or rosbags)."""
-    from mptf_ros.pointcloud import cloud_from_msg
+    from mptf_ros.sensors.pointcloud import cloud_from_msg
 
     if not msgs:
         raise ValueError("sensor detection needs at least one PointCloud2 message")

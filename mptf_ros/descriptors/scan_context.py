@@ -17,13 +17,19 @@ match scan (``match ~= Rz(yaw) @ query``).
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from mptf_ros.projection import azimuth_columns
+from mptf_ros.descriptors.base import squared_l2, stack_pairs
+from mptf_ros.descriptors.projection import azimuth_columns
+from mptf_ros.sensors.pointcloud import Cloud
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 __all__ = [
+    "ScanContextDescriptor",
     "ScanContextConfig",
     "scan_context",
     "ring_key",
@@ -170,3 +176,80 @@ def shift_to_yaw(shift: int, num_sectors: int) -> float:
     """The yaw (rad, in [-pi, pi)) of a best shift: the match is the query rotated by it."""
     yaw = shift * 2.0 * math.pi / num_sectors
     return (yaw + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class ScanContextDescriptor:
+    """Scan Context (20 rings x 60 sectors, 80 m): ring key in FAISS, exact shift distance after."""
+
+    name = "scan_context"
+    model_sha256 = ""
+    #: the reference implementation's threshold range is 0.1-0.3; 0.2 as SC-LeGO-LOAM
+    default_distance_threshold = 0.2
+
+    def __init__(
+        self,
+        sensor: SensorConfig | None = None,
+        config: ScanContextConfig | None = None,
+        num_candidates: int = 10,
+    ) -> None:
+        self.sensor = sensor or SensorConfig.nuscenes()
+        self.config = config or ScanContextConfig(max_range=self.sensor.max_range)
+        if num_candidates < 1:
+            raise ValueError(f"num_candidates must be >= 1, got {num_candidates}")
+        self.num_candidates = int(num_candidates)
+        self.dim = self.config.num_rings
+
+    def project(self, cloud: Cloud) -> np.ndarray:
+        return scan_context(cloud.xyz, self.config)
+
+    def embed(self, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # The quantised grid is what the database keeps; the ring key comes from the same
+        # quantised values so a stored and a fresh descriptor agree exactly.
+        signature = quantize(inputs, self.config)
+        grid = dequantize(signature, self.config)
+        return ring_key(grid).astype(np.float32), signature
+
+    def describe(self, cloud: Cloud) -> tuple[np.ndarray, np.ndarray]:
+        return self.embed(self.project(cloud))
+
+    def search_k(self, top_k: int) -> int:
+        """Ring-key neighbours fetched from FAISS before the exact comparison."""
+        return max(int(top_k), self.num_candidates)
+
+    def describe_many(self, clouds: Iterable[Cloud]) -> tuple[np.ndarray, np.ndarray]:
+        """``(ring keys (N, rings), quantised grids (N, rings * sectors))`` of many clouds."""
+        return stack_pairs([self.describe(c) for c in clouds], self.dim)
+
+    def distances(self, query: tuple[np.ndarray, np.ndarray], database: tuple[np.ndarray, np.ndarray],
+                  allowed: np.ndarray | None = None, exhaustive: bool = False, fetch: int = 25) -> np.ndarray:
+        """``(Q, D)`` Scan Context distances as the node ranks them: the ``search_k(fetch)``
+        nearest ring keys among the ``allowed`` entries, then the exact best-shift distance on
+        the stored grids; the others inf. ``exhaustive``: the exact distance against every
+        allowed entry (the paper's protocol)."""
+        q_grid = np.stack([dequantize(s, self.config) for s in query[1]])
+        db_grid = np.stack([dequantize(s, self.config) for s in database[1]])
+        ok = np.ones((len(q_grid), len(db_grid)), dtype=bool) if allowed is None else np.asarray(allowed, dtype=bool)
+        if exhaustive:
+            d, _ = sc_distance_matrix(q_grid, db_grid)
+            return np.where(ok, d, np.inf)
+        keys = np.sqrt(np.maximum(squared_l2(query[0], database[0]), 0.0))
+        keys[~ok] = np.inf
+        n = min(self.search_k(fetch), len(db_grid))
+        out = np.full(keys.shape, np.inf)
+        for i in range(len(q_grid)):
+            cand = np.argpartition(keys[i], n - 1)[:n] if n < len(db_grid) else np.arange(len(db_grid))
+            cand = cand[np.isfinite(keys[i, cand])]
+            if len(cand):
+                out[i, cand] = sc_distance_matrix(q_grid[i:i + 1], db_grid[cand])[0][0]
+        return out
+
+    def rerank(self, vector: np.ndarray, signature: np.ndarray, matches: Sequence[Any]) -> list[tuple[Any, float, float]]:
+        query = dequantize(signature, self.config)
+        usable = [m for m in matches if m.signature is not None]
+        if not usable:
+            return []
+        grids = np.stack([dequantize(m.signature, self.config) for m in usable])
+        d, best = sc_distance_matrix(query[None], grids)  # one vectorised pass
+        out = [(m, float(d[0, i]), shift_to_yaw(int(best[0, i]), self.config.num_sectors)) for i, m in enumerate(usable)]
+        out.sort(key=lambda t: t[1])
+        return out

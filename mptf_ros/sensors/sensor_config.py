@@ -136,7 +136,7 @@ class SensorConfig:
         """The preset of a datasheet LiDAR of :data:`mptf_ros.lidar_specs.LIDAR_SPECS`: one row
         per beam, the field of view of its beams widened by half a beam spacing (each evenly
         spaced beam in the middle of its row), the presets' width and ranges."""
-        from mptf_ros.lidar_specs import LIDAR_SPECS
+        from mptf_ros.sensors.lidar_specs import LIDAR_SPECS
 
         spec = LIDAR_SPECS[name]
         fov_up, fov_down = spec.row_fov
