@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The one prepared GPU check (SPEC 13): the CUDA-marked tests, the precision of the device
+# The one prepared GPU check: the CUDA-marked tests, the precision of the device
 # pipeline and the GPU benchmarks (mptf bench preprocess / model / pipeline on CUDA), in under
 # 5 minutes, as one JSON file: $OUT/gpu_check.json when OUT is set, else gpu_check.json beside
 # this script. Exits 0 on a machine without CUDA (the JSON says "status": "no CUDA"), 1 when a

@@ -6,7 +6,7 @@ node declares one ROS parameter per field with the same name (``verification.icp
 nested section) and type; ``mptf replay`` reads the same YAML (plain, or the node's
 ``ros__parameters`` form) and writes the config it used next to its results.
 ``config/place_recognizer.yaml`` holds exactly these defaults (a test checks it), as
-``config/pose_graph.yaml`` holds :class:`PoseGraphConfig`'s; ``python -m mptf_ros.config``
+``config/pose_graph.yaml`` holds :class:`PoseGraphConfig`'s; ``python -m mptf_ros.config_files``
 writes both and the README's parameter tables. One set of rules checks both schemas.
 """
 
@@ -40,7 +40,7 @@ __all__ = [
 DESCRIPTORS = ("mptf", "scan_context")
 MODES = ("mapping", "localization")
 INDEXES = ("flat", "ivf", "hnsw")
-#: ``auto`` and the presets of ``projection.SENSOR_PRESETS`` (kept here as names: the schema
+#: ``auto`` and the presets of ``sensors.sensor_config.SENSOR_PRESETS`` (kept here as names: the schema
 #: imports nothing heavy; a test checks both lists agree).
 SENSORS = ("auto", "nuscenes", "kitti", "nclt", "vlp16", "vlp32c", "hdl32e", "hdl64e", "os0_32", "os0_64", "os0_128",
            "os1_32", "os1_64", "os1_128", "os2_32", "os2_64", "os2_128", "pandar_xt32", "pandar64")
@@ -48,14 +48,14 @@ OVERFLOW_POLICIES = ("drop", "publish_unverified")
 #: Loop kernels of the pose_graph node: ``pose_graph.ROBUST_KERNELS`` but ``gnc`` (batch only;
 #: names kept here: the schema imports nothing heavy; a test checks both lists agree).
 POSE_GRAPH_KERNELS = ("cauchy", "huber", "geman_mcclure", "tukey", "none")
-#: The loop candidates' topic (SPEC 6), published by the place_recognizer, read by pose_graph.
+#: The loop candidates' topic, published by the place_recognizer, read by pose_graph.
 CANDIDATES_TOPIC = "/mptf/loop_candidates"
 #: Parameters every rclpy node may be given besides its schema's.
 ROS_PARAMETERS = ("use_sim_time", "start_type_description_service")
 #: The first line of every README parameter table.
 TABLE_HEADER = "| parameter | type | default | accepted | meaning |"
 #: The README line just above the pose_graph node's parameter table.
-POSE_GRAPH_TABLE_MARK = "<!-- generated: pose_graph parameters (python -m mptf_ros.config) -->"
+POSE_GRAPH_TABLE_MARK = "<!-- generated: pose_graph parameters (python -m mptf_ros.config_files) -->"
 # Verification defaults chosen on the synthetic drives (README, "Verification").
 COARSE_ITERATIONS = 15
 COARSE_MIN_FITNESS = 0.5
@@ -472,10 +472,3 @@ def launch_overrides(defaults: Any, given: Any) -> dict[str, Any]:
         out[name] = value
     config_from_dict({**flatten(defaults), **out}, type(defaults))  # refused here with the schema's one line
     return out
-
-
-if __name__ == "__main__":  # python -m mptf_ros.config: the generated YAML files and README tables
-    from mptf_ros.config_files import write_generated_files
-
-    for written in write_generated_files():
-        print(f"wrote {written}")

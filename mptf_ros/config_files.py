@@ -1,7 +1,7 @@
 """The files generated from the config schema (:mod:`mptf_ros.config`): the parameter YAML
 of each node (``config/place_recognizer.yaml``, ``config/pose_graph.yaml``, also what
 ``mptf replay`` writes as ``config.yaml``) and the README's parameter tables. Regenerate with
-``python -m mptf_ros.config``; the tests compare them with the committed files."""
+``python -m mptf_ros.config_files``; the tests compare them with the committed files."""
 
 from __future__ import annotations
 
@@ -99,7 +99,7 @@ def write_generated_files(repo: Path | None = None) -> list[Path]:
     """Write what is generated from the schemas: ``config/place_recognizer.yaml``,
     ``config/pose_graph.yaml`` and the README's parameter tables (the place_recognizer's is the
     README's first; the pose_graph node's follows :data:`POSE_GRAPH_TABLE_MARK`).
-    ``python -m mptf_ros.config`` after changing a setting."""
+    ``python -m mptf_ros.config_files`` after changing a setting."""
     repo = repo or Path(__file__).resolve().parents[1]
     yaml_path = repo / "config" / "place_recognizer.yaml"
     yaml_path.write_text(render_yaml())
@@ -110,3 +110,8 @@ def write_generated_files(repo: Path | None = None) -> list[Path]:
     text = _replace_table(text, parameter_table(PoseGraphConfig), after=POSE_GRAPH_TABLE_MARK)
     readme.write_text(text)
     return [yaml_path, pose_graph_yaml, readme]
+
+
+if __name__ == "__main__":  # python -m mptf_ros.config_files: the generated YAML files and README tables
+    for written in write_generated_files():
+        print(f"wrote {written}")

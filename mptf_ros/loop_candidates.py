@@ -1,4 +1,4 @@
-"""Loop candidates and their ``std_msgs/Float64MultiArray`` layout on ``/mptf/loop_candidates`` (SPEC 6).
+"""Loop candidates and their ``std_msgs/Float64MultiArray`` layout on ``/mptf/loop_candidates``.
 
 One message per keyframe: ``layout.dim[0]`` = (``candidates``, k, 14k), ``layout.dim[1]`` =
 (the 14 labels joined by commas, 14, 14), ``data`` row major, one row per candidate, best

@@ -169,7 +169,7 @@ class PlaceRecognizer:
         """Build from a ``config.RecognizerConfig``: the descriptor, the database (loaded from
         ``database_path`` when that file exists; ``log(line)`` hears how the config changed a
         loaded map), the verifier and the gate. ``verifier_process``: GICP runs in a worker
-        process (:class:`~mptf_ros.verify_worker.VerifierProcess`), as the live node needs it,
+        process (:class:`~mptf_ros.verification.worker.VerifierProcess`), as the live node needs it,
         so verification never holds the describe thread's GIL."""
         from mptf_ros.database import open_database
         from mptf_ros.descriptors import make_descriptor

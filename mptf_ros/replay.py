@@ -4,7 +4,7 @@ Iterates the bag with :class:`~mptf_ros.datasets.rosbag.BagClouds` (the rosbag d
 reader's topic rule, poses and stamp matching: rosbag2 ``.mcap`` and ``.db3`` and ROS 1 bags
 through ``rosbags``, no ROS install), feeds the recognizer and writes a results folder:
 
-- ``candidates.csv``: the 14 fields of every candidate (SPEC 6), best first per keyframe;
+- ``candidates.csv``: the 14 fields of every candidate, best first per keyframe;
 - ``summary.json``: counters, timings and, when poses are known, precision and recall of the
   top-1 candidates against the ground truth (a true loop lies within ``radius`` metres);
 - ``trajectory.png``: the trajectory with the loop closures (green true, red false);

@@ -3,19 +3,15 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = REPO.parent / "shared" / "data"
+from mptf_ros.datasets.real_scans import REAL_SCANS, SHARED_DATA  # noqa: F401  (tests import SHARED_DATA from here)
 
-REAL_SCANS = {
-    "kitti": SHARED_DATA / "kitti00" / "velodyne" / "000000.bin",
-    "nuscenes": SHARED_DATA / "nuscenes" / "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin",
-    "nclt": SHARED_DATA / "nclt" / "velodyne_sync" / "1326652795280148.bin",
-}
+REPO = Path(__file__).resolve().parents[1]
 
 
 def real_scan_path(fmt: str) -> Path:
@@ -27,7 +23,7 @@ def real_scan_path(fmt: str) -> Path:
 
 
 def network_is_loopback_only() -> bool:
-    """True inside a network namespace whose only interface is loopback (SPEC 12)."""
+    """True inside a network namespace whose only interface is loopback."""
     # /proc/net follows the calling process's namespace (sysfs would need a remount).
     try:
         lines = Path("/proc/net/dev").read_text().splitlines()[2:]
@@ -79,3 +75,25 @@ def one_torch_thread() -> object:
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(old)
+
+
+def ate_rmse(estimate: Mapping[int, np.ndarray], truth: Mapping[int, np.ndarray], align: bool = False) -> float:
+    """Absolute trajectory error: RMSE of the translation difference over the shared keys.
+
+    ``align=False``: no alignment, both trajectories must share their frame (the graph fixes
+    the first pose). ``align=True``: after the rigid (rotation + translation, no scale) fit of
+    the estimate onto the truth (Kabsch/Umeyama), as ``evo_ape -a``.
+    """
+    keys = sorted(set(estimate) & set(truth))
+    if not keys:
+        raise ValueError("no shared keys between the estimate and the ground truth")
+    est = np.array([estimate[k][:3, 3] for k in keys], dtype=np.float64)
+    ref = np.array([truth[k][:3, 3] for k in keys], dtype=np.float64)
+    if align:
+        mu_e, mu_r = est.mean(axis=0), ref.mean(axis=0)
+        u, _, vt = np.linalg.svd((ref - mu_r).T @ (est - mu_e))
+        d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+        R = u @ d @ vt
+        est = (est - mu_e) @ R.T + mu_r
+    diff = est - ref
+    return float(np.sqrt(np.mean(np.sum(diff * diff, axis=1))))

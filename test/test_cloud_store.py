@@ -54,7 +54,7 @@ def test_folders_of_dead_processes_are_reclaimed_at_start(tmp_path: Path) -> Non
     # A process that spilled and was killed: its folder stays, its lock is released.
     code = (
         "import sys, os, numpy as np\n"
-        "from mptf_ros.cloud_store import KeyframeCloudStore\n"
+        "from mptf_ros.verification.cloud_store import KeyframeCloudStore\n"
         "s = KeyframeCloudStore(max_in_memory=0, max_on_disk=10, cache_root=sys.argv[1])\n"
         "s.add(1, np.zeros((5, 3), np.float32))\n"
         "print(s.folder, flush=True)\n"

@@ -80,13 +80,13 @@ def test_the_readme_parameter_table_is_the_schema() -> None:
     from mptf_ros.config_files import parameter_table
 
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    assert parameter_table() in readme, "README parameter table out of date: run python -m mptf_ros.config"
+    assert parameter_table() in readme, "README parameter table out of date: run python -m mptf_ros.config_files"
     assert POSE_GRAPH_TABLE_MARK + "\n" + parameter_table(PoseGraphConfig) in readme, \
-        "README pose_graph parameter table out of date: run python -m mptf_ros.config"
+        "README pose_graph parameter table out of date: run python -m mptf_ros.config_files"
 
 
 def test_the_committed_generated_files_are_what_the_schemas_generate(tmp_path) -> None:  # noqa: ANN001
-    """``python -m mptf_ros.config`` on a copy of the README and config/ changes nothing: both
+    """``python -m mptf_ros.config_files`` on a copy of the README and config/ changes nothing: both
     YAML files and both README tables are the schemas' (and neither table overwrites the other)."""
     import shutil
     from pathlib import Path
@@ -101,7 +101,7 @@ def test_the_committed_generated_files_are_what_the_schemas_generate(tmp_path) -
         "README.md", "config/place_recognizer.yaml", "config/pose_graph.yaml"}
     for path in written:
         rel = path.relative_to(tmp_path)
-        assert path.read_text() == (repo / rel).read_text(), f"{rel} out of date: run python -m mptf_ros.config"
+        assert path.read_text() == (repo / rel).read_text(), f"{rel} out of date: run python -m mptf_ros.config_files"
 
 
 # -- the pose_graph node's schema ---------------------------------------------------------

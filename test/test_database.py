@@ -1,4 +1,4 @@
-"""DescriptorDatabase (SPEC 5): adding entries, exclusion windows against a numpy oracle, query
+"""DescriptorDatabase: adding entries, exclusion windows against a numpy oracle, query
 limits, the deprecated names, and the database benchmark. The parts have their own files:
 test_database_exact.py, test_database_indexes.py, test_database_fileformat.py."""
 

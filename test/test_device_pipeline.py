@@ -1,4 +1,4 @@
-"""The mptf descriptor's device path (mptf_ros.model.device): torch views and the network on one
+"""The mptf descriptor's device path (mptf_ros.descriptors.device): torch views and the network on one
 device, reduced precision only within tolerance, and the fall-back to the CPU on a device
 failure. On the CPU the same pipeline runs with device_pipeline=True; CUDA-marked tests run it
 on the GPU and skip without one."""
@@ -78,7 +78,7 @@ def test_reduced_precision_only_within_tolerance(model_path, caplog):
     cloud = _clouds()[1]
     d16, d32 = loose.embed(loose.project(cloud))[0], fp32.embed(fp32.project(cloud))[0]
     assert np.linalg.norm(d16 - d32) > 0.0  # bf16 really ran (8 mantissa bits: far on this tiny net)
-    with caplog.at_level(logging.WARNING, logger="mptf_ros.model.device"):
+    with caplog.at_level(logging.WARNING, logger="mptf_ros.descriptors.device"):
         strict = DevicePipeline(model, 360, precision="bf16", tolerance=0.0)
     assert strict.precision == "fp32" and strict.precision_error > 0.0
     assert [r.levelname for r in caplog.records] == ["WARNING"] and "running fp32" in caplog.records[0].message
@@ -100,7 +100,7 @@ def test_a_failing_reduced_precision_runs_fp32_on_the_device(model_path, caplog,
 
     monkeypatch.setattr(device, "precision_mode", no_half_kernels)
     model = MptfDescriptor(model_path, device="cpu").model
-    with caplog.at_level(logging.WARNING, logger="mptf_ros.model.device"):
+    with caplog.at_level(logging.WARNING, logger="mptf_ros.descriptors.device"):
         pipeline = DevicePipeline(model, 360, precision="fp16")
     assert pipeline.precision == "fp32"
     (record,) = caplog.records

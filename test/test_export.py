@@ -1,4 +1,4 @@
-"""Model files (SPEC 4): TorchScript export that torch.jit.load alone runs, load_model for the
+"""Model files: TorchScript export that torch.jit.load alone runs, load_model for the
 node (sensor check, fp16 files, numpy in / numpy out), checkpoints and ``mptf export``."""
 
 from __future__ import annotations
@@ -175,7 +175,7 @@ def test_mptf_export_command(model: MPTFNet, tmp_path: Path) -> None:
 
 
 def test_two_argument_export_assumes_the_preset_of_the_row_count(tmp_path):
-    """SPEC 4 calls export_torchscript(model, path): a 32-row model is a nuScenes-preset model,
+    """The contract calls export_torchscript(model, path): a 32-row model is a nuScenes-preset model,
     a 64-row one a KITTI-preset model; other row counts need the sensor."""
     from mptf_ros.model import ModelConfig, MPTFNet, export_torchscript, load_model
 

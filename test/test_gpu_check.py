@@ -1,4 +1,4 @@
-"""bench/gpu_check.sh (SPEC 13) on this machine: without CUDA it writes one JSON that says so and
+"""bench/gpu_check.sh on this machine: without CUDA it writes one JSON that says so and
 exits 0; the CUDA-marked tests it runs are collected and skip here."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Loop candidate message layout (SPEC 6): encode/decode with plain objects and real std_msgs."""
+"""Loop candidate message layout: encode/decode with plain objects and real std_msgs."""
 
 from __future__ import annotations
 

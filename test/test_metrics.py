@@ -1,4 +1,4 @@
-"""Metric functions against hand-computed cases and a plain-loop oracle (SPEC 10)."""
+"""Metric functions against hand-computed cases and a plain-loop oracle."""
 
 from __future__ import annotations
 

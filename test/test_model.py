@@ -1,4 +1,4 @@
-"""MPTF-Net (SPEC 4): shapes, gradients, ablations, exact cyclic-shift invariance, and the
+"""MPTF-Net: shapes, gradients, ablations, exact cyclic-shift invariance, and the
 vectorised attention / NetVLAD / blur-pool checked against plain loop implementations."""
 
 from __future__ import annotations

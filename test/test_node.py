@@ -139,7 +139,7 @@ class Peer:
 
 
 def malformed_messages(cloud) -> list:  # noqa: ANN001
-    """One message of each malformed kind (SPEC 2) and one too-sparse cloud."""
+    """One message of each malformed kind and one too-sparse cloud."""
     from sensor_msgs.msg import PointField
 
     from mptf_ros.ros.conversions import cloud_to_msg

@@ -1,4 +1,4 @@
-"""KISS-ICP odometry (mptf_ros.odometry): per-point times of the driver layouts, deskewing of
+"""KISS-ICP odometry (mptf_ros.mapping.odometry): per-point times of the driver layouts, deskewing of
 raw synthetic sweeps, poses at the scan stamps."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import pytest
 from test_pointcloud import LAYOUTS, pack, random_points, rclpy_msg, rosbags_msg
 
 from mptf_ros.mapping.odometry import LidarOdometry, point_times
-from mptf_ros.mapping.pose_graph import ate_rmse
+from conftest import ate_rmse
 from mptf_ros.poses import interpolate_pose
 from mptf_ros.sensors.pointcloud import cloud_from_msg
 from mptf_ros.sensors.sensor_config import SensorConfig

@@ -15,7 +15,9 @@ import pytest
 
 from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.mapping.loop_closure_graph import LoopClosureGraph, optimise_trajectory
-from mptf_ros.mapping.pose_graph import PoseGraph, ate_rmse
+from conftest import ate_rmse
+
+from mptf_ros.mapping.pose_graph import PoseGraph
 from mptf_ros.poses import interpolate_pose, yaw_matrix
 
 # ---------------------------------------------------------------- the synthetic drive

@@ -1,4 +1,4 @@
-"""The ``pose_graph`` node with real rclpy in a loopback-only namespace (SPEC 12).
+"""The ``pose_graph`` node with real rclpy in a loopback-only namespace.
 
 The node runs as its own process (``.venv/bin/pose_graph``); this test publishes a drifting
 odometry stream and loop candidates (true ones and wrong ones), and checks the optimised
@@ -21,7 +21,7 @@ import pytest
 from test_pose_graph import _candidate, _drive
 
 from mptf_ros.loop_candidates import encode
-from mptf_ros.mapping.pose_graph import ate_rmse
+from conftest import ate_rmse
 from mptf_ros.poses import pose_from_xyzquat, quat_from_matrix
 
 pytestmark = pytest.mark.timeout(240)

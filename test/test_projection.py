@@ -30,7 +30,7 @@ def _near_edge(value: float) -> bool:
 
 
 def reference_views(xyz: np.ndarray, intensity: np.ndarray, cfg: SensorConfig):
-    """SPEC 3 written plainly, one point and one cell at a time, in float64.
+    """The projection formulas written plainly, one point and one cell at a time, in float64.
 
     Returns (riv, bev_raw, ambiguous_pixels, ambiguous_cells): the sets hold the pixels and
     cells that a point within float rounding of a bin edge could have fallen into.
@@ -150,7 +150,7 @@ def test_rotation_shifts_columns(fmt):
     for k in (1, 37, 500):
         rotated = rotate_z(cloud.xyz, k * 2 * math.pi / cfg.width)
         riv1, bev1 = input_views(rotated, cloud.intensity, cfg)
-        # SPEC 3: rotating by +theta moves columns by -theta W / 2pi.
+        # rotating by +theta moves columns by -theta W / 2pi.
         expected_riv = np.roll(riv0, -k, axis=2)
         expected_bev = np.roll(bev0, -k, axis=2)
         riv_same = np.isclose(riv1, expected_riv, rtol=1e-4, atol=1e-5).all(axis=0).mean()
@@ -170,7 +170,7 @@ def test_azimuth_convention():
 
 def test_azimuth_columns_equal_the_float64_formula_at_column_edges(rng):
     """The columns come from a float32 angle with a float64 redo near edges: they must equal
-    SPEC 3's formula in float64 everywhere, also for points placed on and around every edge
+    The column formula in float64 everywhere, also for points placed on and around every edge
     and for quantised coordinates (NCLT stores 5 mm steps)."""
     w = 1056
     k = rng.integers(0, w, 200_000)

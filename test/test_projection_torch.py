@@ -1,4 +1,4 @@
-"""The torch views against the numpy views (SPEC 3): same columns, rows and occupied cells,
+"""The torch views against the numpy views: same columns, rows and occupied cells,
 values within 1e-4 relative, on every real scan in ../shared/data and on random clouds.
 CUDA-marked cases run the same comparisons on the GPU and skip without one."""
 

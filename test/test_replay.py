@@ -155,7 +155,7 @@ def test_results_folder(drive, replayed) -> None:  # noqa: ANN001
     assert ev["poses_from"] == "ground_truth"
     assert ev["precision"] >= 0.9 and ev["recall"] >= 0.5 and ev["keyframes_with_revisit"] >= len(clouds) // 3
     assert (out / "trajectory.png").stat().st_size > 10_000
-    # SPEC 13: the preset actually used (the box world fits no sensor: Scan Context takes the
+    # the preset actually used (the box world fits no sensor: Scan Context takes the
     # nuScenes preset's ranges, and says so)
     assert summary["sensor"] == "nuscenes" and "could not be told" in summary["sensor_detection"]
     assert load_config(out / "config.yaml") == CFG.replace(sensor="nuscenes")

@@ -13,7 +13,9 @@ import pytest
 from typer.testing import CliRunner
 
 from mptf_ros.cli.main import app
-from mptf_ros.mapping.pose_graph import PoseGraph, ate_rmse
+from conftest import ate_rmse
+
+from mptf_ros.mapping.pose_graph import PoseGraph
 from mptf_ros.world import Town, simulate_drive, write_rosbag
 
 pytestmark = pytest.mark.timeout(300)
@@ -101,7 +103,7 @@ def test_mptf_slam_closes_loops_of_a_drifting_drive(town: Town, tmp_path: Path) 
     # the TUM files are evo's: the same APE from the files
     from evo.tools import file_interface
 
-    from mptf_ros.mapping.slam import trajectory_metrics
+    from mptf_ros.mapping.trajectory import trajectory_metrics
 
     ref = file_interface.read_tum_trajectory_file(str(out / "ground_truth.tum"))
     est = file_interface.read_tum_trajectory_file(str(out / "optimized.tum"))
@@ -151,7 +153,7 @@ def test_a_bag_without_clouds_fails_with_one_line(tmp_path: Path) -> None:
 
 
 def test_slam_and_odometry_do_not_import_rclpy() -> None:
-    code = ("import sys, mptf_ros.slam, mptf_ros.odometry, mptf_ros.cli.slam\n"
+    code = ("import sys, mptf_ros.mapping.slam, mptf_ros.mapping.odometry, mptf_ros.cli.slam\n"
             "sys.exit(1 if any(m == 'rclpy' or m.startswith('rclpy.') for m in sys.modules) else 0)\n")
     assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
 from pathlib import Path
 
@@ -15,11 +14,20 @@ from mptf_ros.descriptors.signature import azimuth_signature, yaw_from_signature
 from mptf_ros.poses import yaw_matrix
 from mptf_ros.sensors.pointcloud import load_scan
 from mptf_ros.sensors.sensor_config import SensorConfig
-from mptf_ros.verification.verifier import VerificationError, Verifier, refine, relative_yaw
+from mptf_ros.verification import VerificationError, Verifier, refine, relative_yaw
 
 KITTI = SHARED_DATA / "kitti00"
 PRESETS = {"kitti": SensorConfig.kitti(), "nuscenes": SensorConfig.nuscenes(), "nclt": SensorConfig.nclt()}
 
+
+
+def verify(verifier: Verifier, query: int | np.ndarray, match_id: int, yaw0: float = 0.0):  # noqa: ANN201
+    """Register ``query`` (a stored keyframe id or raw points) onto stored keyframe ``match_id``."""
+    if isinstance(query, (int, np.integer)):
+        prepared = verifier.prepared(int(query))
+    else:
+        prepared = verifier.prepare(verifier.downsample(query))
+    return verifier.check(prepared, match_id, yaw0)
 
 def _angle_error(a: float, b: float) -> float:
     return abs((a - b + math.pi) % (2 * math.pi) - math.pi)
@@ -109,8 +117,6 @@ def test_yaw_of_real_scans_rotated_by_arbitrary_angles(fmt: str) -> None:
 
 @pytest.mark.parametrize("fmt", ["kitti", "nuscenes", "nclt"])
 def test_scan_context_sector_shift_gives_yaw_within_one_sector(fmt: str) -> None:
-    if importlib.util.find_spec("mptf_ros.scan_context") is None:
-        pytest.skip("mptf_ros.scan_context is not in this checkout (written by another helper)")
     from mptf_ros.descriptors import scan_context as sc
 
     xyz = load_scan(real_scan_path(fmt), fmt).xyz
@@ -151,7 +157,7 @@ def test_refine_kitti_frames_0_and_5_against_ground_truth() -> None:
     wrong = load_scan(real_scan_path("nuscenes"), "nuscenes").xyz
     verifier = Verifier()
     verifier.add_cloud(0, wrong)
-    result = verifier.verify(query, 0, relative_yaw(query, wrong, SensorConfig.kitti()))
+    result = verify(verifier, query, 0, relative_yaw(query, wrong, SensorConfig.kitti()))
     assert not result.accepted and result.fitness < 0.5 * fitness
 
 
@@ -164,13 +170,13 @@ def test_translation_search_registers_a_pair_8_metres_apart() -> None:
     # short, the fitness test rejects it rather than accept a wrong pose.
     plain = Verifier()
     plain.add_cloud(15, match)
-    result = plain.verify(query, 15, yaw0)
+    result = verify(plain, query, 15, yaw0)
     if result.accepted:
         assert np.linalg.norm(result.T[:3, 3] - T_gt[:3, 3]) < 1.0
         assert _rotation_error_deg(result.T, T_gt) < 2.0
     searching = Verifier(search_radius=8.0)
     searching.add_cloud(15, match)
-    result = searching.verify(query, 15, yaw0)
+    result = verify(searching, query, 15, yaw0)
     assert result.accepted
     assert np.linalg.norm(result.T[:3, 3] - T_gt[:3, 3]) < 1.0
     assert _rotation_error_deg(result.T, T_gt) < 2.0
@@ -208,7 +214,7 @@ def test_verifier_spills_clouds_to_disk_beyond_its_cap(tmp_path: Path, rng: np.r
     for k, xyz in clouds.items():
         np.testing.assert_array_equal(verifier.cloud(k), verifier.downsample(xyz))
     assert verifier.in_memory == 2 and len(verifier) == 5
-    result = verifier.verify(0, 0, 0.0)  # a cloud against itself
+    result = verify(verifier, 0, 0, 0.0)  # a cloud against itself
     assert result.accepted and result.fitness == 1.0 and np.allclose(result.T, np.eye(4), atol=1e-6)
     with pytest.raises(VerificationError, match="keyframe 99"):
         verifier.cloud(99)
@@ -244,18 +250,18 @@ def test_a_sliding_registration_is_refused_by_its_hessian(rng: np.random.Generat
     query = _corridor(rng) - [7.0, 0.0, 0.0]  # another stretch of the same corridor: fits anywhere along x
     open_verifier = Verifier(min_range=0.0, min_constraint=0.0)
     open_verifier.add_cloud(0, match)
-    slid = open_verifier.verify(query, 0, 0.0)
+    slid = verify(open_verifier, query, 0, 0.0)
     assert slid.accepted and slid.fitness > 0.8  # fitness alone accepts it
     guarded = Verifier(min_range=0.0)
     guarded.add_cloud(0, match)
-    result = guarded.verify(query, 0, 0.0)
+    result = verify(guarded, query, 0, 0.0)
     assert not result.accepted and result.reason == "degenerate" and result.fitness > 0.8
     assert result.constraint < guarded.min_constraint
     # a box-shaped room pins every direction: accepted, with a large constraint
     end_wall = np.column_stack([np.full(3000, 12.0), rng.uniform(-4, 4, 3000), rng.uniform(0, 4, 3000)])
     room = np.vstack([match[match[:, 0] < 12.0], end_wall])
     guarded.add_cloud(1, room)
-    boxed = guarded.verify(room[rng.random(len(room)) < 0.8] + [0.3, 0.0, 0.0], 1, 0.0)
+    boxed = verify(guarded, room[rng.random(len(room)) < 0.8] + [0.3, 0.0, 0.0], 1, 0.0)
     assert boxed.accepted and boxed.constraint >= guarded.min_constraint, boxed
 
 
@@ -280,7 +286,7 @@ def test_a_wrong_candidate_is_rejected_early_and_cheaply() -> None:
     wrong = load_scan(real_scan_path("nuscenes"), "nuscenes").xyz
     verifier = Verifier()
     verifier.add_cloud(0, wrong)
-    result = verifier.verify(query, 0, 0.0)
+    result = verify(verifier, query, 0, 0.0)
     assert result.reason == "early_reject" and result.iterations <= verifier.coarse_iterations
 
 
@@ -336,7 +342,7 @@ def test_yaw_search_steps_are_fine_enough_for_a_scan_8_m_away_driven_the_other_w
     query, match, T_gt = _box_world_pair(5, [3.0, 8.0], half_turn=True)
     verifier = Verifier(yaw_search=True)
     verifier.add_cloud(0, match)
-    result = verifier.verify(query, 0, math.atan2(T_gt[1, 0], T_gt[0, 0]) + math.radians(75.0))
+    result = verify(verifier, query, 0, math.atan2(T_gt[1, 0], T_gt[0, 0]) + math.radians(75.0))
     assert result.accepted, result
     assert np.linalg.norm(result.T[:3, 3] - T_gt[:3, 3]) < 0.3 and _rotation_error_deg(result.T, T_gt) < 1.0
 
@@ -347,7 +353,7 @@ def test_start_hypotheses_register_the_other_lane_driving_the_other_way() -> Non
     for hypotheses in (False, True):
         verifier = Verifier(start_hypotheses=hypotheses)
         verifier.add_cloud(0, match)
-        result = verifier.verify(query, 0, yaw_off)
+        result = verify(verifier, query, 0, yaw_off)
         if hypotheses:
             assert result.accepted, result
             assert np.linalg.norm(result.T[:3, 3] - T_gt[:3, 3]) < 0.3
@@ -361,7 +367,7 @@ def test_a_registration_beyond_max_translation_is_not_the_same_place() -> None:
     for limit, accepted in ((0.0, True), (9.0, True), (4.0, False)):
         verifier = Verifier(max_translation=limit)
         verifier.add_cloud(0, match)
-        result = verifier.verify(query, 0, 0.0)
+        result = verify(verifier, query, 0, 0.0)
         assert result.accepted == accepted, (limit, result)
         assert abs(np.linalg.norm(result.T[:3, 3]) - 6.0) < 0.3  # registered right either way
         if not accepted:
@@ -376,7 +382,7 @@ def test_yaw_search_registers_a_signature_yaw_a_quarter_turn_off() -> None:
     for search in (False, True):
         verifier = Verifier(yaw_search=search)
         verifier.add_cloud(0, match)
-        result = verifier.verify(query, 0, yaw_off)
+        result = verify(verifier, query, 0, yaw_off)
         assert result.accepted == search, result
         if search:
             assert np.linalg.norm(result.T[:3, 3] - T_gt[:3, 3]) < 0.3

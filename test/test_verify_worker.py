@@ -1,4 +1,4 @@
-"""GICP verification in a worker process (mptf_ros.verify_worker): the same results as the
+"""GICP verification in a worker process (mptf_ros.verification.worker): the same results as the
 in-process Verifier, the recognizer's candidates unchanged, and a dead worker shows."""
 
 from __future__ import annotations

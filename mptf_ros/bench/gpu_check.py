@@ -1,4 +1,4 @@
-"""The prepared GPU check behind ``bench/gpu_check.sh`` (SPEC 13): every CUDA-marked test, the
+"""The prepared GPU check behind ``bench/gpu_check.sh``: every CUDA-marked test, the
 precision of the device pipeline, and the GPU benchmarks, in one JSON file.
 
 ``python -m mptf_ros.bench.gpu_check --out FILE`` writes FILE after every section (a run cut
@@ -27,7 +27,6 @@ from typing import Any
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
-SHARED_DATA = REPO.parent / "shared" / "data"
 CUDA_TEST_FILES = ("test/test_projection_torch.py", "test/test_device_pipeline.py")
 #: The issue's GPU targets (ms): projections of the nuScenes / KITTI scan, the paper network,
 #: the pipeline from a serialised PointCloud2 to candidates without GICP (median).
@@ -135,10 +134,11 @@ def run_cuda_tests(timeout_s: float) -> dict[str, Any]:
 def _clouds(n: int) -> list[Any]:
     """Generated street clouds, and the real scans when ../shared/data is here."""
     from mptf_ros.bench.preprocess import synthetic_cloud
+    from mptf_ros.datasets.real_scans import REAL_SCANS
     from mptf_ros.sensors.pointcloud import Cloud, load_scan
 
     clouds = [Cloud(*synthetic_cloud(34_688, seed=s)) for s in range(n)]
-    real = SHARED_DATA / "nuscenes" / "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin"
+    real = REAL_SCANS["nuscenes"]
     if real.exists():
         clouds.append(load_scan(real, "nuscenes"))
     return clouds
@@ -196,6 +196,7 @@ def _capture() -> tuple[list[str], Callable[[str], None]]:
 
 def run_preprocess(repeats: int, device: str = "cuda") -> dict[str, Any]:
     from mptf_ros.bench.preprocess import run_preprocess_bench
+    from mptf_ros.datasets.real_scans import SHARED_DATA
 
     lines, echo = _capture()
     rows = run_preprocess_bench(SHARED_DATA, repeats, echo=echo, device=device)

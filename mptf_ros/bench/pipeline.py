@@ -23,12 +23,12 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from mptf_ros.datasets.real_scans import REAL_SCANS, SHARED_DATA
 from mptf_ros.bench.preprocess import synthetic_cloud
 from mptf_ros.descriptors.projection import rotate_z
 from mptf_ros.sensors.pointcloud import cloud_from_msg, load_scan
 
-SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
-REAL_NUSCENES = SHARED_DATA / "nuscenes" / "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin"
+REAL_NUSCENES = REAL_SCANS["nuscenes"]
 #: Other real places: the wrong candidates of the verification timing.
 OTHER_PLACES = [(SHARED_DATA / "kitti00" / "velodyne" / f"{i:06d}.bin", "kitti") for i in (0, 5, 15)] + [
     (SHARED_DATA / "nclt" / "velodyne_sync" / "1326652795280148.bin", "nclt")]

@@ -1,4 +1,4 @@
-"""``mptf bench database``: query latency, recall against exact search and size per entry (SPEC 5).
+"""``mptf bench database``: query latency, recall against exact search and size per entry.
 
 Realistic vectors: base descriptors of synthetic scans (the shipped model, else an untrained
 small MPTF-Net, on scans of the procedural town), each replicated with perturbations of the

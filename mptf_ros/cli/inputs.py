@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from mptf_ros.datasets.real_scans import SHARED_DATA
+
 SCAN_FORMAT_HELP = "Scan file format: kitti | nuscenes | nclt."
 
 
@@ -34,7 +36,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     @bench.command("preprocess")
     def bench_preprocess(
         repeats: int = typer.Option(30, help="Timed runs per case (the median is reported)."),
-        data: Path = typer.Option(Path(__file__).resolve().parents[2].parent / "shared" / "data", help="Folder of the real scans."),
+        data: Path = typer.Option(SHARED_DATA, help="Folder of the real scans."),
         device: str = typer.Option("cpu", help="cpu: numpy and torch views on the CPU; cuda[:N]: the torch views on that GPU too."),
     ) -> None:
         """Median ms of range_image, ndt_bev and both (input_views) on one CPU thread: the numpy

@@ -6,7 +6,8 @@ from pathlib import Path
 
 import typer
 
-SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+from mptf_ros.datasets.real_scans import SHARED_DATA
+
 NUSCENES_SCAN = "nuscenes/n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin"
 
 

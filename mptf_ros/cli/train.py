@@ -1,4 +1,4 @@
-"""``mptf train`` and ``mptf evaluate`` (SPEC 10)."""
+"""``mptf train`` and ``mptf evaluate``."""
 
 from __future__ import annotations
 

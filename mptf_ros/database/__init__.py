@@ -1,4 +1,4 @@
-"""FAISS-backed database of place descriptors with exclusion windows and safe persistence (SPEC 5).
+"""FAISS-backed database of place descriptors with exclusion windows and safe persistence.
 
 ``DescriptorDatabase`` (contract: ``mptf_ros.database.DescriptorDatabase``) composes one part
 per module:

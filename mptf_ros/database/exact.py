@@ -28,7 +28,7 @@ import numpy as np
 from mptf_ros.database.indexes import faiss_module, selector, vectors_of
 from mptf_ros.database.store import Column
 
-__all__ = ["ExactQuery", "ExactSearch", "Stage", "BallPartition", "Int8Scan", "squared_distances"]
+__all__ = ["ExactQuery", "ExactSearch", "SearchStage", "BallPartition", "Int8Scan", "squared_distances"]
 
 
 @dataclass
@@ -56,7 +56,7 @@ class ExactQuery:
         from its own row lists never needs it)."""
         return self._selector[0]
 
-class Stage:
+class SearchStage:
     """A first stage of exact search: it answers a query with a proof or declines (None), and
     is skipped while it answers under a quarter of the recent queries."""
 
@@ -89,7 +89,7 @@ BALL_REFIT_UP_TO = 1 << 18
 BALL_FIRST = 2  # nearest clusters whose rows give the first bound
 
 
-class BallPartition(Stage):
+class BallPartition(SearchStage):
     """k-means clusters of a flat index's rows, each with a radius that bounds its rows.
 
     By the triangle inequality no row of cluster i is nearer to q than ``|q - c_i| - r_i``.
@@ -192,7 +192,7 @@ PRINCIPAL_AXES = 64
 PRINCIPAL_FIT_AT = 2048
 
 
-class Int8Scan(Stage):
+class Int8Scan(SearchStage):
     """int8 codes of a flat index's vectors, or of their projection onto a few principal axes,
     for exact search in stages.
 
@@ -308,7 +308,7 @@ class ExactSearch:
         self._fitted_at = 0
 
     @property
-    def stages(self) -> list[Stage]:
+    def stages(self) -> list[SearchStage]:
         """The stages in the order they are tried (those fitted so far)."""
         return [s for s in (self.ball, self.int8_axes, self.int8) if s is not None]
 

@@ -1,4 +1,4 @@
-"""The descriptor database file: layout, checks and the atomic write (SPEC 5).
+"""The descriptor database file: layout, checks and the atomic write.
 
 One file::
 

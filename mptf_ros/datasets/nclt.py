@@ -3,7 +3,7 @@ ground-truth poses, and the database-session / query-session protocol.
 
 Layout of one session (``ROOT/<date>/`` as the NCLT archives unpack, or the session folder
 itself): ``velodyne_sync/<utime>.bin`` (read with ``load_scan(path, "nclt")``, used as stored,
-SPEC 2) and the ground truth ``groundtruth_<date>.csv`` (no header; utime [us], x, y, z, roll,
+the scan formats) and the ground truth ``groundtruth_<date>.csv`` (no header; utime [us], x, y, z, roll,
 pitch, yaw [m, rad]), found in the session folder, in ``ROOT/`` or in ``ROOT/ground_truth/``.
 
 Frames we assume and the transform applied to the poses (the scans are never changed):
@@ -166,7 +166,7 @@ def nclt_protocol(
     query_spacing: float | None = None,
     drop_unmatched: bool = True,
 ) -> EvalSplit:
-    """Database session against a query session (:func:`~mptf_ros.datasets.protocols.session_split`):
+    """Database session against a query session (:func:`~mptf_ros.datasets.splits.session_split`):
     the database is the whole first session (or a greedy ``db_spacing`` subset), the queries
     the second session's frames (or a greedy ``query_spacing`` subset), without those farther
     than ``positive_radius`` from every database frame when ``drop_unmatched``."""

@@ -9,7 +9,7 @@ The protocol (LCPR's ``gen_index.py``), as plain functions over positions so tha
 without the dataset:
 
 - database: greedy over all frames of the location in that order, a frame joins when its
-  nearest database frame is farther than 1 m (:func:`~mptf_ros.datasets.protocols.greedy_spacing`);
+  nearest database frame is farther than 1 m (:func:`~mptf_ros.datasets.splits.greedy_spacing`);
 - Boston Seaport (``bs``): the other frames are queries, training queries when recorded less
   than 105 days after the location's first frame, else held out; a seeded 25 % of the held-out
   ones are validation queries, the rest test queries;

@@ -14,7 +14,7 @@ with the ROS 2 Jazzy type store.
   sensor mounting: x, y, z, roll, pitch, yaw or 4x4); odometry messages with a quaternion
   without a direction are refused and counted (``meta["refused_poses"]``), as the node does.
 - ``load(i)`` reads the i-th kept cloud lazily (one bag seek, decoded with
-  :func:`~mptf_ros.pointcloud.cloud_from_msg`); ``in_memory=True`` keeps the serialized clouds
+  :func:`~mptf_ros.sensors.pointcloud.cloud_from_msg`); ``in_memory=True`` keeps the serialized clouds
   in memory instead, for small bags read many times.
 
 :class:`BagClouds` streams the same bag in order for ``mptf replay``, ``mptf slam`` and the

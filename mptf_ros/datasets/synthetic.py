@@ -1,10 +1,10 @@
-"""The synthetic world as written by ``mptf simulate --format kitti`` (SPEC 9).
+"""The synthetic world as written by ``mptf simulate --format kitti``.
 
 Layout: ``ROOT/session_<k>/velodyne/NNNNNN.bin`` (float32 x, y, z, intensity in the preset's
 raw units), ``poses.txt`` (LiDAR poses in the town frame, 12 numbers a line), ``times.txt``,
 ``calib.txt`` (``Tr``) and ``sensor.yaml`` (the preset name and its fields).
 
-The protocol (SPEC 10): session 0 is the database, every other session is a query session; a
+The protocol: session 0 is the database, every other session is a query session; a
 top-1 is correct within 9 m; queries with no database frame within 9 m are left out.
 """
 
@@ -34,7 +34,7 @@ _SESSION_RE = re.compile(r"^session_(\d+)$")
 
 
 def read_sensor_yaml(path: Path) -> SensorConfig:
-    """:func:`mptf_ros.sensor_config.read_sensor_yaml`, failing with a ``DatasetError``."""
+    """:func:`mptf_ros.sensors.sensor_config.read_sensor_yaml`, failing with a ``DatasetError``."""
     try:
         return _read_sensor_yaml(path)
     except ValueError as err:
@@ -141,7 +141,7 @@ def read_synthetic(root: Path) -> list[Sequence]:
 def synthetic_splits(root: Path | list[Sequence], positive_radius: float = 9.0) -> list[EvalSplit]:
     """The synthetic protocol: one :class:`EvalSplit` per query session k >= 1, each against the
     whole of session 0; queries without a database frame within ``positive_radius`` are left
-    out (SPEC 10). A folder of towns (each with its session_<k>/ folders) gives the splits of
+    out. A folder of towns (each with its session_<k>/ folders) gives the splits of
     every town, so one run scores several held-out towns."""
     if not isinstance(root, list):
         towns = town_dirs(Path(root))

@@ -2,7 +2,7 @@
 
 One cloud goes through one copy and one device: its points are written into a pinned host
 buffer and copied to the device once, both views and the azimuth signature are computed there
-by ``mptf_ros.projection_torch``, the TorchScript network runs on them, and only the descriptor
+by ``mptf_ros.descriptors.projection_torch``, the TorchScript network runs on them, and only the descriptor
 and the signature come back to the host (for FAISS). Warm-up passes at start make the first real
 cloud as fast as the rest. Any CUDA error or out-of-memory becomes one :class:`DeviceError`,
 on which the descriptor falls back to the CPU.

@@ -28,9 +28,9 @@ __all__ = [
     "input_views",
 ]
 
-#: Covariance regularisation of the geometric NDT statistics (m^2), SPEC 3.
+#: Covariance regularisation of the geometric NDT statistics (m^2).
 EPS_P = 0.01
-#: Variance regularisation of the intensity statistics (intensity in [0, 1]), SPEC 3.
+#: Variance regularisation of the intensity statistics (intensity in [0, 1]).
 EPS_IT = 1e-4
 
 _TWO_PI_E = 2.0 * math.pi * math.e
@@ -49,7 +49,7 @@ def azimuth_columns(xyz: np.ndarray, width: int) -> np.ndarray:
 
 
 def _columns(x: np.ndarray, y: np.ndarray, width: int) -> np.ndarray:
-    """SPEC 3 columns of float32 coordinates, as the float64 formula gives them.
+    """The azimuth columns of float32 coordinates, as the float64 formula gives them.
 
     The angle is computed in float32 (vectorised; numpy's float64 atan2 is ~10x slower), which
     is off by at most ~3e-4 columns; the few points within 2e-3 columns of an edge are redone in

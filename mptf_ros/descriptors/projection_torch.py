@@ -1,4 +1,4 @@
-"""The input views of ``mptf_ros.projection`` in torch, for the GPU path (SPEC 3).
+"""The input views of ``mptf_ros.projection`` in torch, for the GPU path.
 
 The same formulas, conventions and float32/float64 choices as the numpy views, written with
 torch scatter reductions (``scatter_reduce_``, ``index_add_``, ``bincount``) over the pixels and
@@ -74,7 +74,7 @@ def _columns_f64(x: torch.Tensor, y: torch.Tensor, width: int) -> torch.Tensor:
 
 
 def azimuth_columns_torch(x: torch.Tensor, y: torch.Tensor, width: int, redo_all: bool | None = None) -> torch.Tensor:
-    """SPEC 3 column of every point (int64), equal to ``projection.azimuth_columns``.
+    """The azimuth column of every point (int64), equal to ``projection.azimuth_columns``.
 
     float32 angle; points within ``COLUMN_EDGE_F32`` columns of an edge get the float64
     formula. ``redo_all`` computes the float64 columns of every point and selects (no host

@@ -8,7 +8,7 @@ the shift; the best shift gives the yaw. The *ring key* (the mean of every ring,
 invariant) is the short vector used to find candidates in a FAISS index before that exact
 comparison.
 
-Conventions shared with the rest of the package (SPEC 3 and 6): sector ``j`` is
+Conventions shared with the rest of the package: sector ``j`` is
 ``projection.azimuth_columns(xyz, num_sectors)``, so rotating a scan by +theta moves its sectors
 by ``-theta * S / 2pi``; the yaw returned is the rotation that takes the query scan onto the
 match scan (``match ~= Rz(yaw) @ query``).
@@ -25,6 +25,7 @@ import numpy as np
 
 from mptf_ros.descriptors.base import squared_l2, stack_pairs
 from mptf_ros.descriptors.projection import azimuth_columns
+from mptf_ros.poses import wrap_angle
 from mptf_ros.sensors.pointcloud import Cloud
 from mptf_ros.sensors.sensor_config import SensorConfig
 
@@ -174,8 +175,7 @@ def sc_distance(sc_query: np.ndarray, sc_match: np.ndarray) -> tuple[float, int]
 
 def shift_to_yaw(shift: int, num_sectors: int) -> float:
     """The yaw (rad, in [-pi, pi)) of a best shift: the match is the query rotated by it."""
-    yaw = shift * 2.0 * math.pi / num_sectors
-    return (yaw + math.pi) % (2.0 * math.pi) - math.pi
+    return wrap_angle(shift * 2.0 * math.pi / num_sectors)
 
 
 class ScanContextDescriptor:

@@ -1,5 +1,5 @@
 """Place-recognition evaluation: metrics, protocol ground truth, the evaluation pipeline and
-its plots (SPEC 10)."""
+its plots."""
 
 from __future__ import annotations
 

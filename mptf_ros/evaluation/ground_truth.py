@@ -5,7 +5,7 @@ top-1 correct within 9 m), KITTI 00 (one drive against its own past: the databas
 is the frames more than ``causal_gap_frames`` older), synthetic (session 0 against the other
 sessions). This module turns a split into positives per query, retrieves the top K database
 frames from descriptor distances (honouring the causal gap) and labels queries with the
-categories of SPEC 10 where the poses allow it.
+query categories (same direction, opposite direction, lateral offset) where the poses allow it.
 """
 
 from __future__ import annotations
@@ -108,7 +108,7 @@ def rank_database(dist: np.ndarray, k: int, allowed: np.ndarray | None = None) -
 
 
 def query_categories(split: EvalSplit, gt: GroundTruth) -> list[str | None]:
-    """SPEC 10 category of each query against its nearest database frame (synthetic towns):
+    """The category (same direction, opposite direction, lateral offset) of each query against its nearest database frame (synthetic towns):
     ``same_direction``, ``opposite_direction`` or ``lateral_offset``; None without a match."""
     from mptf_ros.world import query_category
 

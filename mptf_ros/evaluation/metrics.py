@@ -1,4 +1,4 @@
-"""Place-recognition metrics (paper, SPEC 10): Recall@N, the top-1 precision-recall curve,
+"""Place-recognition metrics (paper): Recall@N, the top-1 precision-recall curve,
 max F1 and the area under the PR curve.
 
 Inputs are plain arrays so every protocol (nuScenes/LCPR, KITTI 00, NCLT, synthetic) and every
@@ -72,7 +72,7 @@ class PRCurve:
 def pr_curve(top1_dist: np.ndarray, top1_correct: np.ndarray, has_positive: np.ndarray) -> PRCurve:
     """Top-1 precision-recall curve: a query is accepted when its top-1 distance is <= the
     threshold; accepted with a correct top-1 is a TP, accepted otherwise an FP; a rejected query
-    that has a positive is an FN (SPEC 10, as OverlapTransformer evaluates).
+    that has a positive is an FN (as OverlapTransformer evaluates).
 
     The thresholds are every distinct top-1 distance, so the curve is exact. Precision where
     nothing is accepted is taken as 1 (the usual convention, it only affects the start).

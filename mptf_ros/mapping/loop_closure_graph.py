@@ -1,5 +1,5 @@
 """A stamped odometry stream and loop candidates in, an optimised keyframe trajectory out:
-:class:`LoopClosureGraph` drives a :class:`~mptf_ros.pose_graph.PoseGraph` for the
+:class:`LoopClosureGraph` drives a :class:`~mptf_ros.mapping.pose_graph.PoseGraph` for the
 ``pose_graph`` node and for offline replay (:func:`optimise_trajectory`)."""
 
 from __future__ import annotations

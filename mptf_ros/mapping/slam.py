@@ -2,7 +2,7 @@
 and the files a user opens (``mptf slam``).
 
 Per bag (a *session*): odometry from the bag's ``nav_msgs/Odometry`` topic when given, else
-KISS-ICP on the clouds (:class:`mptf_ros.odometry.LidarOdometry`, deskewed with per-point
+KISS-ICP on the clouds (:class:`mptf_ros.mapping.odometry.LidarOdometry`, deskewed with per-point
 times when the layout has them); every cloud goes through one :class:`PlaceRecognizer` (the
 node's core, with GICP verification) fed with the odometry poses, so keyframes come by
 travelled distance and candidates carry ``T_match_query``. The keyframes and the verified
@@ -17,7 +17,7 @@ for the session, and the offset that most loops agree on (``session_loops`` at l
 robust kernel take over. A session that no offset fits well enough stays out of the map, and
 the summary says so.
 
-Outputs (``mptf_ros.slam_files.write_results``): ``odometry.tum`` / ``optimized.tum`` (TUM ``stamp x y z qx qy qz
+Outputs (``mptf_ros.mapping.slam_files.write_results``): ``odometry.tum`` / ``optimized.tum`` (TUM ``stamp x y z qx qy qz
 qw``, every cloud's LiDAR pose; the optimised pose of a cloud is its odometry pose corrected
 like the keyframes around it), the same as ``*.kitti`` (3x4 row major), ``loops.csv``,
 ``map.ply`` (the keyframe clouds in the optimised frame, voxelised), ``trajectory.png`` and
@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -40,97 +40,13 @@ from mptf_ros.config import RecognizerConfig
 from mptf_ros.datasets.rosbag import BagClouds
 from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.mapping.pose_graph import PoseGraph
+from mptf_ros.mapping.slam_data import Edge, Loop, Session, SlamError, SlamKeyframe, SlamResult, SlamSettings
 from mptf_ros.mapping.slam_files import voxelise, write_results
-from mptf_ros.poses import interpolate_pose, invert, pose_from_xyzrpy, relative_in_lidar, rotation_angle
+from mptf_ros.mapping.trajectory import trajectory_metrics
+from mptf_ros.poses import invert, pose_from_xyzrpy, relative_in_lidar, rotation_angle
 from mptf_ros.sensors.pointcloud import Cloud
 
-__all__ = ["SlamSettings", "SlamResult", "SlamError", "slam", "trajectory_metrics"]
-
-
-class SlamError(ValueError):
-    """``mptf slam`` cannot run as asked (no verification, no usable cloud, ...)."""
-
-
-@dataclass(frozen=True)
-class SlamSettings:
-    """Settings of ``mptf slam`` beyond the recognizer's config (each a CLI option)."""
-
-    keyframe_distance: float = 2.0  # m between keyframes, when the recognizer config sets none
-    map_voxel: float = 0.4  # m, voxel of map.ply
-    robust: str = "cauchy"  # loop factor kernel (pose_graph.ROBUST_KERNELS)
-    robust_param: float = 1.0  # kernel width in sigmas
-    odometry_sigmas: tuple[float, float] = (0.1, 0.01)  # m, rad per keyframe step
-    loop_sigmas: tuple[float, float] = (0.2, 0.02)  # m, rad per loop
-    loops_per_query: int = 1  # verified candidates of one keyframe used as loops, best first
-    kept_residual_m: float = 1.0  # a loop whose residual after optimisation is under this is kept
-    session_loops: int = 3  # agreeing loops needed to place a further session
-    radius: float = 9.0  # m: a loop within this in the ground truth is true
-    deskew: bool = True  # KISS-ICP: deskew with per-point times
-    odometry_threads: int = 0  # KISS-ICP threads; 0: all cores
-    keyframe_edges: tuple[int, ...] = (1, 3, 6)  # GICP from each keyframe to these earlier ones; (): none
-    edge_sigmas: tuple[float, float] = (0.05, 0.002)  # m, rad of a keyframe GICP edge
-
-    def __post_init__(self) -> None:
-        if self.keyframe_distance <= 0 or self.map_voxel <= 0 or self.kept_residual_m <= 0 or self.radius <= 0:
-            raise SlamError("keyframe_distance, map_voxel, kept_residual_m and radius must be positive")
-        if self.loops_per_query < 1 or self.session_loops < 1 or self.odometry_threads < 0:
-            raise SlamError("loops_per_query and session_loops must be >= 1, odometry_threads >= 0")
-        if any(g < 1 for g in self.keyframe_edges) or len(self.edge_sigmas) != 2 or min(self.edge_sigmas) <= 0:
-            raise SlamError(f"keyframe_edges must be keyframe gaps >= 1 and edge_sigmas two positive numbers, "
-                            f"got {self.keyframe_edges}, {self.edge_sigmas}")
-
-
-@dataclass
-class Keyframe:
-    """One recognizer keyframe: its graph key, session, cloud index, odometry / ground-truth
-    LiDAR poses and its cloud (voxelised, LiDAR frame) for the map."""
-
-    key: int
-    session: int
-    index: int
-    stamp: float
-    odom: np.ndarray
-    gt: np.ndarray | None
-    cloud: np.ndarray
-
-
-@dataclass
-class Session:
-    """One bag: every cloud's stamp, odometry and ground-truth LiDAR pose, and counters."""
-
-    bag: str
-    odometry_source: str
-    stamps: list[float] = field(default_factory=list)
-    odom: list[np.ndarray] = field(default_factory=list)
-    gt: list[np.ndarray | None] = field(default_factory=list)
-    keyframes: list[int] = field(default_factory=list)  # keys
-    counts: dict[str, int] = field(default_factory=dict)
-    placed: bool = False
-    placement: dict[str, Any] = field(default_factory=dict)
-
-
-@dataclass
-class Loop:
-    """A loop factor of the graph and what became of it."""
-
-    candidate: LoopCandidate
-    key_query: int
-    key_match: int
-    T: np.ndarray  # T_match_query of the LiDAR frames (the candidate's is of the base frame)
-    residual_m: float = math.nan
-    residual_rad: float = math.nan
-    kept: bool = False
-    gt_distance_m: float = math.nan
-
-
-@dataclass
-class Edge:
-    """A GICP registration between two nearby keyframes of one session: ``T`` is ``key_to``'s
-    LiDAR pose in ``key_from``'s frame."""
-
-    key_from: int
-    key_to: int
-    T: np.ndarray
+__all__ = ["SlamSettings", "SlamResult", "SlamError", "slam"]
 
 
 class KeyframeEdges:
@@ -175,38 +91,6 @@ class KeyframeEdges:
             edges.append(Edge(key_j, key, T))
         self._window = (self._window + [(key, odom, pc, tree)])[-self.gaps[-1]:]
         return edges
-
-
-@dataclass
-class SlamResult:
-    sessions: list[Session]
-    keyframes: dict[int, Keyframe]
-    loops: list[Loop]
-    edges: list[Edge]
-    optimized: dict[int, np.ndarray]  # key -> optimised LiDAR pose (placed sessions only)
-    summary: dict[str, Any]
-    out_dir: Path | None = None
-
-    def optimized_trajectory(self, s: int) -> list[np.ndarray] | None:
-        """Every cloud's optimised pose in session ``s`` (None when the session is not placed):
-        its odometry pose corrected by the keyframe corrections around it, interpolated."""
-        sess = self.sessions[s]
-        if not sess.placed or not sess.keyframes:
-            return None
-        kfs = [self.keyframes[k] for k in sess.keyframes]
-        index = np.array([kf.index for kf in kfs])
-        corr = [self.optimized[kf.key] @ invert(kf.odom) for kf in kfs]
-        out = []
-        for i, (t, T) in enumerate(zip(sess.stamps, sess.odom)):
-            j = int(np.searchsorted(index, i, side="right")) - 1
-            if j < 0:
-                C = corr[0]
-            elif j == len(kfs) - 1 or index[j] == i:
-                C = corr[j]
-            else:
-                C = interpolate_pose(t, kfs[j].stamp, corr[j], kfs[j + 1].stamp, corr[j + 1])
-            out.append(C @ T)
-        return out
 
 
 def _scans_with_times(source: BagClouds) -> Iterator[tuple[Cloud, np.ndarray | None, np.ndarray | None]]:
@@ -257,7 +141,7 @@ def slam(
     sensor = rec.descriptor.sensor
     lidar_to_base = pose_from_xyzrpy(cfg.lidar_to_base)
     sessions: list[Session] = []
-    keyframes: dict[int, Keyframe] = {}
+    keyframes: dict[int, SlamKeyframe] = {}
     candidates: list[LoopCandidate] = []
     edges: list[Edge] = []
     local = KeyframeEdges(settings.keyframe_edges, settings.map_voxel)
@@ -281,7 +165,7 @@ def slam(
                     key = int(rec.last_keyframe_id)
                     r = np.linalg.norm(cloud.xyz, axis=1)
                     near = cloud.xyz[(r >= sensor.min_range) & (r < sensor.max_range)]
-                    keyframes[key] = Keyframe(key, s, index, cloud.stamp_s, pose, gt, voxelise(near, settings.map_voxel))
+                    keyframes[key] = SlamKeyframe(key, s, index, cloud.stamp_s, pose, gt, voxelise(near, settings.map_voxel))
                     edges += local.add(key, pose, keyframes[key].cloud)
                     sess.keyframes.append(key)
                     sess.counts["keyframes"] += 1
@@ -337,7 +221,7 @@ def _session_stream(source: BagClouds, sensor: Any, settings: SlamSettings, sess
     yield from stream
 
 
-def _optimise(sessions: list[Session], keyframes: dict[int, Keyframe], loops: list[Loop], edges: list[Edge],
+def _optimise(sessions: list[Session], keyframes: dict[int, SlamKeyframe], loops: list[Loop], edges: list[Edge],
               settings: SlamSettings) -> PoseGraph:
     """Batch pose graph: session 0, then every further session placed by its loops; odometry
     chains, keyframe GICP edges and robust loops."""
@@ -375,7 +259,7 @@ def _reversed(lp: Loop) -> Loop:
     return Loop(lp.candidate, lp.key_match, lp.key_query, invert(lp.T))
 
 
-def _session_offset(graph: PoseGraph, keyframes: dict[int, Keyframe], into: list[Loop],
+def _session_offset(graph: PoseGraph, keyframes: dict[int, SlamKeyframe], into: list[Loop],
                     needed: int) -> tuple[np.ndarray | None, int]:
     """The map-from-odometry offset of a session that most of its loops into placed keyframes
     agree on (within 3 m and 3 degrees), or None when fewer than ``needed`` agree."""
@@ -395,7 +279,7 @@ def _session_offset(graph: PoseGraph, keyframes: dict[int, Keyframe], into: list
     return proposals[best], int(support[best])
 
 
-def _grade_loops(graph: PoseGraph, keyframes: dict[int, Keyframe], loops: list[Loop], settings: SlamSettings) -> None:
+def _grade_loops(graph: PoseGraph, keyframes: dict[int, SlamKeyframe], loops: list[Loop], settings: SlamSettings) -> None:
     errors = {(f.key_query, f.key_match): (m, r) for f, m, r in graph.loop_errors()}
     for lp in loops:
         if (lp.key_query, lp.key_match) in errors:
@@ -407,35 +291,6 @@ def _grade_loops(graph: PoseGraph, keyframes: dict[int, Keyframe], loops: list[L
 
 
 # --------------------------------------------------------------------------- evaluation
-
-
-def trajectory_metrics(estimate: Sequence[np.ndarray], truth: Sequence[np.ndarray], rpe_delta_m: float = 10.0) -> dict[str, float]:
-    """evo APE (translation, after a rigid SE(3) Umeyama alignment, as ``evo_ape -a``) and RPE
-    (translation over ``rpe_delta_m`` metres of travel) of index-paired LiDAR poses."""
-    import copy
-
-    from evo.core import metrics
-    from evo.core.trajectory import PoseTrajectory3D
-
-    stamps = np.arange(len(truth), dtype=np.float64)
-    ref = PoseTrajectory3D(poses_se3=[np.asarray(T, dtype=np.float64) for T in truth], timestamps=stamps)
-    est = PoseTrajectory3D(poses_se3=[np.asarray(T, dtype=np.float64) for T in estimate], timestamps=stamps.copy())
-    aligned = copy.deepcopy(est)
-    aligned.align(ref, correct_scale=False)
-    ape = metrics.APE(metrics.PoseRelation.translation_part)
-    ape.process_data((ref, aligned))
-    out = {
-        "ape_rmse_m": float(ape.get_statistic(metrics.StatisticsType.rmse)),
-        "ape_median_m": float(ape.get_statistic(metrics.StatisticsType.median)),
-        "ape_max_m": float(ape.get_statistic(metrics.StatisticsType.max)),
-        "path_length_m": float(ref.path_length),
-    }
-    if ref.path_length > 2 * rpe_delta_m:
-        rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=rpe_delta_m, delta_unit=metrics.Unit.meters,
-                          all_pairs=False)
-        rpe.process_data((ref, est))
-        out[f"rpe_rmse_m_per_{rpe_delta_m:g}m"] = float(rpe.get_statistic(metrics.StatisticsType.rmse))
-    return out
 
 
 def _evaluation(result: SlamResult) -> dict[str, Any] | None:

@@ -1,4 +1,4 @@
-"""The files ``mptf slam`` writes (see :mod:`mptf_ros.slam`): trajectories (TUM and KITTI,
+"""The files ``mptf slam`` writes (see :mod:`mptf_ros.mapping.slam`): trajectories (TUM and KITTI,
 with evo's writers), ``loops.csv``, ``map.ply``, ``trajectory.png``, ``summary.json`` and the
 config it ran with."""
 
@@ -13,10 +13,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from mptf_ros.config_files import render_yaml
+from mptf_ros.mapping.trajectory import aligned_positions
 
 if TYPE_CHECKING:
     from mptf_ros.config import RecognizerConfig
-    from mptf_ros.mapping.slam import SlamResult, SlamSettings
+    from mptf_ros.mapping.slam_data import SlamResult, SlamSettings
 
 __all__ = ["write_results", "write_ply", "plot_trajectories", "voxelise"]
 
@@ -100,20 +101,6 @@ def _json_default(v: Any) -> Any:
     raise TypeError(f"{type(v).__name__} is not JSON serialisable")
 
 
-def _aligned_xy(poses: Sequence[np.ndarray], truth: Sequence[np.ndarray | None]) -> np.ndarray:
-    """Positions after the rigid fit onto the ground truth (evo's Umeyama, as APE), or as they
-    are without it."""
-    from evo.core.geometry import umeyama_alignment
-
-    xyz = np.array([T[:3, 3] for T in poses])
-    rows = [i for i, g in enumerate(truth) if g is not None]
-    if len(rows) < 3:
-        return xyz
-    ref = np.array([truth[i][:3, 3] for i in rows])  # type: ignore[index]
-    R, t, _ = umeyama_alignment(xyz[rows].T, ref.T, with_scale=False)
-    return xyz @ R.T + t
-
-
 def plot_trajectories(path: Path, result: SlamResult) -> Path:
     """Odometry, optimised trajectory and ground truth (x, y), with the loops: kept (green),
     overruled by the robust kernel (grey), kept but false in the ground truth (red)."""
@@ -132,14 +119,14 @@ def plot_trajectories(path: Path, result: SlamResult) -> Path:
             has_gt = True
             gt = np.array([g[:3, 3] for g in sess.gt if g is not None])
             ax.plot(gt[:, 0], gt[:, 1], "-", color="black", lw=2.2, alpha=0.35, label="ground truth" if s == 0 else None)
-        odo = _aligned_xy(sess.odom, sess.gt)
+        odo = aligned_positions(sess.odom, sess.gt)
         ax.plot(odo[:, 0], odo[:, 1], "-", color="tab:orange", lw=1.0, label=f"odometry{suffix}" + (" (aligned)" if has_gt else ""))
         traj = result.optimized_trajectory(s)
         if traj is not None:
             all_opt += traj
             all_opt_truth += sess.gt
     if all_opt:
-        opt = _aligned_xy(all_opt, all_opt_truth) if has_gt else np.array([T[:3, 3] for T in all_opt])
+        opt = aligned_positions(all_opt, all_opt_truth) if has_gt else np.array([T[:3, 3] for T in all_opt])
         ax.plot(opt[:, 0], opt[:, 1], "-", color="tab:blue", lw=1.2, label="optimised" + (" (aligned)" if has_gt else ""))
         # the loops on the optimised keyframes, in the plotted frame
         key_row: dict[int, int] = {}

@@ -1,4 +1,4 @@
-"""MPTF-Net (SPEC 4): configuration, network, checkpoints and TorchScript export.
+"""MPTF-Net: configuration, network, checkpoints and TorchScript export.
 
 ``torch`` is imported by the submodules; import this package only where the network is used.
 """

@@ -57,7 +57,7 @@ class ModelFileError(ValueError):
 
 @contextmanager
 def _quiet_jit() -> Iterator[None]:
-    """TorchScript is deprecated in recent torch, but it is the contract's file format (SPEC 4)
+    """TorchScript is deprecated in recent torch, but it is the contract's file format
     and what the node loads; keep its deprecation warnings out of users' logs."""
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", category=DeprecationWarning, message=r".*torch\.jit.*")
@@ -109,7 +109,7 @@ def export_torchscript(
 ) -> Path:
     """Script ``model`` and write it to ``path`` with its configs; fp32 unless ``half`` (fp16
     weights, cast back to fp32 by ``load_model``). ``sensor`` defaults to ``model.sensor``, else
-    to the preset with the model's row count (32: nuScenes, 64: KITTI), as SPEC 4's two-argument
+    to the preset with the model's row count (32: nuScenes, 64: KITTI), as the two-argument
     call expects."""
     net = _unwrap(model)
     cfg = net.config

@@ -47,7 +47,7 @@ def cloud_to_msg(xyz: np.ndarray, intensity: np.ndarray | None, stamp: int, fram
 
 
 def candidates_msg(cands: Sequence[LoopCandidate]) -> Float64MultiArray:
-    """The ``/mptf/loop_candidates`` message (SPEC 6 layout)."""
+    """The ``/mptf/loop_candidates`` message."""
     return encode(cands, Float64MultiArray(), dim_factory=MultiArrayDimension)
 
 

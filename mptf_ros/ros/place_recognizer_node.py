@@ -1,4 +1,4 @@
-"""The ``place_recognizer`` node: PointCloud2 in, loop candidates out (SPEC 7).
+"""The ``place_recognizer`` node: PointCloud2 in, loop candidates out.
 
 A thin rclpy shell around :class:`mptf_ros.live.LivePipeline`, which runs the same
 :class:`~mptf_ros.recognizer.PlaceRecognizer` that ``mptf replay`` drives: the subscription
@@ -48,7 +48,7 @@ from mptf_ros.verification import VerificationError
 
 __all__ = ["PlaceRecognizerNode", "main", "OUTPUT_QOS"]
 
-#: Outputs: reliable, keep-last 100 (SPEC 7).
+#: Outputs: reliable, keep-last 100.
 OUTPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
 #: Loops drawn in /mptf/loop_markers (the newest).
 MAX_MARKER_LOOPS = 5000

@@ -1,6 +1,6 @@
 """The ``pose_graph`` node: odometry + ``/mptf/loop_candidates`` in, an optimised path out.
 
-A thin rclpy shell around ``mptf_ros.loop_closure_graph.LoopClosureGraph`` (the same core that offline
+A thin rclpy shell around ``mptf_ros.mapping.loop_closure_graph.LoopClosureGraph`` (the same core that offline
 replay uses): odometry messages become keyframes by travelled distance, candidates are matched
 to keyframes by stamp and added as robust loop factors, iSAM2 optimises incrementally, and the
 keyframe trajectory is published as ``nav_msgs/Path`` with the loops as a

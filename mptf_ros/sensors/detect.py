@@ -5,7 +5,7 @@ Evidence, strongest first:
 1. the beam count: the ring (or channel) field's values, else the rows of an organized cloud
    (ouster-ros publishes one row per beam), else the peaks of the elevation histogram;
 2. the elevations: per ring the median elevation of its returns, or the histogram's peaks,
-   compared with each preset's beams (:mod:`mptf_ros.lidar_specs`), and the span of the
+   compared with each preset's beams (:mod:`mptf_ros.sensors.lidar_specs`), and the span of the
    returns against the preset's top and bottom beams; only returns beyond 2.5 m count (the
    nuScenes car's own roof returns lie within 1 m, and close returns carry the beam origins'
    offsets from the sensor origin);
@@ -13,7 +13,7 @@ Evidence, strongest first:
 
 Presets with the same beams (nuscenes and hdl32e, kitti and hdl64e) are told apart by the
 intensity range and the driver's field layout; otherwise the first of
-:data:`~mptf_ros.projection.SENSOR_PRESETS` wins. NCLT's HDL-32E, stored with its own axes,
+:data:`~mptf_ros.sensors.sensor_config.SENSOR_PRESETS` wins. NCLT's HDL-32E, stored with its own axes,
 has no beam table here: its returns' span (+4..-35 deg) identifies it.
 
 :func:`check_model_fits` refuses a model whose geometry (rows, field of view) does not fit the
@@ -89,7 +89,7 @@ class CloudLayout:
 
 
 def ring_values(msg: Any, intensity_field: str | None = "intensity") -> np.ndarray | None:
-    """The ring (channel) of every point :func:`~mptf_ros.pointcloud.cloud_from_msg` keeps, in
+    """The ring (channel) of every point :func:`~mptf_ros.sensors.pointcloud.cloud_from_msg` keeps, in
     its order (int64), or None when the message has no ring field. One structured view of
     ``data`` as the decoder builds it, and the decoder's finite mask (x, y, z and the
     intensity field when present)."""

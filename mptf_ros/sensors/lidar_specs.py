@@ -1,9 +1,9 @@
 """Datasheet facts of the spinning LiDARs the sensor presets model, with their sources.
 
-One home for the beam elevations: :class:`~mptf_ros.projection.SensorConfig` derives a
+One home for the beam elevations: :class:`~mptf_ros.sensors.sensor_config.SensorConfig` derives a
 preset's rows and field of view from them, the synthetic world's
 :class:`~mptf_ros.world.LidarModel` fires its beams at them, and
-:mod:`mptf_ros.sensor_detect` compares a cloud's elevation histogram with them. Elevations
+:mod:`mptf_ros.sensors.detect` compares a cloud's elevation histogram with them. Elevations
 are in degrees, top beam first. Ouster units are calibrated one by one; their presets take
 the span of a published unit of that model (Ouster's own metadata files) with uniform spacing
 (the "uniform" beam configuration), so another unit of the model may differ by a few tenths

@@ -54,7 +54,7 @@ class SensorConfig:
         """Velodyne HDL-32E as in NCLT (stored with the ground below), 10 Hz."""
         return cls(name="nclt", height=32, fov_up=4.0, fov_down=-35.0, intensity_max=255.0, scan_rate_hz=10.0)
 
-    # -- presets of the LiDARs robots carry (mptf_ros.lidar_specs: beams, sources) -----------
+    # -- presets of the LiDARs robots carry (mptf_ros.sensors.lidar_specs: beams, sources) -----------
     @classmethod
     def vlp16(cls) -> SensorConfig:
         """Velodyne VLP-16: 16 beams +15..-15 deg, 10 Hz, intensity 0..255."""
@@ -133,7 +133,7 @@ class SensorConfig:
 
     @classmethod
     def from_spec(cls, name: str) -> SensorConfig:
-        """The preset of a datasheet LiDAR of :data:`mptf_ros.lidar_specs.LIDAR_SPECS`: one row
+        """The preset of a datasheet LiDAR of :data:`mptf_ros.sensors.lidar_specs.LIDAR_SPECS`: one row
         per beam, the field of view of its beams widened by half a beam spacing (each evenly
         spaced beam in the middle of its row), the presets' width and ranges."""
         from mptf_ros.sensors.lidar_specs import LIDAR_SPECS
@@ -164,7 +164,7 @@ class SensorConfig:
 
 
 #: Every sensor preset, the dataset presets first (each is ``SensorConfig.<name>()`` and
-#: ``sensor: <name>``); the datasheet ones are described in :mod:`mptf_ros.lidar_specs`.
+#: ``sensor: <name>``); the datasheet ones are described in :mod:`mptf_ros.sensors.lidar_specs`.
 SENSOR_PRESETS: tuple[str, ...] = (
     "nuscenes", "kitti", "nclt",
     "vlp16", "vlp32c", "hdl32e", "hdl64e",

@@ -1,4 +1,4 @@
-"""Triplet margin loss with the paper's mining (SPEC 10).
+"""Triplet margin loss with the paper's mining.
 
 For each anchor: the hardest positive in descriptor space (the farthest of its sampled
 positives); among its negatives, those within the margin (``d_neg < d_pos + margin``) are kept

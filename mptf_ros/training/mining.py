@@ -1,6 +1,6 @@
 """Which frames are positives and negatives of each other, and how training batches are drawn.
 
-Paper rules (SPEC 10): positives within 9 m (nuScenes) or with an OverlapNet-style range-image
+Paper rules: positives within 9 m (nuScenes) or with an OverlapNet-style range-image
 overlap above 0.3 (KITTI / NCLT); negatives beyond 18 m or with overlap below that. Frames of
 different worlds (two synthetic towns, two datasets) are always negatives.
 

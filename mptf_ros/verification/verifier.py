@@ -21,7 +21,7 @@ size. A check runs coarse to fine: GICP on clouds of three times the voxel size 
 from further away, at a third of the cost), where a wrong candidate is rejected early when
 its fitness stays low, then a few fine iterations.
 
-Conventions (SPEC 3 and 6): the yaw is the rotation that takes the query scan onto the match
+Conventions: the yaw is the rotation that takes the query scan onto the match
 scan (``match ~= Rz(yaw) @ query`` for a pure rotation); ``T_match_query`` maps query points
 into the match frame. Rotating a cloud by +theta moves its columns by ``-theta * W / 2pi``.
 """
@@ -78,7 +78,7 @@ class Verifier(Registrar):
     ``add_cloud(id, xyz)`` downsamples, stores and prepares a keyframe and returns the
     prepared cloud, which is what a query is checked with; ``check(query, match_id, yaw0)``
     registers a prepared query onto a stored keyframe. The downsampled clouds live in a
-    :class:`~mptf_ros.cloud_store.KeyframeCloudStore` (``max_clouds_in_memory`` in memory,
+    :class:`~mptf_ros.verification.cloud_store.KeyframeCloudStore` (``max_clouds_in_memory`` in memory,
     up to ``max_clouds_on_disk`` spilled under ``cache_root``); the prepared ones in an LRU of
     at most ``prepared_cache_mb``.
 
@@ -103,7 +103,7 @@ class Verifier(Registrar):
         **registration: Any,
     ) -> None:
         """The cloud store's limits and the sensor's range; ``registration``: the settings of
-        :class:`~mptf_ros.registration.Registrar` (``inlier_distance``, ``min_fitness``, ...)."""
+        :class:`~mptf_ros.verification.registration.Registrar` (``inlier_distance``, ``min_fitness``, ...)."""
         super().__init__(**registration)
         if not (math.isfinite(prepared_cache_mb) and prepared_cache_mb >= 0):
             raise ValueError(f"need prepared_cache_mb >= 0, got {prepared_cache_mb}")
@@ -258,14 +258,6 @@ class Verifier(Registrar):
     def check(self, query: PreparedCloud, match_id: int, yaw0: float = 0.0) -> VerificationResult:
         """Register a prepared query onto stored keyframe ``match_id`` from ``Rz(yaw0)``."""
         return self._align(query, self.prepared(match_id), yaw0)
-
-    def verify(self, query: int | np.ndarray, match_id: int, yaw0: float = 0.0) -> VerificationResult:
-        """Register ``query`` (a stored keyframe id or raw points) onto keyframe ``match_id``."""
-        if isinstance(query, (int, np.integer)):
-            prepared = self.prepared(int(query))
-        else:
-            prepared = self.prepare(self.downsample(query))
-        return self.check(prepared, match_id, yaw0)
 
 
 def refine(

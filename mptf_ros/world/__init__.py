@@ -1,5 +1,5 @@
 """The synthetic LiDAR world: a procedural town, LiDAR models of the presets, drives with
-revisits, and writers for KITTI folders and rosbag2 bags (SPEC 9)."""
+revisits, and writers for KITTI folders and rosbag2 bags."""
 
 from __future__ import annotations
 

@@ -9,7 +9,7 @@ from the material's reflectivity, the incidence angle and the range, plus noise,
 preset's raw units (0..255 integers, or KITTI's reflectance 0..1 in steps of 0.01).
 The nuScenes car roof occludes the lowest beams as on the real vehicle (returns within 1 m).
 Besides the dataset cars (nuScenes, KITTI) every datasheet LiDAR of
-:mod:`mptf_ros.lidar_specs` can be simulated (``LidarModel.preset(name)``), roof-mounted on a
+:mod:`mptf_ros.sensors.lidar_specs` can be simulated (``LidarModel.preset(name)``), roof-mounted on a
 car without self-occlusion.
 """
 
@@ -101,7 +101,7 @@ class LidarModel:
 
     @classmethod
     def from_spec(cls, name: str) -> LidarModel:
-        """A datasheet LiDAR of :data:`mptf_ros.lidar_specs.LIDAR_SPECS` on a car roof: its beams,
+        """A datasheet LiDAR of :data:`mptf_ros.sensors.lidar_specs.LIDAR_SPECS` on a car roof: its beams,
         firings per revolution, rate and intensity units; weak returns fade with the square of
         range as on the dataset cars, scaled by the datasheet's range."""
         spec = LIDAR_SPECS[name]

@@ -27,39 +27,16 @@ from mptf_ros.world.mesh import MeshBuilder, grid
 from mptf_ros.world.town_cars import add_car, car_states, traffic_cars, traffic_mesh
 from mptf_ros.world.town_furniture import furnish_streets
 from mptf_ros.world.town_lots import fill_lots
-from mptf_ros.world.town_parts import CURB_HEIGHT, _Part, _Removable
+from mptf_ros.world.town_parts import CURB_HEIGHT, Road, _Part, _Removable
 
 __all__ = ["Town", "Scene", "Road", "WorldError"]
 
-LANES_PER_DIR = 2
 RASTER_RES = 0.1
 MARGIN = 45.0  # metres of town beyond the outer streets
 
 
 class WorldError(ValueError):
     """Invalid request to the synthetic world (bad seed, unknown sensor, too short drive...)."""
-
-
-@dataclass(frozen=True)
-class Road:
-    """One straight street: ``axis`` 'x' (runs north-south at x = ``coord``) or 'y'."""
-
-    axis: str
-    coord: float
-    lane_width: float
-    parking: bool
-    sidewalk: float
-    lanes: int = LANES_PER_DIR
-
-    @property
-    def half_carriage(self) -> float:
-        """Centre line to curb (lanes plus parking lane or gutter)."""
-        return self.lanes * self.lane_width + (2.2 if self.parking else 0.4)
-
-    @property
-    def half_corridor(self) -> float:
-        """Centre line to the back of the sidewalk."""
-        return self.half_carriage + self.sidewalk
 
 
 @dataclass

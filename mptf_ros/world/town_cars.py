@@ -4,15 +4,15 @@ and moving traffic along the streets, with their meshes."""
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from mptf_ros.world.materials import PAINTS, Mat
 from mptf_ros.world.mesh import _BOX_FACES, MeshBuilder, box
 
-if TYPE_CHECKING:  # town imports this module, so only for annotations
-    from mptf_ros.world.town import Town
+#: a :class:`mptf_ros.world.town.Town` (which imports this module)
+Town = Any
 
 __all__ = ["CarState", "car_states", "traffic_cars", "traffic_mesh", "add_car"]
 

@@ -4,16 +4,16 @@ fences and hedges along every street, placed by the town generator's random stre
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import Any
 
 import numpy as np
 
 from mptf_ros.world.materials import Kind, Mat
 from mptf_ros.world.mesh import MeshBuilder, box, ellipsoid, prism
-from mptf_ros.world.town_parts import CURB_HEIGHT, _Part, _Removable
+from mptf_ros.world.town_parts import CURB_HEIGHT, Road, _Part, _Removable
 
-if TYPE_CHECKING:  # the generator imports this module, so only for annotations
-    from mptf_ros.world.town import Road, _Generator
+#: the town generator (``mptf_ros.world.town._Generator``, which imports this module)
+_Generator = Any
 
 __all__ = ["furnish_streets", "tree", "fence"]
 

@@ -5,7 +5,7 @@ parking lots, placed by the town generator's random streams."""
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import Any
 
 import numpy as np
 
@@ -14,8 +14,8 @@ from mptf_ros.world.mesh import box, ellipsoid
 from mptf_ros.world.town_furniture import fence, tree
 from mptf_ros.world.town_parts import CURB_HEIGHT
 
-if TYPE_CHECKING:  # the generator imports this module, so only for annotations
-    from mptf_ros.world.town import _Generator
+#: the town generator (``mptf_ros.world.town._Generator``, which imports this module)
+_Generator = Any
 
 __all__ = ["fill_lots"]
 

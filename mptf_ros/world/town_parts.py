@@ -7,9 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CURB_HEIGHT", "_Part", "_Removable"]
+__all__ = ["CURB_HEIGHT", "LANES_PER_DIR", "Road", "_Part", "_Removable"]
 
 CURB_HEIGHT = 0.15
+LANES_PER_DIR = 2
 
 
 @dataclass
@@ -23,3 +24,25 @@ class _Part:
 class _Removable:
     part: _Part
     removed_from: int  # first session without it
+
+
+@dataclass(frozen=True)
+class Road:
+    """One straight street: ``axis`` 'x' (runs north-south at x = ``coord``) or 'y'."""
+
+    axis: str
+    coord: float
+    lane_width: float
+    parking: bool
+    sidewalk: float
+    lanes: int = LANES_PER_DIR
+
+    @property
+    def half_carriage(self) -> float:
+        """Centre line to curb (lanes plus parking lane or gutter)."""
+        return self.lanes * self.lane_width + (2.2 if self.parking else 0.4)
+
+    @property
+    def half_corridor(self) -> float:
+        """Centre line to the back of the sidewalk."""
+        return self.half_carriage + self.sidewalk

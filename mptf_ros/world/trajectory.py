@@ -17,7 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mptf_ros.world.town import LANES_PER_DIR, Town, WorldError
+from mptf_ros.world.town import Town, WorldError
+from mptf_ros.world.town_parts import LANES_PER_DIR
 
 __all__ = ["OdomDrift", "Path", "plan_route", "drive_poses", "drift_odometry", "revisit_pairs", "query_category",
            "ROUTES"]

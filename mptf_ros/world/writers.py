@@ -1,4 +1,4 @@
-"""Writers for simulated drives, in the layout of SPEC 9: KITTI odometry folders and rosbag2 (MCAP).
+"""Writers for simulated drives,: KITTI odometry folders and rosbag2 (MCAP).
 
 KITTI: ``velodyne/NNNNNN.bin`` (float32 x, y, z, intensity in the preset's raw units),
 ``poses.txt`` (LiDAR poses in the town frame, z up, 3x4 row major), ``times.txt`` (seconds
@@ -68,7 +68,7 @@ def write_sensor_yaml(path: Path, cfg: SensorConfig) -> None:
 
 def read_sensor_yaml(path: str | Path) -> SensorConfig:
     """The ``SensorConfig`` of a session's ``sensor.yaml`` (the folder or the file):
-    :func:`mptf_ros.sensor_config.read_sensor_yaml`, failing with a ``WorldError``."""
+    :func:`mptf_ros.sensors.sensor_config.read_sensor_yaml`, failing with a ``WorldError``."""
     from mptf_ros.sensors.sensor_config import read_sensor_yaml as read
 
     try:
