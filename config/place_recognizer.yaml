@@ -12,7 +12,7 @@
     lidar_to_base: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     # PointCloud2 field read as intensity (Ouster: reflectivity); empty: geometry only
     intensity_field: intensity
-    # sensor preset (see README, Sensor presets); auto: detected from the first clouds (rings, elevations, intensity range), and with mptf the shipped model that fits it
+    # sensor preset (docs/sensors.md); auto: detected from the first clouds (rings, elevations, intensity range), and with mptf the shipped model that fits it
     sensor: auto
     # clouds with fewer points within the sensor's range are skipped and counted, never inserted
     min_points: 1000
@@ -20,19 +20,19 @@
     min_extent: 5.0
     # a cloud covering fewer 1 m x 1 m cells seen from above is degenerate: skipped and counted, never inserted
     min_occupied_cells: 200
-    # back end: mptf (the TorchScript network) | scan_context (training free)
+    # mptf (the TorchScript network) | scan_context (training free)
     descriptor: mptf
-    # TorchScript model of the mptf back end; empty: the shipped model that fits the sensor (models/mptf_synthetic.pt: nuScenes, HDL-32E; mptf_synthetic_kitti.pt: KITTI, HDL-64E)
+    # TorchScript model of the mptf descriptor; empty: the shipped model that fits the sensor (models/mptf_synthetic.pt: nuScenes, HDL-32E; mptf_synthetic_kitti.pt: KITTI, HDL-64E)
     model_path: ""
-    # torch device of the mptf back end: auto (cuda when present, else cpu) | cpu | cuda
+    # torch device of the mptf descriptor: auto (cuda when present, else cpu) | cpu | cuda
     device: auto
-    # torch CPU threads of the mptf back end; 0: the cores, one fewer when verification.icp (the GICP worker's)
+    # torch CPU threads of the mptf descriptor; 0: the cores, one fewer when verification.icp (the GICP worker's)
     cpu_threads: 0
     # mapping: query, then insert | localization: query the loaded database only
     mode: mapping
     # candidates per keyframe at most, best first
     top_k: 5
-    # accept a match under this descriptor distance; negative: the back end's default
+    # accept a match under this descriptor distance; negative: the descriptor's default
     distance_threshold: -1.0
     # seconds; entries newer than this before the query are not matched
     exclude_recent_s: 30.0
@@ -48,6 +48,10 @@
     database_path: ""
     # also save the database every n keyframes (0: only on shutdown and service)
     save_every_n_keyframes: 100
+    # std_msgs/Float64MultiArray loop candidates (README, message layout); a relative name is resolved in the node's namespace (node only)
+    candidates_topic: /mptf/loop_candidates
+    # visualization_msgs/MarkerArray of the loop closures (with odom_topic and publish_markers) (node only)
+    markers_topic: /mptf/loop_markers
     # also publish lio_loop/loop_closure_detection: [query_stamp, match_stamp] (LIO-SAM) (node only)
     lio_sam_compat: false
     # publish /mptf/loop_markers (MarkerArray) when poses are known (node only)

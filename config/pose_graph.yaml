@@ -4,7 +4,7 @@
   ros__parameters:
     # nav_msgs/Odometry input (best-effort subscription: takes reliable and best-effort publishers)
     odom_topic: /odom
-    # std_msgs/Float64MultiArray loop candidates (SPEC 6 layout)
+    # std_msgs/Float64MultiArray loop candidates (README, message layout)
     candidates_topic: /mptf/loop_candidates
     # nav_msgs/Path of the optimised keyframes (transient local)
     path_topic: /mptf/optimized_path

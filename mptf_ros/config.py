@@ -52,11 +52,7 @@ POSE_GRAPH_KERNELS = ("cauchy", "huber", "geman_mcclure", "tukey", "none")
 CANDIDATES_TOPIC = "/mptf/loop_candidates"
 #: Parameters every rclpy node may be given besides its schema's.
 ROS_PARAMETERS = ("use_sim_time", "start_type_description_service")
-#: The first line of every README parameter table.
-TABLE_HEADER = "| parameter | type | default | accepted | meaning |"
-#: The README line just above the pose_graph node's parameter table.
-POSE_GRAPH_TABLE_MARK = "<!-- generated: pose_graph parameters (python -m mptf_ros.config_files) -->"
-# Verification defaults chosen on the synthetic drives (README, "Verification").
+# Verification defaults chosen on the synthetic drives (docs/verification-and-pose-graph.md).
 COARSE_ITERATIONS = 15
 COARSE_MIN_FITNESS = 0.5
 FINE_ITERATIONS = 10
@@ -147,7 +143,7 @@ class RecognizerConfig:
         "LiDAR pose = odometry pose * this; candidate poses are given in the base frame", check="pose6",
     )
     intensity_field: str = _f("intensity", "PointCloud2 field read as intensity (Ouster: reflectivity); empty: geometry only")
-    sensor: str = _f("auto", "sensor preset (see README, Sensor presets); auto: detected from the first clouds "
+    sensor: str = _f("auto", "sensor preset (docs/sensors.md); auto: detected from the first clouds "
                      "(rings, elevations, intensity range), and with mptf the shipped model that fits it",
                      choices=SENSORS)
     min_points: int = _f(1000, "clouds with fewer points within the sensor's range are skipped and counted, never inserted",
@@ -186,7 +182,7 @@ class RecognizerConfig:
     save_every_n_keyframes: int = _f(100, "also save the database every n keyframes (0: only on shutdown and service)",
                                      low=0, high=1_000_000_000)
     # -- outputs -------------------------------------------------------------------------
-    candidates_topic: str = _f(CANDIDATES_TOPIC, "std_msgs/Float64MultiArray loop candidates (README, Message layout); "
+    candidates_topic: str = _f(CANDIDATES_TOPIC, "std_msgs/Float64MultiArray loop candidates (README, message layout); "
                                "a relative name is resolved in the node's namespace", node_only=True, check="topic")
     markers_topic: str = _f("/mptf/loop_markers", "visualization_msgs/MarkerArray of the loop closures (with "
                             "odom_topic and publish_markers)", node_only=True, check="topic")
@@ -235,7 +231,7 @@ class PoseGraphConfig:
 
     odom_topic: str = _f("/odom", "nav_msgs/Odometry input (best-effort subscription: takes reliable and best-effort "
                          "publishers)", check="topic")
-    candidates_topic: str = _f(CANDIDATES_TOPIC, "std_msgs/Float64MultiArray loop candidates (README, Message layout)",
+    candidates_topic: str = _f(CANDIDATES_TOPIC, "std_msgs/Float64MultiArray loop candidates (README, message layout)",
                                check="topic")
     path_topic: str = _f("/mptf/optimized_path", "nav_msgs/Path of the optimised keyframes (transient local)",
                          check="topic")
@@ -271,13 +267,6 @@ class PoseGraphConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-
-#: The schemas, by what their YAML file is for (the first comment line of :func:`render_yaml`).
-_TITLES = {
-    RecognizerConfig: "the mptf_ros place_recognizer node and of `mptf replay --config`",
-    PoseGraphConfig: "the mptf_ros pose_graph node (`ros2 launch mptf_ros pose_graph.launch.py`)",
-}
 
 
 def _validate(section: Any, prefix: str = "") -> None:

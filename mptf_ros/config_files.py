@@ -9,16 +9,21 @@ from dataclasses import fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
-from mptf_ros.config import (
-    _TITLES,
-    POSE_GRAPH_TABLE_MARK,
-    TABLE_HEADER,
-    PoseGraphConfig,
-    RecognizerConfig,
-    _sections,
-)
+from mptf_ros.config import PoseGraphConfig, RecognizerConfig, _sections
 
-__all__ = ["parameter_table", "render_yaml", "write_generated_files"]
+__all__ = ["parameter_table", "render_yaml", "write_generated_files", "POSE_GRAPH_DOC", "POSE_GRAPH_TABLE_MARK"]
+
+#: The first line of every README parameter table.
+TABLE_HEADER = "| parameter | type | default | accepted | meaning |"
+#: The line just above the pose_graph node's parameter table.
+POSE_GRAPH_TABLE_MARK = "<!-- generated: pose_graph parameters (python -m mptf_ros.config_files) -->"
+#: The page that holds the pose_graph node's parameter table.
+POSE_GRAPH_DOC = "docs/verification-and-pose-graph.md"
+#: The schemas, by what their YAML file is for (the first comment line of :func:`render_yaml`).
+_TITLES = {
+    RecognizerConfig: "the mptf_ros place_recognizer node and of `mptf replay --config`",
+    PoseGraphConfig: "the mptf_ros pose_graph node (`ros2 launch mptf_ros pose_graph.launch.py`)",
+}
 
 
 def parameter_table(schema: type = RecognizerConfig) -> str:
@@ -97,8 +102,9 @@ def _replace_table(text: str, table: str, after: str | None = None) -> str:
 
 def write_generated_files(repo: Path | None = None) -> list[Path]:
     """Write what is generated from the schemas: ``config/place_recognizer.yaml``,
-    ``config/pose_graph.yaml`` and the README's parameter tables (the place_recognizer's is the
-    README's first; the pose_graph node's follows :data:`POSE_GRAPH_TABLE_MARK`).
+    ``config/pose_graph.yaml``, the place_recognizer's parameter table (the README's first
+    table) and the pose_graph node's (in :data:`POSE_GRAPH_DOC`, after
+    :data:`POSE_GRAPH_TABLE_MARK`).
     ``python -m mptf_ros.config_files`` after changing a setting."""
     repo = repo or Path(__file__).resolve().parents[1]
     yaml_path = repo / "config" / "place_recognizer.yaml"
@@ -106,10 +112,10 @@ def write_generated_files(repo: Path | None = None) -> list[Path]:
     pose_graph_yaml = repo / "config" / "pose_graph.yaml"
     pose_graph_yaml.write_text(render_yaml(PoseGraphConfig()))
     readme = repo / "README.md"
-    text = _replace_table(readme.read_text(), parameter_table())
-    text = _replace_table(text, parameter_table(PoseGraphConfig), after=POSE_GRAPH_TABLE_MARK)
-    readme.write_text(text)
-    return [yaml_path, pose_graph_yaml, readme]
+    readme.write_text(_replace_table(readme.read_text(), parameter_table()))
+    doc = repo / POSE_GRAPH_DOC
+    doc.write_text(_replace_table(doc.read_text(), parameter_table(PoseGraphConfig), after=POSE_GRAPH_TABLE_MARK))
+    return [yaml_path, pose_graph_yaml, readme, doc]
 
 
 if __name__ == "__main__":  # python -m mptf_ros.config_files: the generated YAML files and README tables

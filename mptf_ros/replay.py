@@ -124,8 +124,10 @@ def replay(
         raise ReplayError(str(err)) from err
     detection = None
     if recognizer is None:
+        from mptf_ros.descriptors import check_model_file
         from mptf_ros.sensors.resolve import resolve_sensor
 
+        check_model_file(cfg)
         cfg, detection = resolve_sensor(cfg, source.first_messages())  # sensor: auto -> the preset found
         if log is not None:
             log(detection)

@@ -76,13 +76,13 @@ def test_good_values_pass_and_keep_their_types() -> None:
 def test_the_readme_parameter_table_is_the_schema() -> None:
     from pathlib import Path
 
-    from mptf_ros.config import POSE_GRAPH_TABLE_MARK
-    from mptf_ros.config_files import parameter_table
+    from mptf_ros.config_files import POSE_GRAPH_DOC, POSE_GRAPH_TABLE_MARK, parameter_table
 
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    repo = Path(__file__).resolve().parents[1]
+    readme = (repo / "README.md").read_text()
     assert parameter_table() in readme, "README parameter table out of date: run python -m mptf_ros.config_files"
-    assert POSE_GRAPH_TABLE_MARK + "\n" + parameter_table(PoseGraphConfig) in readme, \
-        "README pose_graph parameter table out of date: run python -m mptf_ros.config_files"
+    assert POSE_GRAPH_TABLE_MARK + "\n" + parameter_table(PoseGraphConfig) in (repo / POSE_GRAPH_DOC).read_text(), \
+        f"{POSE_GRAPH_DOC} pose_graph parameter table out of date: run python -m mptf_ros.config_files"
 
 
 def test_the_committed_generated_files_are_what_the_schemas_generate(tmp_path) -> None:  # noqa: ANN001
@@ -91,14 +91,16 @@ def test_the_committed_generated_files_are_what_the_schemas_generate(tmp_path) -
     import shutil
     from pathlib import Path
 
-    from mptf_ros.config_files import write_generated_files
+    from mptf_ros.config_files import POSE_GRAPH_DOC, write_generated_files
 
     repo = Path(__file__).resolve().parents[1]
     shutil.copy(repo / "README.md", tmp_path / "README.md")
     (tmp_path / "config").mkdir()
+    (tmp_path / "docs").mkdir()
+    shutil.copy(repo / POSE_GRAPH_DOC, tmp_path / POSE_GRAPH_DOC)
     written = write_generated_files(tmp_path)
     assert {p.relative_to(tmp_path).as_posix() for p in written} == {
-        "README.md", "config/place_recognizer.yaml", "config/pose_graph.yaml"}
+        "README.md", "config/place_recognizer.yaml", "config/pose_graph.yaml", POSE_GRAPH_DOC}
     for path in written:
         rel = path.relative_to(tmp_path)
         assert path.read_text() == (repo / rel).read_text(), f"{rel} out of date: run python -m mptf_ros.config_files"

@@ -1,5 +1,5 @@
 """DescriptorDatabase: adding entries, exclusion windows against a numpy oracle, query
-limits, the deprecated names, and the database benchmark. The parts have their own files:
+limits, the descriptor name, and the database benchmark. The parts have their own files:
 test_database_exact.py, test_database_indexes.py, test_database_fileformat.py."""
 
 from __future__ import annotations
@@ -115,7 +115,7 @@ def test_localization_against_an_earlier_session(rng: np.random.Generator, tmp_p
 
 
 def test_realistic_vectors_have_the_requested_spread(rng: np.random.Generator) -> None:
-    from mptf_ros.cli.database import clustered_base, realistic_vectors
+    from mptf_ros.bench.database import clustered_base, realistic_vectors
 
     base = clustered_base(50, 64, seed=3)
     x = realistic_vectors(base, 500, spread=0.3, seed=4)
@@ -128,7 +128,7 @@ def test_realistic_vectors_have_the_requested_spread(rng: np.random.Generator) -
 
 
 def test_database_benchmark_runs_small() -> None:
-    from mptf_ros.cli.database import clustered_base, run_benchmark
+    from mptf_ros.bench.database import clustered_base, run_benchmark
 
     rows = run_benchmark([3000], ["flat", "hnsw"], clustered_base(300, 32), 0.3, queries=30, signature_len=360, log=lambda s: None)
     assert [r["index"] for r in rows] == ["flat", "hnsw"]
@@ -140,34 +140,19 @@ def test_database_benchmark_runs_small() -> None:
     assert rows[0]["disk_bytes"] == pytest.approx(rows[0]["mem_bytes"] - 44, rel=0.05)
 
 
-def test_deprecated_names_still_work_and_warn(rng: np.random.Generator, tmp_path: Path) -> None:
-    """``descriptor=`` (the descriptor's name) is now ``backend=`` and ``Match.index`` (a row)
-    ``Match.row``; the old spellings work for one release with a DeprecationWarning."""
-    import dataclasses
-
+def test_the_descriptor_name_is_kept_and_checked(rng: np.random.Generator, tmp_path: Path) -> None:
+    """One name, ``descriptor``, in the constructor, the attribute, the file and the load check."""
     from mptf_ros.database import DatabaseError, read_header
 
-    with pytest.warns(DeprecationWarning, match="descriptor= is deprecated: use backend="):
-        db = DescriptorDatabase(8, descriptor="scan_context")
-    assert db.backend_name == "scan_context"
-    assert DescriptorDatabase(8, "flat", 1.0, 0, "", "scan_context").backend_name == "scan_context"  # positional
-    with pytest.warns(DeprecationWarning), pytest.raises(TypeError, match="give backend= only"):
-        DescriptorDatabase(8, backend="mptf_v2", descriptor="scan_context")
-    with pytest.warns(DeprecationWarning, match="backend_name"):
-        assert db.descriptor_name == "scan_context"
+    db = DescriptorDatabase(8, descriptor="scan_context")
+    assert db.descriptor_name == "scan_context"
+    assert DescriptorDatabase(8, "flat", 1.0, 0, "", "scan_context").descriptor_name == "scan_context"  # positional
     x = unit(rng, 3, 8)
     db.add_batch(x, np.arange(3.0))
     path = tmp_path / "map.mptfdb"
     db.save(path)
-    assert read_header(path)["descriptor"] == "scan_context"  # the file's key is unchanged
-    with pytest.warns(DeprecationWarning, match="expected_descriptor= is deprecated"):
-        assert len(DescriptorDatabase.load(path, expected_descriptor="scan_context")) == 3
-    with pytest.warns(DeprecationWarning), pytest.raises(DatabaseError, match="expected 'mptf'"):
+    assert read_header(path)["descriptor"] == "scan_context"
+    assert len(DescriptorDatabase.load(path, expected_descriptor="scan_context")) == 3
+    with pytest.raises(DatabaseError, match="expected 'mptf'"):
         DescriptorDatabase.load(path, expected_descriptor="mptf")
-    match = db.query(x[1], 0.0, k=1, exclude=False)[0]
-    assert match.row == 1
-    with pytest.warns(DeprecationWarning, match="Match.index is deprecated: use Match.row"):
-        assert match.index == 1
-    with pytest.raises(AttributeError):
-        match.index = 2  # type: ignore[misc]
-    assert [f.name for f in dataclasses.fields(Match)][-1] == "row"
+    assert db.query(x[1], 0.0, k=1, exclude=False)[0].row == 1

@@ -113,9 +113,10 @@ def test_nothing_inside_imports_the_contract_shims() -> None:
 
 
 def test_the_core_imports_no_ros() -> None:
-    """Every module outside the ROS layer and what runs it (``ros``, the live bench, the CLI
-    that starts it) imports without rclpy: one subprocess imports them all."""
-    core = sorted(m for m in MODULES if not m.startswith(("mptf_ros.ros", "mptf_ros.bench.live", "mptf_ros.cli")))
+    """Every module but the rclpy nodes and the live bench that drives one imports without
+    ROS (the CLI imports those only inside the commands that need them): one subprocess
+    imports them all."""
+    core = sorted(m for m in MODULES if not m.startswith(("mptf_ros.ros", "mptf_ros.bench.live")))
     code = (
         "import importlib, sys\n"
         f"for name in {core!r}:\n"
@@ -138,7 +139,7 @@ def _definitions(pattern: str) -> list[str]:
     (r"np\.trace\(\w+(\[:3, :3\])?\) - 1", "mptf_ros/poses.py"),  # the rotation angle
     (r"% \(2(\.0)? \* (math|np)\.pi\) - (math|np)\.pi", "mptf_ros/poses.py"),  # angle wrapping
     (r"^def (yaw_matrix|wrap_angle|rotation_angle|relative_in_base|relative_in_lidar|invert)\(", "mptf_ros/poses.py"),
-    (r"\bumeyama_alignment\b|\.align\(ref", "mptf_ros/mapping/trajectory.py"),  # trajectory alignment
+    (r"\bumeyama_alignment\b|\.align\(ref", "mptf_ros/mapping/trajectory_error.py"),  # trajectory alignment
     (r"\"/mptf/loop_candidates\"", "mptf_ros/config.py"),  # the candidates topic: a parameter's default
     (r"\"shared\"\s*/\s*\"data\"", "mptf_ros/datasets/real_scans.py"),  # where ../shared/data lies
 ])
@@ -160,7 +161,7 @@ def test_module_file_names_are_unique_across_rooms() -> None:
     """Two files of one name in two rooms (two ``protocols.py``) make a newcomer guess. The
     command rooms (``cli``, ``bench``) name their files after what they run, and the contract
     paths re-export a module of the same name."""
-    allowed = {"__init__", "pointcloud", "projection", "pose_graph"}
+    allowed = {"__init__", "base", "config", "pointcloud", "projection", "pose_graph"}  # a room's interface and settings
     seen: dict[str, list[str]] = {}
     for name in MODULES:
         if name.startswith(("mptf_ros.cli.", "mptf_ros.bench.")):

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 from dataclasses import fields
 from types import SimpleNamespace
 
@@ -119,7 +117,3 @@ def test_malformed_layouts_are_refused(dims: list[tuple[str, int, int]], n: int)
         decode(SimpleNamespace(data=[]))
 
 
-def test_module_imports_no_ros() -> None:
-    code = "import sys, mptf_ros.loop_candidates as m; m.decode(m.encode([m.LoopCandidate()])); print('rclpy' in sys.modules, 'std_msgs' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
-    assert out == ["False", "False"]

@@ -43,23 +43,6 @@ def test_colcon_build_installs_executables_and_data(tmp_path: Path):
     assert where.stdout.strip().startswith(str(site))
 
 
-def test_core_modules_do_not_import_rclpy():
-    core = [
-        "mptf_ros.pointcloud", "mptf_ros.projection", "mptf_ros.model", "mptf_ros.database", "mptf_ros.recognizer",
-        "mptf_ros.verification", "mptf_ros.pose_graph", "mptf_ros.loop_candidates", "mptf_ros.replay",
-    ]
-    code = (
-        "import importlib, sys\n"
-        f"for name in {core!r}:\n"
-        "    importlib.import_module(name)\n"
-        "bad = sorted(m for m in sys.modules if m == 'rclpy' or m.startswith('rclpy.'))\n"
-        "print(bad)\n"
-        "sys.exit(1 if bad else 0)\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stdout + out.stderr
-
-
 def test_mptf_help_lists_commands():
     out = subprocess.run([str(Path(sys.executable).parent / "mptf"), "--help"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr

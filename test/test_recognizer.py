@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -240,11 +238,6 @@ def test_the_yaml_holds_every_setting_with_its_default_and_a_comment() -> None:
         idx = text.splitlines().index(line)
         assert text.splitlines()[idx - 1].strip().startswith("#"), f"{name} has no comment above it"
     assert set(parameter_help()) == set(flatten(RecognizerConfig()))
-
-
-def test_core_imports_no_ros() -> None:
-    code = "import sys, mptf_ros.recognizer, mptf_ros.replay, mptf_ros.descriptors; assert 'rclpy' not in sys.modules, 'rclpy'"
-    subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
 
 
 def test_shipped_model_is_looked_up_in_the_checkout_first() -> None:

@@ -232,7 +232,7 @@ def test_demo_on_the_synthetic_world_matches_a_direct_feed(tmp_path: Path) -> No
 def test_replay_writes_the_optimised_trajectory(tmp_path: Path) -> None:
     """Drifting odometry (a yaw-rate bias) plus GICP-verified loops: the pose graph written by
     the replay lies closer to the ground truth than the odometry does."""
-    from mptf_ros.mapping.pose_graph import ate_rmse
+    from conftest import ate_rmse
     from mptf_ros.poses import pose_from_xyzrpy
 
     clouds, poses = drive_clouds(laps=2)

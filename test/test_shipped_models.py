@@ -10,7 +10,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from mptf_ros import config as config_module  # noqa: E402
+from mptf_ros.model import shipped as shipped_module  # noqa: E402
 from mptf_ros.config import RecognizerConfig  # noqa: E402
 from mptf_ros.model import ModelConfig, MPTFNet, export_torchscript, load_model  # noqa: E402
 from mptf_ros.sensors.sensor_config import SensorConfig  # noqa: E402
@@ -30,14 +30,14 @@ def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_the_model_that_fits_the_sensor_is_picked(tiny_models: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from mptf_ros.model.shipped import shipped_model_for
 
-    monkeypatch.setattr(config_module, "_model_folders", lambda: [tiny_models])
+    monkeypatch.setattr(shipped_module, "_model_folders", lambda: [tiny_models])
     assert shipped_model_for(None).name == "mptf_synthetic.pt"
     for preset, name in (("nuscenes", "mptf_synthetic.pt"), ("hdl32e", "mptf_synthetic.pt"),
                          ("kitti", "mptf_synthetic_kitti.pt"), ("hdl64e", "mptf_synthetic_kitti.pt")):
         assert shipped_model_for(SensorConfig.preset(preset)).name == name, preset
-    from mptf_ros.descriptors.base import DescriptorError
+    from mptf_ros.model.export import ModelFileError
 
-    with pytest.raises(DescriptorError, match="no shipped model fits sensor vlp16"):
+    with pytest.raises(ModelFileError, match="no shipped model fits sensor vlp16"):
         shipped_model_for(SensorConfig.preset("vlp16"))
 
 
@@ -46,7 +46,7 @@ def test_replay_of_a_kitti_preset_bag_without_a_sensor_runs_the_kitti_model(
     from mptf_ros.replay import replay
     from mptf_ros.world import Town, simulate_drive, write_rosbag
 
-    monkeypatch.setattr(config_module, "_model_folders", lambda: [tiny_models])
+    monkeypatch.setattr(shipped_module, "_model_folders", lambda: [tiny_models])
     frames = simulate_drive(Town.generate(11), "kitti", frames=3, stride=5, traffic=False)
     bag = write_rosbag(tmp_path / "bag", frames, "kitti")
     cfg = RecognizerConfig(verification={"icp": False}, device="cpu")

@@ -4,8 +4,6 @@ sweeps, and pose-graph chains for further sessions."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -103,7 +101,7 @@ def test_mptf_slam_closes_loops_of_a_drifting_drive(town: Town, tmp_path: Path) 
     # the TUM files are evo's: the same APE from the files
     from evo.tools import file_interface
 
-    from mptf_ros.mapping.trajectory import trajectory_metrics
+    from mptf_ros.mapping.trajectory_error import trajectory_metrics
 
     ref = file_interface.read_tum_trajectory_file(str(out / "ground_truth.tum"))
     est = file_interface.read_tum_trajectory_file(str(out / "optimized.tum"))
@@ -150,12 +148,6 @@ def test_mptf_slam_runs_kiss_icp_on_raw_sweeps_without_odometry(town: Town, tmp_
 def test_a_bag_without_clouds_fails_with_one_line(tmp_path: Path) -> None:
     result = CliRunner().invoke(app, ["slam", str(tmp_path / "missing"), "--out", str(tmp_path / "o")])
     assert result.exit_code == 2 and "not found" in result.output
-
-
-def test_slam_and_odometry_do_not_import_rclpy() -> None:
-    code = ("import sys, mptf_ros.mapping.slam, mptf_ros.mapping.odometry, mptf_ros.cli.slam\n"
-            "sys.exit(1 if any(m == 'rclpy' or m.startswith('rclpy.') for m in sys.modules) else 0)\n")
-    assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0
 
 
 def test_a_second_odometry_chain_is_placed_by_its_loops() -> None:

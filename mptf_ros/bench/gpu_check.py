@@ -226,7 +226,7 @@ def run_model(repeats: int, configs: tuple[str, ...] = ("paper", "shipped"), dev
 def run_pipeline(keyframes: int, network: str = "paper", device: str = "cuda") -> dict[str, Any]:
     missing = _missing("faiss")
     if missing:
-        return {"ok": None, "skipped": f"{missing} (carry the faiss-cpu wheel in .whl/, see README 'GPU path')"}
+        return {"ok": None, "skipped": f"{missing} (carry the faiss-cpu wheel in .whl/, see docs/benchmarks.md, 'The GPU path')"}
     from mptf_ros.bench.pipeline import run_pipeline_bench
 
     lines, echo = _capture()

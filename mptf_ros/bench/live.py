@@ -105,6 +105,13 @@ def run_live_bench(bag: str | Path, cfg: RecognizerConfig, rate: float = 1.0, ra
     try:
         wait(lambda: pub.get_subscription_count() > 0 and bool(diag()), "the node", 120.0)
         msgs = [cloud_to_msg(c.xyz, c.intensity, c.stamp_ns) for c, _ in clouds]
+        # The first cloud settles the sensor (and with several shipped models, builds the
+        # recognizer): send it until the node is ready, then play the drive from its start.
+        settle = time.monotonic() + 120.0
+        while diag().get("ready") == "0" and time.monotonic() < settle and proc.poll() is None:
+            pub.publish(msgs[0])
+            time.sleep(0.5)
+        wait(lambda: diag().get("ready") != "0", "the node to settle the sensor", 5.0)
         echo(f"playing {len(msgs)} clouds of {bag} at {rate:g}x ({(clouds[-1][0].stamp_s - clouds[0][0].stamp_s) / rate:.0f} s)")
         t0, s0 = time.monotonic(), clouds[0][0].stamp_s
         for (cloud, _), msg in zip(clouds, msgs):

@@ -18,6 +18,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     app.command(name="demo")(demo_cmd)
     bench.command("pipeline")(bench_pipeline_cmd)
     bench.command("live")(bench_live_cmd)
+    bench.command("fault-drive")(bench_fault_drive_cmd)
 
 
 def _config(config: Path | None, descriptor: str | None, model: Path | None, sensor: str | None):  # noqa: ANN202
@@ -245,3 +246,22 @@ def print_summary(summary: dict[str, Any], echo: Any = print) -> None:
         echo("no poses in the bag (give --odom-topic or --gt-topic): precision and recall not computed")
     if summary.get("database_saved"):
         echo(f"map saved to {summary['database_saved']} ({summary['database_size']} keyframes)")
+
+
+def bench_fault_drive_cmd(
+    src: Path = typer.Argument(..., help="rosbag2 folder of a drive"),
+    dst: Path = typer.Argument(..., help="rosbag2 folder to write (replaced if it exists)"),
+    every: int = typer.Option(25, "--every", help="replace every n-th cloud by a degenerate one"),
+    topic: str = typer.Option("/points", "--topic", help="the PointCloud2 topic"),
+) -> None:
+    """Copy a drive with every n-th cloud degenerate (a covered LiDAR, points at the origin,
+    points beyond the range), to replay beside the original (docs/failure-behaviour.md).
+
+    Example: mptf bench fault-drive /tmp/town/session_0 /tmp/town_faults --every 25
+    """
+    from mptf_ros.bench.fault_drive import write_fault_drive
+
+    if every < 1:
+        raise typer.BadParameter("--every must be >= 1")
+    n = write_fault_drive(src, dst, every, topic)
+    typer.echo(f"{dst}: {n} clouds replaced by degenerate ones (every {every}th)")

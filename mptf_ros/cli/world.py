@@ -12,7 +12,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     def simulate(
         out: Path = typer.Option(..., "--out", help="Output folder; gets session_<k>/ for every session."),
         town_seed: int = typer.Option(0, "--town-seed", help="Seed of the procedural town (same seed, same bytes)."),
-        sensor: str = typer.Option("nuscenes", "--sensor", help="Sensor preset: nuscenes (HDL-32E, 20 Hz), kitti (HDL-64E, 10 Hz) or a datasheet LiDAR (vlp16, os1_64, pandar64, ...; README 'Sensor presets'), 10 Hz."),
+        sensor: str = typer.Option("nuscenes", "--sensor", help="Sensor preset: nuscenes (HDL-32E, 20 Hz), kitti (HDL-64E, 10 Hz) or a datasheet LiDAR (vlp16, os1_64, pandar64, ...; docs/sensors.md), 10 Hz."),
         frames: int = typer.Option(300, "--frames", help="Frames per session."),
         sessions: int = typer.Option(1, "--sessions", help="Sessions (drives on different days with scene changes)."),
         fmt: str = typer.Option("kitti", "--format", help="Output format: kitti (velodyne/*.bin, poses.txt...) or rosbag (rosbag2 MCAP)."),

@@ -23,7 +23,7 @@ from mptf_ros.model.export import ModelFileError
 from mptf_ros.model.shipped import shipped_model_for
 from mptf_ros.sensors.sensor_config import SensorConfig
 
-__all__ = ["Descriptor", "DescriptorError", "MptfDescriptor", "ScanContextDescriptor", "make_descriptor", "needs_sensor"]
+__all__ = ["Descriptor", "DescriptorError", "MptfDescriptor", "ScanContextDescriptor", "make_descriptor", "needs_sensor", "check_model_file"]
 
 
 def make_descriptor(config: Any) -> Descriptor:
@@ -69,3 +69,10 @@ def needs_sensor(config: Any) -> bool:
 
     return (config.descriptor == "mptf" and not config.model_path and config.sensor == "auto"
             and len(shipped_models()) > 1)
+
+
+def check_model_file(config: Any) -> None:
+    """Refuse at once (one line) a ``model_path`` that is not a file, before anything reads a
+    cloud: replay and slam call it before they look for the sensor."""
+    if config.descriptor == "mptf" and config.model_path and not Path(config.model_path).is_file():
+        raise DescriptorError(f"model file {config.model_path} not found (set model_path, or use descriptor scan_context)")

@@ -190,7 +190,7 @@ def torch_threads(config: Any) -> int:
     """The torch CPU threads of the mptf descriptor: ``cpu_threads``, or for 0 the cores this
     process may use, one fewer when GICP verification runs beside it. Measured on 2 cores at
     10 Hz: torch on both cores with the GICP worker on one of them dropped 2.7 % of the
-    clouds; one torch thread dropped none, with the same recall as replay (README)."""
+    clouds; one torch thread dropped none, with the same recall as replay (docs/node.md)."""
     wanted = int(getattr(config, "cpu_threads", 0))
     if wanted > 0:
         return wanted

@@ -42,7 +42,7 @@ from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.mapping.pose_graph import PoseGraph
 from mptf_ros.mapping.slam_data import Edge, Loop, Session, SlamError, SlamKeyframe, SlamResult, SlamSettings
 from mptf_ros.mapping.slam_files import voxelise, write_results
-from mptf_ros.mapping.trajectory import trajectory_metrics
+from mptf_ros.mapping.trajectory_error import trajectory_metrics
 from mptf_ros.poses import invert, pose_from_xyzrpy, relative_in_lidar, rotation_angle
 from mptf_ros.sensors.pointcloud import Cloud
 
@@ -134,8 +134,10 @@ def slam(
     # every bag is checked (topics, odometry) before the model loads
     sources = [BagClouds(bag, topic, odom_topic or None, gt_topic, cfg.intensity_field or None,
                          cfg.odom_tolerance_s, cfg.lidar_to_base) for bag in bags]
+    from mptf_ros.descriptors import check_model_file
     from mptf_ros.sensors.resolve import resolve_sensor
 
+    check_model_file(cfg)
     cfg, detection = resolve_sensor(cfg, sources[0].first_messages())  # sensor: auto -> the preset found
     rec = PlaceRecognizer.from_config(cfg)
     sensor = rec.descriptor.sensor

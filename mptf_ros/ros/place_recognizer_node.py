@@ -36,10 +36,10 @@ from std_srvs.srv import Trigger
 
 from mptf_ros.config import RecognizerConfig, config_from_dict, flatten, parameter_help, unknown_parameters
 from mptf_ros.descriptors import needs_sensor
-from mptf_ros.live import LivePipeline, run_counters
+from mptf_ros.live import LivePipeline, PipelineCounters, run_counters
 from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.poses import PoseBuffer, pose_from_xyzrpy, pose_of_msg, stamp_ns
-from mptf_ros.recognizer import Keyframe, PlaceRecognizer
+from mptf_ros.recognizer import Keyframe, PlaceRecognizer, RecognizerStats
 from mptf_ros.ros import conversions as conv
 from mptf_ros.sensors import detect as sensor_detect
 from mptf_ros.sensors.pointcloud import Cloud, cloud_from_msg
@@ -283,10 +283,10 @@ class PlaceRecognizerNode(Node):
 
     def _diagnostics_values(self) -> dict[str, object]:
         rec, pipeline = self.recognizer, self.pipeline
-        values: dict[str, object] = {"received": 0, "dropped": 0, "malformed": 0, "failed": 0, "clouds": 0}
-        if rec is not None:
-            values.update(run_counters(rec.stats, pipeline.counters if pipeline is not None else None))
+        values: dict[str, object] = run_counters(rec.stats if rec is not None else RecognizerStats(),
+                                                 pipeline.counters if pipeline is not None else PipelineCounters())
         values.update(self.counters)
+        values["ready"] = int(pipeline is not None)  # 0 until the first cloud has settled the sensor
         values["verification_queue"] = pipeline.queue_length if pipeline is not None else 0
         values["database_size"] = len(rec.database) if rec is not None else 0
         values["descriptor"] = rec.descriptor.name if rec is not None else self.cfg.descriptor

@@ -5,16 +5,17 @@ The replaced clouds cycle through the faults the cloud gate must stop: 5,000 ret
 beyond the range. Every other message is copied as it is, so ``mptf replay`` of the copy and
 of the original can be compared (README, "Failure behaviour").
 
-    python bench/fault_drive.py /tmp/town/session_0 /tmp/town_faults --every 25
+    mptf bench fault-drive /tmp/town/session_0 /tmp/town_faults --every 25
 """
 
 from __future__ import annotations
 
-import argparse
 import shutil
 from pathlib import Path
 
 import numpy as np
+
+__all__ = ["write_fault_drive", "degenerate_xyz"]
 
 
 def degenerate_xyz(kind: int, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -59,18 +60,3 @@ def write_fault_drive(src: Path, dst: Path, every: int, topic: str = "/points", 
                     replaced += 1
             writer.write(conns[conn.id], stamp, raw)
     return replaced
-
-
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("src", type=Path, help="rosbag2 folder of the drive")
-    parser.add_argument("dst", type=Path, help="rosbag2 folder to write (replaced if it exists)")
-    parser.add_argument("--every", type=int, default=25, help="replace every n-th cloud")
-    parser.add_argument("--topic", default="/points", help="the PointCloud2 topic")
-    args = parser.parse_args()
-    n = write_fault_drive(args.src, args.dst, args.every, args.topic)
-    print(f"{args.dst}: {n} clouds replaced by degenerate ones (every {args.every}th)")
-
-
-if __name__ == "__main__":
-    main()
