@@ -40,6 +40,8 @@
     exclude_recent_frames: 50
     # FAISS index: flat (exact) | ivf | hnsw (large maps)
     index: flat
+    # with verification.icp, publish a candidate that could not be checked (no cloud of its match kept or saved with the map, an unreadable one, no verification worker) without a pose (NaN); false: drop it; counted in unverified either way
+    # publish_unverified: true  (by mode: mapping true, localization false; uncomment to fix it for every mode)
     # every n-th usable cloud is a keyframe (without poses)
     keyframe_every_n: 1
     # metres; with poses, a cloud is a keyframe after travelling this far (0: use keyframe_every_n)

@@ -30,6 +30,8 @@ __all__ = [
     "parameter_help",
     "unknown_parameters",
     "launch_overrides",
+    "mode_defaults",
+    "mode_dependent",
     "DESCRIPTORS",
     "MODES",
     "POSE_GRAPH_KERNELS",
@@ -64,13 +66,14 @@ _TOPIC_RE = re.compile(r"^(~/|/)?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)
 
 def _f(default: Any, help: str, node_only: bool = False, *, low: float | None = None,  # noqa: A002 - field help
        high: float | None = None, choices: tuple[str, ...] | None = None, check: str | None = None,
-       refused: dict[str, str] | None = None) -> Any:
+       refused: dict[str, str] | None = None, mode_defaults: dict[str, Any] | None = None) -> Any:
     """A setting: its default, its help line and what values it accepts (``low``/``high``
     bounds for numbers, ``choices`` for strings, ``check``: ``topic``, ``topic_or_empty``,
     ``device``, ``pose6``, ``sigmas2``; ``refused``: value -> the reason given when it is
-    refused). :func:`_validate` enforces them for every schema."""
+    refused). :func:`_validate` enforces them for every schema. ``mode_defaults``: mode ->
+    the default in that ``mode`` (see :func:`mode_defaults`)."""
     meta = {"help": help, "node_only": node_only, "low": low, "high": high, "choices": choices, "check": check,
-            "refused": refused}
+            "refused": refused, "mode_defaults": mode_defaults or {}}
     if isinstance(default, list):
         return field(default_factory=lambda: list(default), metadata=meta)
     return field(default=default, metadata=meta)
@@ -172,6 +175,11 @@ class RecognizerConfig:
                                  low=0.0, high=1e9)
     exclude_recent_frames: int = _f(50, "the newest keyframes inserted are not matched either", low=0, high=1_000_000_000)
     index: str = _f("flat", "FAISS index: flat (exact) | ivf | hnsw (large maps)", choices=INDEXES)
+    publish_unverified: bool = _f(
+        True, "with verification.icp, publish a candidate that could not be checked (no cloud of its match kept or "
+        "saved with the map, an unreadable one, no verification worker) without a pose (NaN); false: drop it; "
+        "counted in unverified either way", mode_defaults={"localization": False},
+    )
     # -- keyframes and database ----------------------------------------------------------
     keyframe_every_n: int = _f(1, "every n-th usable cloud is a keyframe (without poses)", low=1, high=1_000_000)
     keyframe_distance: float = _f(
@@ -366,7 +374,8 @@ def _coerce(value: Any, default: Any, name: str) -> Any:
 def config_from_dict(data: dict[str, Any], schema: type = RecognizerConfig) -> Any:
     """Build a ``schema`` (:class:`RecognizerConfig`, :class:`PoseGraphConfig`) from a mapping
     (plain or ROS ``<node>: ros__parameters:`` form); dotted keys (``verification.icp``) are
-    nested. Unknown names and bad values raise ``ValueError`` (one line)."""
+    nested. A setting the mapping does not give takes its default for the given ``mode``
+    (:func:`mode_defaults`). Unknown names and bad values raise ``ValueError`` (one line)."""
     data = _unwrap_ros(dict(data))
     nested: dict[str, Any] = {}
     for key, value in data.items():
@@ -377,7 +386,35 @@ def config_from_dict(data: dict[str, Any], schema: type = RecognizerConfig) -> A
             nested.setdefault(key, {}).update(value)
         else:
             nested[key] = value
+    if schema is RecognizerConfig and isinstance(nested.get("mode", "mapping"), str):
+        for name, value in mode_defaults(nested.get("mode", "mapping")).items():
+            head, _, tail = name.partition(".")
+            section = nested.setdefault(head, {}) if tail else nested
+            section.setdefault(tail or head, value)
     return _build(schema, nested, "")
+
+
+def mode_defaults(mode: str, schema: type = RecognizerConfig) -> dict[str, Any]:
+    """``{parameter name: default}`` of the settings whose default depends on ``mode``
+    (``localization`` brings its own: a map is queried, never extended, so its candidates must
+    be verified to be of use); a setting given explicitly always wins over these."""
+    out: dict[str, Any] = {}
+    for section, prefix in _sections(schema()):
+        for f in fields(section):
+            by_mode = f.metadata.get("mode_defaults") or {}
+            if mode in by_mode:
+                out[prefix + f.name] = by_mode[mode]
+    return out
+
+
+def mode_dependent(schema: type = RecognizerConfig) -> dict[str, dict[str, Any]]:
+    """``{parameter name: {mode: default}}`` of every setting with a mode default."""
+    out: dict[str, dict[str, Any]] = {}
+    for section, prefix in _sections(schema()):
+        for f in fields(section):
+            if f.metadata.get("mode_defaults"):
+                out[prefix + f.name] = dict(f.metadata["mode_defaults"])
+    return out
 
 
 def _unwrap_ros(data: dict[str, Any]) -> dict[str, Any]:
@@ -389,7 +426,9 @@ def _unwrap_ros(data: dict[str, Any]) -> dict[str, Any]:
 
 
 def load_config(path: str | Path | None = None, **overrides: Any) -> RecognizerConfig:
-    """The config from a YAML file (plain or the node's form), then ``overrides`` on top."""
+    """The config from a YAML file (plain or the node's form) with ``overrides`` on top (a
+    nested section as a mapping: ``verification={"icp": False}``); what neither gives takes
+    its default for the resulting ``mode``."""
     import yaml
 
     data: dict[str, Any] = {}
@@ -401,8 +440,12 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> RecognizerC
         if loaded is not None and not isinstance(loaded, dict):
             raise ValueError(f"config {path} must be a mapping of settings")
         data = _unwrap_ros(loaded or {})
-    cfg = config_from_dict(data)
-    return cfg.replace(**overrides) if overrides else cfg
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(data.get(key), dict):
+            data[key] = {**data[key], **value}
+        else:
+            data[key] = value
+    return config_from_dict(data)
 
 
 def flatten(cfg: Any) -> dict[str, Any]:

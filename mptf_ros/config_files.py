@@ -45,10 +45,14 @@ def parameter_table(schema: type = RecognizerConfig) -> str:
             else:
                 accepted = {"topic": "a topic name", "topic_or_empty": "a topic name or empty", "device": "auto, cpu, cuda[:N]",
                             "pose6": "6 finite numbers", "sigmas2": "2 positive numbers"}.get(meta.get("check") or "", "")
-            default = _yaml_value(value) if not isinstance(value, str) or value else '""'
+            default = f"`{_cell(value)}`" + "".join(f" ({mode}: `{_cell(v)}`)" for mode, v in meta["mode_defaults"].items())
             help_text = meta["help"].replace("|", "\\|") + (" (node only)" if meta.get("node_only") else "")
-            rows.append(f"| `{prefix}{f.name}` | {kind} | `{default}` | {accepted} | {help_text} |")
+            rows.append(f"| `{prefix}{f.name}` | {kind} | {default} | {accepted} | {help_text} |")
     return "\n".join(rows) + "\n"
+
+
+def _cell(value: Any) -> str:
+    return _yaml_value(value) if not isinstance(value, str) or value else '""'
 
 
 def _yaml_value(value: Any) -> str:
@@ -65,10 +69,12 @@ def _yaml_value(value: Any) -> str:
     return str(value)
 
 
-def render_yaml(cfg: Any = None, ros: bool = True) -> str:
+def render_yaml(cfg: Any = None, ros: bool = True, mode_neutral: bool = False) -> str:
     """The config (:class:`RecognizerConfig` when none, or a :class:`PoseGraphConfig`) as
     commented YAML: the node's parameter file (``ros``, under ``/**: ros__parameters:``) or a
-    plain mapping (the ``config.yaml`` written by replay)."""
+    plain mapping (the ``config.yaml`` written by replay, every value as it was used).
+    ``mode_neutral``: a setting whose default depends on ``mode`` is written as a comment, so
+    that the file brings the defaults of whichever mode it is used with."""
     cfg = cfg or RecognizerConfig()
     indent = "    " if ros else ""
     lines = [
@@ -77,18 +83,25 @@ def render_yaml(cfg: Any = None, ros: bool = True) -> str:
     ]
     if ros:
         lines += ["/**:", "  ros__parameters:"]
+    def setting(at: str, field: Any, value: Any, tag: str = "") -> None:
+        lines.append(f"{at}# {field.metadata['help']}{tag}")
+        by_mode = field.metadata.get("mode_defaults") or {}
+        if mode_neutral and by_mode:
+            modes = ", ".join(f"{m} {_yaml_value(v)}" for m, v in by_mode.items())
+            lines.append(f"{at}# {field.name}: {_yaml_value(value)}  (by mode: mapping {_yaml_value(value)}, {modes}; "
+                         "uncomment to fix it for every mode)")
+        else:
+            lines.append(f"{at}{field.name}: {_yaml_value(value)}")
+
     for f in fields(cfg):
         value = getattr(cfg, f.name)
         if is_dataclass(value):
             lines.append(f"{indent}# {f.metadata['help']}")
             lines.append(f"{indent}{f.name}:")
             for g in fields(value):
-                lines.append(f"{indent}  # {g.metadata['help']}")
-                lines.append(f"{indent}  {g.name}: {_yaml_value(getattr(value, g.name))}")
+                setting(indent + "  ", g, getattr(value, g.name))
         else:
-            tag = " (node only)" if f.metadata.get("node_only") else ""
-            lines.append(f"{indent}# {f.metadata['help']}{tag}")
-            lines.append(f"{indent}{f.name}: {_yaml_value(value)}")
+            setting(indent, f, value, " (node only)" if f.metadata.get("node_only") else "")
     return "\n".join(lines) + "\n"
 
 
@@ -108,7 +121,7 @@ def write_generated_files(repo: Path | None = None) -> list[Path]:
     ``python -m mptf_ros.config_files`` after changing a setting."""
     repo = repo or Path(__file__).resolve().parents[1]
     yaml_path = repo / "config" / "place_recognizer.yaml"
-    yaml_path.write_text(render_yaml())
+    yaml_path.write_text(render_yaml(mode_neutral=True))
     pose_graph_yaml = repo / "config" / "pose_graph.yaml"
     pose_graph_yaml.write_text(render_yaml(PoseGraphConfig()))
     readme = repo / "README.md"

@@ -179,6 +179,29 @@ class LivePipeline:
             time.sleep(0.005)
         return True
 
+    def drain_waiting(self) -> None:
+        """From the verify thread (inside ``on_keyframe``), with ``lock`` held: handle every
+        keyframe still waiting now, in order, so that each keyframe of the database has its
+        cloud stored (a save right after is complete)."""
+        while True:
+            with self._queue_cond:
+                if not self._queue:
+                    return
+                w = self._queue.popleft()
+            self._verify(w)
+
+    def wait_verified(self, timeout: float = 60.0) -> bool:
+        """From another thread, with ``lock`` held (no new keyframe): wait until the verify
+        thread has handled every waiting keyframe; returns whether it did in time."""
+        deadline = time.monotonic() + timeout
+        while True:
+            with self._queue_cond:
+                if not self._queue and not self._verifying:
+                    return True
+            if time.monotonic() > deadline or not self._threads[1].is_alive():
+                return False
+            time.sleep(0.005)
+
     def stop(self, drain: bool = True, timeout: float = 60.0) -> None:
         """Stop both threads; with ``drain`` the cloud in the slot and every waiting keyframe
         are handled first."""
@@ -221,21 +244,20 @@ class LivePipeline:
             self.warn(f"skipping a malformed PointCloud2: {err}")
             return
         rec = self.recognizer
-        with self.lock:
+        with self.lock:  # a keyframe in the database is in the queue too when the lock is free
             keyframe = rec.describe(cloud, pose)
+            if keyframe is not None:
+                self.counters.keyframes += 1
+                with self._queue_cond:
+                    waiting = [w for w in self._queue if w.verify]
+                    if len(waiting) >= self.queue_size:
+                        waiting[0].verify = False  # the oldest waiting keyframe is not verified
+                    self._queue.append(_Waiting(keyframe, arrived, extra))
+                    self.counters.queue_peak = max(self.counters.queue_peak, len(self._queue))
+                    self._queue_cond.notify()
         gate = rec.last_gate
         if gate is not None and gate.reason in (SPARSE, DEGENERATE):
             self.warn(f"skipping a {gate.reason} cloud: {gate.describe(rec.gate)}")
-        if keyframe is None:
-            return
-        self.counters.keyframes += 1
-        with self._queue_cond:
-            waiting = [w for w in self._queue if w.verify]
-            if len(waiting) >= self.queue_size:
-                waiting[0].verify = False  # the oldest waiting keyframe is not verified
-            self._queue.append(_Waiting(keyframe, arrived, extra))
-            self.counters.queue_peak = max(self.counters.queue_peak, len(self._queue))
-            self._queue_cond.notify()
 
     # -- verify thread --------------------------------------------------------------------
 

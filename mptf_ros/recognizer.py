@@ -120,7 +120,11 @@ class PlaceRecognizer:
     only). At most ``top_k`` candidates under ``distance_threshold`` (``None`` = the back
     end's default) are kept, and with a verifier only the best ``max_verified`` are
     registered. ``lidar_to_base``: the LiDAR's 4x4 pose in the base frame; candidate poses
-    are expressed in the base frame.
+    are expressed in the base frame. ``publish_unverified``: with a verifier, whether a
+    candidate that could not be checked (no cloud of its match, an unreadable one, no worker)
+    is returned without a pose (NaN) or dropped; counted in ``unverified`` either way.
+    ``map_lock``: the write lock of the map file this recognizer saves to, released by
+    :meth:`close`.
     """
 
     def __init__(
@@ -136,6 +140,8 @@ class PlaceRecognizer:
         keyframes: KeyframePolicy | None = None,
         gate: CloudGate | None = None,
         lidar_to_base: np.ndarray | None = None,
+        publish_unverified: bool = True,
+        map_lock: Any = None,
     ) -> None:
         if mode not in ("mapping", "localization"):
             raise RecognizerError(f"mode must be mapping or localization, got {mode!r}")
@@ -155,6 +161,8 @@ class PlaceRecognizer:
         self.keyframes = keyframes or KeyframePolicy()
         self.gate = gate or CloudGate(min_range=descriptor.sensor.min_range, max_range=descriptor.sensor.max_range)
         self.lidar_to_base = np.eye(4) if lidar_to_base is None else np.asarray(lidar_to_base, dtype=np.float64)
+        self.publish_unverified = bool(publish_unverified)
+        self.map_lock = map_lock
         self.stats = RecognizerStats()
         #: the id of the last keyframe ``describe`` made (None when the last cloud was none)
         self.last_keyframe_id: int | None = None
@@ -165,29 +173,53 @@ class PlaceRecognizer:
         self._local_id = int(database.next_keyframe_id)
 
     @classmethod
-    def from_config(cls, cfg: Any, log: Any = None, verifier_process: bool = False) -> PlaceRecognizer:
+    def from_config(cls, cfg: Any, log: Any = None, verifier_process: bool = False, warn: Any = None) -> PlaceRecognizer:
         """Build from a ``config.RecognizerConfig``: the descriptor, the database (loaded from
         ``database_path`` when that file exists; ``log(line)`` hears how the config changed a
-        loaded map), the verifier and the gate. ``verifier_process``: GICP runs in a worker
-        process (:class:`~mptf_ros.verification.worker.VerifierProcess`), as the live node needs it,
-        so verification never holds the describe thread's GIL."""
-        from mptf_ros.database import open_database
+        loaded map, ``warn(line)`` (default ``log``) why its keyframe clouds cannot be used and
+        what follows), the verifier and the gate. A mapping run that saves to
+        ``database_path`` holds the map's write lock (one writer per map) and first removes
+        what an interrupted save left. ``verifier_process``: GICP runs in a worker process
+        (:class:`~mptf_ros.verification.worker.VerifierProcess`), as the live node needs it, so
+        verification never holds the describe thread's GIL."""
+        from mptf_ros.database import MapLock, open_database, remove_stale_saves
         from mptf_ros.descriptors import make_descriptor
+        from mptf_ros.verification.cloud_store import MapClouds, MapError
 
+        say = log or (lambda line: None)
+        warn = warn or say
         descriptor = make_descriptor(cfg)
-        database = open_database(cfg, descriptor, log)
+        lock = MapLock(cfg.database_path).acquire() if cfg.database_path and cfg.mode == "mapping" else None
         verifier = None
-        if cfg.verification.icp:
-            from mptf_ros.verification.verifier import Verifier
+        try:
+            database = open_database(cfg, descriptor, log)
+            if lock is not None and Path(cfg.database_path).exists():
+                remove_stale_saves(Path(cfg.database_path))
+                MapClouds.collect_garbage(cfg.database_path, database.map_id, database.clouds)
+            if cfg.verification.icp:
+                from mptf_ros.verification.verifier import Verifier
 
-            if verifier_process:
-                from mptf_ros.verification.worker import VerifierProcess
+                if verifier_process:
+                    from mptf_ros.verification.worker import VerifierProcess
 
-                verifier = VerifierProcess.from_config(cfg.verification, descriptor.sensor)
-            else:
-                verifier = Verifier.from_config(cfg.verification, descriptor.sensor)
-            if cfg.database_path and len(database):
-                verifier.open_archive(cfg.database_path)  # a saved map's clouds: verifiable
+                    verifier = VerifierProcess.from_config(cfg.verification, descriptor.sensor)
+                else:
+                    verifier = Verifier.from_config(cfg.verification, descriptor.sensor)
+                if cfg.database_path and len(database):
+                    try:  # a saved map's clouds: its keyframes can be verified against
+                        held = verifier.open_archive(cfg.database_path, database.map_id, database.clouds)
+                    except MapError as err:
+                        warn(f"map {cfg.database_path}: {err}; {_unverifiable(cfg)}")
+                    else:
+                        missing = len(database) - held
+                        say(f"map {cfg.database_path}: keyframe clouds of {held} of {len(database)} keyframes"
+                            + (f" ({missing} without: {_unverifiable(cfg)})" if missing > 0 else ""))
+        except BaseException:
+            if verifier is not None:
+                verifier.close()
+            if lock is not None:
+                lock.release()
+            raise
         gate = CloudGate(cfg.min_points, cfg.min_extent, cfg.min_occupied_cells,
                          descriptor.sensor.min_range, descriptor.sensor.max_range)
         return cls(
@@ -201,6 +233,8 @@ class PlaceRecognizer:
             keyframes=KeyframePolicy(cfg.keyframe_every_n, cfg.keyframe_distance),
             gate=gate,
             lidar_to_base=pose_from_xyzrpy(cfg.lidar_to_base),
+            publish_unverified=cfg.publish_unverified,
+            map_lock=lock,
         )
 
     # ------------------------------------------------------------------------------------
@@ -283,6 +317,8 @@ class PlaceRecognizer:
                 T, fitness, yaw = result.T, result.fitness, result.yaw
             elif self.verifier is not None:  # no stored cloud, an unreadable one, no worker
                 self.stats.unverified += 1
+                if not self.publish_unverified:
+                    continue
             out.append(self._candidate(keyframe, match, distance, yaw, T, fitness))
         keyframe.ms["verify"] = (time.perf_counter() - t0) * 1e3
         self._count(out)
@@ -328,14 +364,32 @@ class PlaceRecognizer:
         )
 
     def save_database(self, path: str | Path) -> Path:
-        """Write the database atomically to ``path`` (through a symbolic link to its target)
-        and, with verification, the keyframe clouds beside it (``<path>.clouds/``), so a later
-        localisation in this map can verify its candidates."""
-        self.database.save(path)
+        """Save the map at ``path`` (through a symbolic link to its target): with verification
+        the keyframe clouds first (``<path>.clouds/``, so a later localisation in this map can
+        verify its candidates), then the database, which records exactly that cloud store,
+        each atomically; then what no saved map refers to is removed. A crash, a full disk or
+        a kill at any instant leaves the previous map with its clouds or the new one with its
+        clouds, never a mix."""
+        from mptf_ros.verification.cloud_store import MapClouds
+
+        binding = None
         if self.verifier is not None:
-            self.verifier.save_map(path)
+            binding = self.verifier.save_map(path, self.database.map_id, [int(k) for k in self.database.keyframe_ids])
+        self.database.save(path, clouds=binding)
+        MapClouds.collect_garbage(path, self.database.map_id, binding)
         return Path(path)
 
     def close(self) -> None:
-        if self.verifier is not None:
-            self.verifier.close()
+        try:
+            if self.verifier is not None:
+                self.verifier.close()
+        finally:
+            if self.map_lock is not None:
+                self.map_lock.release()
+
+
+def _unverifiable(cfg: Any) -> str:
+    """What happens to candidates into a map's keyframes that cannot be verified."""
+    if cfg.publish_unverified:
+        return "candidates into those keyframes go out unverified (NaN pose, counted in unverified)"
+    return "candidates into those keyframes cannot be verified and are not published (publish_unverified: false)"

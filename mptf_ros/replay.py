@@ -133,76 +133,78 @@ def replay(
             log(detection)
     # Paced like the node, verification runs in a worker process as the node's does.
     rec = recognizer or PlaceRecognizer.from_config(cfg, log, verifier_process=rate is not None)
-    collect = _Collector(source.lidar_to_base)
-    iterator: Any = source
-    if progress:
-        from tqdm import tqdm
+    try:
+        collect = _Collector(source.lidar_to_base)
+        iterator: Any = source
+        if progress:
+            from tqdm import tqdm
 
-        iterator = tqdm(source, total=len(source), unit="cloud", desc="replay", dynamic_ncols=True)
-    started = time.perf_counter()
-    failures: list[str] = []
-    if rate is None:
-        failed = _replay_in_turn(rec, iterator, collect, failures)
-        counters = run_counters(rec.stats)
-    else:
-        pipeline = _replay_paced(rec, iterator, collect, cfg, rate, failures)
-        counters = run_counters(rec.stats, pipeline)
-        failed = counters.pop("failed")
-        counters.pop("malformed")  # the bag reader counts malformed clouds (malformed_clouds)
-    elapsed = time.perf_counter() - started
-    result = collect.result
-    summary: dict[str, Any] = {
-        "bag": str(Path(bag)),
-        "topic": source.topic,
-        "odom_topic": source.odom_topic,
-        "ground_truth_topic": source.gt_topic,
-        "descriptor": rec.descriptor.name,
-        "sensor": cfg.sensor,
-        "projection_geometry": rec.descriptor.sensor.name,
-        "sensor_detection": detection,
-        "model_sha256": rec.descriptor.model_sha256,
-        "distance_threshold": rec.distance_threshold,
-        "rate": rate,
-        "clouds_in_bag": len(source),
-        "malformed_clouds": source.bad,
-        "failed_clouds": failed,
-        "refused_poses": source.refused_poses,
-        **counters,
-        "database_size": len(rec.database),
-        "seconds": round(elapsed, 3),
-        **_percentiles("critical_path_ms", collect.critical_ms),
-        **_percentiles("verify_ms", collect.verify_ms),
-        **_percentiles("keyframe_ms", [a + b for a, b in zip(collect.critical_ms, collect.verify_ms)]
-                       if collect.verify_ms else collect.critical_ms),
-    }
-    if source.errors:
-        summary["malformed_examples"] = source.errors
-    if failures:
-        summary["failure_examples"] = failures
-    if rec.mode == "mapping":
-        summary["evaluation"] = evaluate(result.keyframes, result.candidates, radius, cfg.exclude_recent_s,
-                                         cfg.exclude_recent_frames, "ground_truth" if source.gt_topic else "odometry")
-    elif map_bag is not None and collect.gt_poses:
-        summary["evaluation"] = evaluate_localization(collect.gt_poses, result.keyframes, rec.database,
-                                                      BagClouds(map_bag, gt_topic=gt_topic), result.candidates,
-                                                      radius, lidar_to_base=collect.lidar_to_base)
-    else:
-        summary["evaluation"] = None  # matches are in another session's map: give map_bag
-    if cfg.database_path and rec.mode == "mapping":
-        rec.save_database(cfg.database_path)  # atomic; a failure raises: a map is never lost silently
-        summary["database_saved"] = str(cfg.database_path)
-    result.summary = summary
-    if out_dir is not None:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        if collect.odometry and any(c.has_pose for c in result.candidates):
-            summary["optimized_trajectory"] = str(write_optimized_trajectory(out, collect.odometry, result.candidates))
-        if output_bag:
-            write_candidates_bag(out / "candidates_bag", collect.frames, cfg.candidates_topic)
-            summary["output_bag"] = str(out / "candidates_bag")
-        result.out_dir = write_results(out, result, cfg)
-    if recognizer is None:
-        rec.close()
+            iterator = tqdm(source, total=len(source), unit="cloud", desc="replay", dynamic_ncols=True)
+        started = time.perf_counter()
+        failures: list[str] = []
+        if rate is None:
+            failed = _replay_in_turn(rec, iterator, collect, failures)
+            counters = run_counters(rec.stats)
+        else:
+            pipeline = _replay_paced(rec, iterator, collect, cfg, rate, failures)
+            counters = run_counters(rec.stats, pipeline)
+            failed = counters.pop("failed")
+            counters.pop("malformed")  # the bag reader counts malformed clouds (malformed_clouds)
+        elapsed = time.perf_counter() - started
+        result = collect.result
+        summary: dict[str, Any] = {
+            "bag": str(Path(bag)),
+            "topic": source.topic,
+            "odom_topic": source.odom_topic,
+            "ground_truth_topic": source.gt_topic,
+            "descriptor": rec.descriptor.name,
+            "sensor": cfg.sensor,
+            "projection_geometry": rec.descriptor.sensor.name,
+            "sensor_detection": detection,
+            "model_sha256": rec.descriptor.model_sha256,
+            "distance_threshold": rec.distance_threshold,
+            "rate": rate,
+            "clouds_in_bag": len(source),
+            "malformed_clouds": source.bad,
+            "failed_clouds": failed,
+            "refused_poses": source.refused_poses,
+            **counters,
+            "database_size": len(rec.database),
+            "seconds": round(elapsed, 3),
+            **_percentiles("critical_path_ms", collect.critical_ms),
+            **_percentiles("verify_ms", collect.verify_ms),
+            **_percentiles("keyframe_ms", [a + b for a, b in zip(collect.critical_ms, collect.verify_ms)]
+                           if collect.verify_ms else collect.critical_ms),
+        }
+        if source.errors:
+            summary["malformed_examples"] = source.errors
+        if failures:
+            summary["failure_examples"] = failures
+        if rec.mode == "mapping":
+            summary["evaluation"] = evaluate(result.keyframes, result.candidates, radius, cfg.exclude_recent_s,
+                                             cfg.exclude_recent_frames, "ground_truth" if source.gt_topic else "odometry")
+        elif map_bag is not None and collect.gt_poses:
+            summary["evaluation"] = evaluate_localization(collect.gt_poses, result.keyframes, rec.database,
+                                                          BagClouds(map_bag, gt_topic=gt_topic), result.candidates,
+                                                          radius, lidar_to_base=collect.lidar_to_base)
+        else:
+            summary["evaluation"] = None  # matches are in another session's map: give map_bag
+        if cfg.database_path and rec.mode == "mapping":
+            rec.save_database(cfg.database_path)  # atomic; a failure raises: a map is never lost silently
+            summary["database_saved"] = str(cfg.database_path)
+        result.summary = summary
+        if out_dir is not None:
+            out = Path(out_dir)
+            out.mkdir(parents=True, exist_ok=True)
+            if collect.odometry and any(c.has_pose for c in result.candidates):
+                summary["optimized_trajectory"] = str(write_optimized_trajectory(out, collect.odometry, result.candidates))
+            if output_bag:
+                write_candidates_bag(out / "candidates_bag", collect.frames, cfg.candidates_topic)
+                summary["output_bag"] = str(out / "candidates_bag")
+            result.out_dir = write_results(out, result, cfg)
+    finally:
+        if recognizer is None:
+            rec.close()
     return result
 
 

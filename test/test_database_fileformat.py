@@ -247,8 +247,9 @@ def test_a_file_written_before_the_package_split_loads(kind: str) -> None:
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_save_writes_the_bytes_the_single_module_database_wrote(tmp_path: Path, kind: str) -> None:
-    """The same database saved now gives the golden file's bytes, but for the save time (and
-    FAISS's own serialisation, compared only under the FAISS version that wrote the file)."""
+    """The same database saved now gives the golden file's bytes, but for the save time, the
+    version 2 header fields (the map id, its clouds) and FAISS's own serialisation (compared
+    only under the FAISS version that wrote the file)."""
     import json
 
     import faiss
@@ -260,6 +261,9 @@ def test_save_writes_the_bytes_the_single_module_database_wrote(tmp_path: Path, 
     assert new_prefix == old_prefix == b"MPTFDB\r\n"
     assert new_head == json.dumps(new_h, sort_keys=True).encode()  # the same JSON encoding
     same_faiss = old_h["faiss_version"] == faiss.__version__
+    # version 2 adds the map's identity and its clouds to the header, nothing else
+    assert (new_h.pop("format_version"), old_h.pop("format_version")) == (2, 1)
+    assert len(new_h.pop("map_id")) == 32 and new_h.pop("clouds") is None
     for h in (old_h, new_h):
         del h["saved_unix_s"]
         if not same_faiss:

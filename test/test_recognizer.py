@@ -63,9 +63,11 @@ def scan_at(world: np.ndarray, pose: np.ndarray, rng: np.random.Generator, keep:
     return (local[pick] + rng.normal(0, 0.03, (int(pick.sum()), 3))).astype(np.float32)
 
 
-def drive_clouds(laps: int = 2, seed: int = 3, dt: float = 0.5, side: float = 60.0) -> tuple[list[Cloud], list[np.ndarray]]:
-    """Clouds (stamps ``dt`` apart from t = 100 s) and LiDAR poses of ``square_drive``."""
-    world, rng = box_world(), np.random.default_rng(seed)
+def drive_clouds(laps: int = 2, seed: int = 3, dt: float = 0.5, side: float = 60.0,
+                 world_seed: int = 7) -> tuple[list[Cloud], list[np.ndarray]]:
+    """Clouds (stamps ``dt`` apart from t = 100 s) and LiDAR poses of ``square_drive`` in the
+    box world of ``world_seed``."""
+    world, rng = box_world(world_seed), np.random.default_rng(seed)
     poses = square_drive(laps, side=side)
     clouds = []
     for i, T in enumerate(poses):

@@ -89,7 +89,13 @@ def test_the_recognizer_publishes_the_same_candidates_with_a_worker(drive) -> No
     assert runs[0] == runs[1]
 
 
-def test_a_dead_worker_leaves_candidates_unverified_and_says_why(drive) -> None:  # noqa: ANN001
+def test_a_dead_worker_is_started_again_and_keeps_every_cloud(drive) -> None:  # noqa: ANN001
+    """A worker killed mid-run (out of memory, a stray kill) is started again on its journal:
+    the keyframes stored before still verify, and the restart is counted. Once the restarts
+    are spent, candidates go out unverified (never with an unchecked pose) and the reason is
+    kept."""
+    from mptf_ros.verification.worker import MAX_RESTARTS
+
     clouds, _ = drive
     cfg = RecognizerConfig(descriptor="scan_context", exclude_recent_s=20.0, exclude_recent_frames=10)
     rec = PlaceRecognizer.from_config(cfg, verifier_process=True)
@@ -97,16 +103,27 @@ def test_a_dead_worker_leaves_candidates_unverified_and_says_why(drive) -> None:
         lap = len(clouds) // 2
         for cloud in clouds[:lap]:
             rec.process(cloud)
-        assert rec.verification_failure is None
         rec.verifier._process.kill()
         rec.verifier._process.join(10)
         out = []
-        for cloud in clouds[lap: lap + 10]:
+        for cloud in clouds[lap: lap + 6]:
             out += rec.process(cloud)
-        assert out, "the revisits were not even described"
-        assert all(math.isnan(c.fitness) and math.isnan(c.x) for c in out)  # never a pose unchecked
-        assert rec.stats.unverified == len(out)
-        assert "gone" in rec.verification_failure
+        assert out and rec.verifier.restarts == 1
+        assert all(math.isfinite(c.fitness) for c in out), "the first lap's clouds were lost with the worker"
+        assert rec.verification_failure is None and rec.stats.unverified == 0
+        for _ in range(MAX_RESTARTS):  # spend the rest, and one more
+            rec.verifier._process.kill()
+            rec.verifier._process.join(10)
+            rec.process(clouds[lap + 6])
+        rec.verifier._process.kill()
+        rec.verifier._process.join(10)
+        late = []
+        for cloud in clouds[lap + 7: lap + 17]:
+            late += rec.process(cloud)
+        assert late, "the revisits were not even described"
+        assert all(math.isnan(c.fitness) and math.isnan(c.x) for c in late)  # never a pose unchecked
+        assert rec.stats.unverified >= len(late)
+        assert "gone" in rec.verification_failure and "restarts" in rec.verification_failure
         with pytest.raises(VerificationError):
             rec.verifier.stats()
     finally:

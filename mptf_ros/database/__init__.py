@@ -7,12 +7,14 @@ per module:
   exclusion windows;
 * ``indexes.py``: the FAISS index holding the descriptors (flat, IVF that trains itself, HNSW);
 * ``exact.py``: exact search in stages that prove their answer or decline, then the plain scan;
-* ``fileformat.py``: the versioned, checksummed file and its atomic write.
+* ``fileformat.py``: the versioned, checksummed file and its atomic write;
+* ``lock.py``: one writer per map (an advisory lock beside the file).
 """
 
 from mptf_ros.database.descriptor_database import DescriptorDatabase, Match, open_database
-from mptf_ros.database.fileformat import FORMAT_VERSION, DatabaseError, read_header, sha256_file
+from mptf_ros.database.fileformat import FORMAT_VERSION, DatabaseError, read_header, remove_stale_saves, sha256_file
 from mptf_ros.database.indexes import INDEX_TYPES
+from mptf_ros.database.lock import MapLock, MapLockError
 
 __all__ = [
     "DescriptorDatabase",
@@ -23,4 +25,7 @@ __all__ = [
     "read_header",
     "sha256_file",
     "open_database",
+    "MapLock",
+    "MapLockError",
+    "remove_stale_saves",
 ]

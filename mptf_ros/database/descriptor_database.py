@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -130,6 +131,8 @@ class DescriptorDatabase:
         ef_search: HNSW search breadth.
         exact_stages: search a flat index through the first stages of ``exact.py`` (the
             results are the same; False runs the plain FAISS scan alone).
+        map_id: the map's identity (a new random one by default), saved with the file and
+            with the keyframe clouds beside it, so a cloud store of another map is never used.
     """
 
     nlist = _delegate("_index", "nlist", "IVF lists (None: chosen from N when training).", writable=True)
@@ -156,6 +159,7 @@ class DescriptorDatabase:
         ef_search: int = 128,
         *,
         exact_stages: bool = True,
+        map_id: str | None = None,
     ) -> None:
         _check_settings(dim, index, exclude_recent_s, exclude_recent_frames, nlist, nprobe, hnsw_m, ef_search)
         self.dim = int(dim)
@@ -165,6 +169,11 @@ class DescriptorDatabase:
         self.model_sha256 = str(model_sha256)
         self.descriptor_name = str(descriptor)
         self.sensor = str(sensor)
+        #: identity of the map; "" for a file saved before maps had one
+        self.map_id = uuid.uuid4().hex if map_id is None else str(map_id)
+        #: the keyframe clouds saved with this map (``save(clouds=...)``, read back by ``load``):
+        #: ``{"manifest": file name, "sha256": of the manifest, "keyframes": count}``, or None
+        self.clouds: dict[str, Any] | None = None
         self._store = EntryStore()
         self._index = VectorIndex(self.dim, index, nlist, int(nprobe), int(hnsw_m), int(ef_search))
         self._exact_stages = bool(exact_stages)
@@ -324,7 +333,9 @@ class DescriptorDatabase:
         out = DescriptorDatabase(
             self.dim, index, self.exclude_recent_s, self.exclude_recent_frames, self.model_sha256, self.descriptor_name,
             self.sensor, self.nlist, self.nprobe, self.hnsw_m, self.ef_search, exact_stages=self.exact_stages,
+            map_id=self.map_id,
         )
+        out.clouds = self.clouds
         n = len(self)
         if n:
             with threads(n):
@@ -345,11 +356,14 @@ class DescriptorDatabase:
         return parts
 
     # ----------------------------------------------------------------------------- files
-    def save(self, path: str | os.PathLike[str], overwrite: bool = False) -> None:
+    def save(self, path: str | os.PathLike[str], overwrite: bool = False, clouds: dict[str, Any] | None = None) -> None:
         """Write the database atomically to ``path`` (temp file in the same folder, fsync, rename).
 
         An existing file is replaced only when it is a valid database of the same model,
         descriptor and dim (or the file this object last saved or loaded), unless ``overwrite``.
+        ``clouds``: the keyframe clouds just saved beside it (their manifest, see
+        ``verification.cloud_store.MapClouds``), recorded in the file so that only that exact
+        cloud store is used with it; None: the map has no clouds.
         """
         target = fileformat.prepare_target(Path(path), overwrite, self._file, self.model_sha256, self.descriptor_name, self.dim)
         fields = {
@@ -359,11 +373,14 @@ class DescriptorDatabase:
             "dim": self.dim,
             "exclude_recent_s": self.exclude_recent_s,
             "exclude_recent_frames": self.exclude_recent_frames,
+            "map_id": self.map_id,
+            "clouds": clouds,
             **self._store.header_fields(),
             **self._index.header_fields(),
         }
         fileformat.write_atomic(target, fields, {**self._store.file_arrays(), **self._index.file_arrays()})
         self._file.remember(target)
+        self.clouds = clouds
 
     @classmethod
     def load(
@@ -405,7 +422,10 @@ def _from_file(cls: type[DescriptorDatabase], h: dict[str, Any], payload: bytes,
         exclude_recent_frames=int(h["exclude_recent_frames"]), model_sha256=h["model_sha256"],
         descriptor=h["descriptor"], sensor=h["sensor"], nlist=h["nlist"], nprobe=int(h["nprobe"]),
         hnsw_m=int(h["hnsw_m"]), ef_search=int(h["ef_search"]), exact_stages=exact_stages,
+        map_id=str(h.get("map_id", "")),  # version 1 files have none
     )
+    clouds = h.get("clouds")
+    db.clouds = dict(clouds) if isinstance(clouds, dict) else None
     arrays = fileformat.decode_arrays(h, payload)
     n = int(h["count"])
     ids, stamps = arrays["keyframe_ids"], arrays["stamps"]

@@ -40,12 +40,14 @@ __all__ = [
     "decode_arrays",
     "prepare_target",
     "read_header",
+    "remove_stale_saves",
     "sha256_file",
     "write_atomic",
 ]
 
-#: Version of the file layout written by ``save``; ``load`` refuses newer versions.
-FORMAT_VERSION = 1
+#: Version of the file layout written by ``save``; ``load`` refuses newer versions. 2: the
+#: header names the map (``map_id``) and the keyframe clouds saved with it (``clouds``).
+FORMAT_VERSION = 2
 FORMAT_NAME = "mptf_ros.DescriptorDatabase"
 
 _MAGIC = b"MPTFDB\r\n"
@@ -203,7 +205,7 @@ def prepare_target(
         except DatabaseError as err:
             raise DatabaseError(f"refusing to overwrite {path}: {err}") from err
     _folder(path).mkdir(parents=True, exist_ok=True)
-    _remove_stale_temps(path)
+    remove_stale_saves(path)
     return path
 
 
@@ -266,7 +268,7 @@ def require_regular(path: Path, st: os.stat_result) -> None:
     raise DatabaseError(f"database path {path} is {kind}, not a regular file")
 
 
-def _remove_stale_temps(path: Path) -> None:
+def remove_stale_saves(path: Path) -> None:
     """Delete temp files of earlier saves to ``path`` whose process no longer runs."""
     pattern = re.compile(_TMP_RE.format(name=re.escape(path.name)))
     for entry in _folder(path).iterdir():

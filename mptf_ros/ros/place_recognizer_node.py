@@ -18,6 +18,7 @@ then it is built once, after the first cloud.
 from __future__ import annotations
 
 import math
+import signal
 import sys
 import threading
 import time
@@ -34,7 +35,15 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
-from mptf_ros.config import RecognizerConfig, config_from_dict, flatten, parameter_help, unknown_parameters
+from mptf_ros.config import (
+    RecognizerConfig,
+    config_from_dict,
+    flatten,
+    mode_defaults,
+    mode_dependent,
+    parameter_help,
+    unknown_parameters,
+)
 from mptf_ros.descriptors import needs_sensor
 from mptf_ros.live import LivePipeline, PipelineCounters, run_counters
 from mptf_ros.loop_candidates import LoopCandidate
@@ -81,6 +90,7 @@ class PlaceRecognizerNode(Node):
         self._problems: dict[str, int] = {}
         self._problem_seen: dict[str, float] = {}
         self._stopping = threading.Event()
+        self._saving = False  # a save is draining the verify queue: no periodic save inside it
         self._inserted = 0
         self._fatal: str | None = None
 
@@ -111,7 +121,8 @@ class PlaceRecognizerNode(Node):
             self._log_ready()
 
     def _build(self, cfg: RecognizerConfig) -> PlaceRecognizer:
-        return PlaceRecognizer.from_config(cfg, log=self.get_logger().info, verifier_process=True)
+        return PlaceRecognizer.from_config(cfg, log=self.get_logger().info, verifier_process=True,
+                                           warn=self.get_logger().warning)
 
     def _log_ready(self) -> None:
         rec = self.recognizer
@@ -125,13 +136,22 @@ class PlaceRecognizerNode(Node):
     # -- parameters ---------------------------------------------------------------------
 
     def _read_parameters(self) -> RecognizerConfig:
+        """Every parameter of the schema; ``mode`` first, so that the others are declared with
+        the defaults of that mode (a parameter given explicitly wins, as any ROS override)."""
         helps = parameter_help()
-        values = {}
+        by_mode = mode_dependent()
+        mode = self.declare_parameter("mode", RecognizerConfig().mode, ParameterDescriptor(description=helps["mode"])).value
+        defaults = mode_defaults(mode) if isinstance(mode, str) else {}
+        values: dict[str, Any] = {"mode": mode}
         for name, default in flatten(RecognizerConfig()).items():
+            if name == "mode":
+                continue
             # doubles accept integers on the command line (-p exclude_recent_s:=30)
             dynamic = isinstance(default, (float, list))
-            desc = ParameterDescriptor(description=helps[name], dynamic_typing=dynamic)
-            values[name] = self.declare_parameter(name, default, desc).value
+            text = helps[name] + ("".join(f"; default in {m} mode: {v}" for m, v in by_mode[name].items())
+                                  if name in by_mode else "")
+            desc = ParameterDescriptor(description=text, dynamic_typing=dynamic)
+            values[name] = self.declare_parameter(name, defaults.get(name, default), desc).value
         return config_from_dict(values)
 
     def _warn_unknown_parameters(self) -> None:
@@ -231,8 +251,8 @@ class PlaceRecognizerNode(Node):
         if keyframe.inserted:
             self._inserted += 1  # counted here, in keyframe order: the describe thread runs ahead
             n = self.cfg.save_every_n_keyframes
-            if self.cfg.database_path and n > 0 and self._inserted % n == 0:
-                self._try_save("periodic save")
+            if self.cfg.database_path and n > 0 and self._inserted % n == 0 and not self._saving:
+                self._try_save("periodic save", drain_here=True)
 
     def _publish_markers(self, keyframe: Keyframe, cands: list[LoopCandidate]) -> None:
         by_id = {int(m.keyframe_id): m for m, _, _ in keyframe.matches}
@@ -250,6 +270,9 @@ class PlaceRecognizerNode(Node):
         if self.recognizer is None:
             response.success, response.message = False, "no cloud yet: the recognizer waits for the first cloud"
             return response
+        if self.cfg.mode != "mapping":
+            response.success, response.message = False, "localization mode does not change the map: nothing to save"
+            return response
         error = self._try_save("save on request")
         if error is not None:
             response.success, response.message = False, error
@@ -257,20 +280,37 @@ class PlaceRecognizerNode(Node):
         response.success, response.message = True, f"saved {len(self.recognizer.database)} keyframes to {self.cfg.database_path}"
         return response
 
-    def save_database(self) -> int:
-        """Write the database now (atomic); raises on failure."""
-        with self._db_lock:
+    def save_database(self, drain_here: bool = False) -> int | None:
+        """Save the map now, complete: every keyframe in the database with its cloud. The
+        describe thread is held off (``_db_lock``) while the keyframes it already inserted are
+        verified: in this thread with ``drain_here`` (the verify thread's periodic save, or the
+        final save once the pipeline stopped), else by the verify thread while this one waits.
+        Returns the keyframes saved, or None when another save already running covers this one.
+        Raises on failure."""
+        while not self._db_lock.acquire(timeout=0.05):
+            if drain_here and self._saving:
+                return None  # a save from another thread waits for this thread: it covers ours
+        try:
+            self._saving = True
+            if self.pipeline is not None:
+                if drain_here:
+                    self.pipeline.drain_waiting()
+                elif not self.pipeline.wait_verified(60.0):
+                    raise TimeoutError("the keyframes waiting for verification were not handled within 60 s")
             self.recognizer.save_database(self.cfg.database_path)
             n = len(self.recognizer.database)
+        finally:
+            self._saving = False
+            self._db_lock.release()
         self.counters["saves"] += 1
         self._save_error = None
         return n
 
-    def _try_save(self, what: str) -> str | None:
+    def _try_save(self, what: str, drain_here: bool = False) -> str | None:
         """Save, and on failure count it, keep /diagnostics at WARN and return the reason."""
         try:
-            self.save_database()
-        except (OSError, ValueError) as err:
+            self.save_database(drain_here)
+        except Exception as err:  # noqa: BLE001 - any failure of a save: counted, said, the node goes on
             self.counters["save_failures"] += 1
             self._save_error = f"{what} of {self.cfg.database_path} failed: {err}"
             self._warn(self._save_error)
@@ -299,6 +339,7 @@ class PlaceRecognizerNode(Node):
             for key in ("clouds_evicted", "prepared_misses"):
                 if key in stats:
                     values[key] = stats[key]
+        values["verification_restarts"] = int(getattr(verifier, "restarts", 0))
         for key in ("latency_ms_median", "latency_ms_p95"):
             values[key] = math.nan if values.get(key) is None else float(values[key])  # type: ignore[arg-type]
         for step, ms in (rec.stats.last_ms.items() if rec is not None else ()):
@@ -315,7 +356,7 @@ class PlaceRecognizerNode(Node):
             return f"verification unavailable, candidates go out unverified: {failure}"
         now = time.monotonic()
         for key in ("malformed", "failed", "skipped_sparse", "skipped_degenerate", "odom_refused", "no_pose",
-                    "dropped", "verification_dropped", "published_unverified"):
+                    "dropped", "verification_dropped", "published_unverified", "verification_restarts"):
             if int(values[key]) > self._problems.get(key, 0):  # type: ignore[call-overload]
                 self._problems[key] = int(values[key])  # type: ignore[call-overload]
                 self._problem_seen[key] = now
@@ -335,19 +376,28 @@ class PlaceRecognizerNode(Node):
         """Stop the pipeline (after the cloud in hand and the waiting keyframes) and save the
         database; returns False when the final save failed."""
         self._stopping.set()
-        if self.pipeline is not None:
-            self.pipeline.stop(drain=True, timeout=30.0)
-        if self.recognizer is None:
-            return True
         ok = True
-        if self.cfg.database_path and self.cfg.mode == "mapping":
-            try:
-                n = self.save_database()
+        try:
+            if self.pipeline is not None:
+                self.pipeline.stop(drain=True, timeout=30.0)
+        except Exception as err:  # noqa: BLE001 - still save what was described
+            print(f"place_recognizer: stopping the pipeline failed: {type(err).__name__}: {err}", file=sys.stderr, flush=True)
+            ok = False
+        if self.recognizer is None:
+            return ok
+        try:
+            if self.cfg.database_path and self.cfg.mode == "mapping":
+                n = self.save_database(drain_here=True)  # the pipeline's threads have stopped
                 print(f"place_recognizer: saved {n} keyframes to {self.cfg.database_path}", flush=True)
-            except (OSError, ValueError) as err:
-                print(f"place_recognizer: saving {self.cfg.database_path} failed: {err}", file=sys.stderr, flush=True)
-                ok = False
-        self.recognizer.close()
+        except Exception as err:  # noqa: BLE001 - any failure of the final save: one line, exit status 1
+            print(f"place_recognizer: saving {self.cfg.database_path} failed: {type(err).__name__}: {err}",
+                  file=sys.stderr, flush=True)
+            ok = False
+        finally:
+            try:
+                self.recognizer.close()
+            except Exception as err:  # noqa: BLE001 - the map is saved or said not to be; report and go
+                print(f"place_recognizer: closing the verifier failed: {err}", file=sys.stderr, flush=True)
         return ok
 
 
@@ -360,15 +410,24 @@ def main(args: list[str] | None = None) -> None:
         print(f"place_recognizer: {err}", file=sys.stderr, flush=True)
         rclpy.try_shutdown()
         raise SystemExit(1) from None
-    saved = True
+    saved, failed = True, None
     try:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception as err:  # noqa: BLE001 - a callback failed: save what there is, then exit 1
+        failed = f"{type(err).__name__}: {err}"
     finally:
+        # More Ctrl-Cs (a user pressing on, a process group signalled again) must not
+        # interrupt the final save, nor reach rclpy's handler once its context is gone.
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
         saved = node.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
+    if failed is not None:
+        print(f"place_recognizer: {failed}", file=sys.stderr, flush=True)
+        raise SystemExit(1)
     if node._fatal is not None:
         print(f"place_recognizer: {node._fatal}", file=sys.stderr, flush=True)
         raise SystemExit(1)

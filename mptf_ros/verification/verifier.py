@@ -100,9 +100,12 @@ class Verifier(Registrar):
         prepared_cache_mb: float = _DEFAULTS.prepared_cache_mb,
         min_range: float = 1.0,
         max_range: float = 80.0,
+        journal: str | Path | None = None,
         **registration: Any,
     ) -> None:
-        """The cloud store's limits and the sensor's range; ``registration``: the settings of
+        """The cloud store's limits (``journal``: see
+        :class:`~mptf_ros.verification.cloud_store.KeyframeCloudStore`) and the sensor's
+        range; ``registration``: the settings of
         :class:`~mptf_ros.verification.registration.Registrar` (``inlier_distance``, ``min_fitness``, ...)."""
         super().__init__(**registration)
         if not (math.isfinite(prepared_cache_mb) and prepared_cache_mb >= 0):
@@ -111,7 +114,7 @@ class Verifier(Registrar):
             raise ValueError(f"need 0 <= min_range < max_range, got {min_range}, {max_range}")
         self.min_range = float(min_range)
         self.max_range = float(max_range)
-        self.store = KeyframeCloudStore(max_clouds_in_memory, max_clouds_on_disk, cache_root)
+        self.store = KeyframeCloudStore(max_clouds_in_memory, max_clouds_on_disk, cache_root, journal)
         self.prepared_cache_bytes = int(prepared_cache_mb * 1e6)
         self._prepared: OrderedDict[int, PreparedCloud] = OrderedDict()
         self._prepared_bytes = 0
@@ -221,15 +224,19 @@ class Verifier(Registrar):
         return {"clouds_stored": len(self.store), "clouds_in_memory": self.store.in_memory,
                 "clouds_evicted": self.store.evicted, "prepared_misses": self.prepared_misses}
 
-    def open_archive(self, map_path: str | Path) -> None:
-        """Read clouds the store does not hold from a saved map's ``<map>.clouds/``."""
+    def open_archive(self, map_path: str | Path, map_id: str, binding: dict[str, Any] | None) -> int:
+        """Read the clouds the store does not hold from a saved map's ``<map>.clouds/`` (the
+        one ``binding`` of map ``map_id`` names); returns how many it holds. ``MapError`` with
+        the reason when they cannot be used."""
         from mptf_ros.verification.cloud_store import MapClouds
 
-        self.store.archive = MapClouds.open(map_path)
+        self.store.archive = MapClouds.open(map_path, map_id, binding)
+        return len(self.store.archive)
 
-    def save_map(self, map_path: str | Path) -> None:
-        """Write the stored clouds beside a saved map (``<map>.clouds/``)."""
-        self.store.save_map(map_path, self.voxel_size)
+    def save_map(self, map_path: str | Path, map_id: str, keys: list[int]) -> dict[str, Any]:
+        """Write the clouds of the keyframes ``keys`` beside a map about to be saved
+        (``<map>.clouds/<map_id>/``); returns the binding its file records."""
+        return self.store.save_map(map_path, map_id, keys, self.voxel_size)
 
     # -- checks ---------------------------------------------------------------------------
 

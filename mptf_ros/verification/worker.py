@@ -8,10 +8,19 @@ thread, 0.3 % without verification). :class:`VerifierProcess` runs a
 :class:`~mptf_ros.verification.Verifier` in a process of its own and offers the part of its
 interface the recognizer uses; the calling thread waits on a pipe, without the GIL.
 
-The worker owns the keyframe clouds (its spill folder is its own, reclaimed like any other
-when the process is gone). It ends when the node closes it or when its pipe closes (the node
-died); when the worker dies, every later call raises ``VerificationError``, so candidates go
-out unverified (counted) rather than being lost silently.
+What keeps a map whole whatever happens to the worker:
+
+- The worker ignores SIGINT and SIGTERM (Ctrl-C signals the whole process group, systemd
+  SIGTERMs it): it is stopped by its parent through the pipe, and it ends when the pipe
+  closes (the parent died).
+- Every keyframe cloud the worker stores is written at once into a *journal* folder that the
+  parent owns and keeps locked (:class:`~mptf_ros.verification.cloud_store.KeyframeCloudStore`
+  with ``journal``). A worker that dies (killed, out of memory) is started again on the same
+  journal, at most :data:`MAX_RESTARTS` times, and finds every cloud again; the call it died
+  in is tried once more. Only when the restarts are spent do later calls raise
+  ``VerificationError`` (candidates go out unverified, counted).
+- Saving the map's clouds reads the journal in this process (:meth:`VerifierProcess.save_map`),
+  so a save works whether or not the worker lives.
 
 The worker is started with ``spawn`` (never ``fork`` in a process with DDS threads), so a
 script that builds one must keep its top-level code under ``if __name__ == "__main__":``, as
@@ -21,22 +30,32 @@ script that builds one must keep its top-level code under ``if __name__ == "__ma
 from __future__ import annotations
 
 import multiprocessing
+import shutil
+import signal
 import threading
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mptf_ros.verification.verifier import VerificationError, VerificationResult, Verifier
+from mptf_ros.verification.cloud_store import CloudStoreError, MapClouds, default_cache_root, make_locked_folder
+from mptf_ros.verification.registration import VerificationError, VerificationResult
+from mptf_ros.verification.verifier import Verifier
 
-__all__ = ["VerifierProcess"]
+__all__ = ["VerifierProcess", "MAX_RESTARTS"]
 
 #: Seconds the worker may take to start (imports, the spill folder).
 START_TIMEOUT_S = 120.0
+#: Times a dead worker is started again before verification gives up for the run.
+MAX_RESTARTS = 3
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 def _serve(conn: Any, kwargs: dict[str, Any]) -> None:
     """The worker: build the verifier, then answer ``(method, args)`` requests in order."""
+    for sig in _STOP_SIGNALS:  # the parent stops us through the pipe, not a group's signal
+        signal.signal(sig, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)  # blocked by the parent while it spawned us
     try:
         verifier = Verifier(**kwargs)
     except Exception as err:  # noqa: BLE001 - reported to the parent, which raises it
@@ -63,16 +82,47 @@ def _serve(conn: Any, kwargs: dict[str, Any]) -> None:
 class VerifierProcess:
     """A :class:`~mptf_ros.verification.Verifier` in a worker process (same arguments).
 
-    Thread-safe: one request at a time goes through the pipe.
+    Thread-safe: one request at a time goes through the pipe. ``restarts``: how often a dead
+    worker was started again.
     """
 
     def __init__(self, **kwargs: Any) -> None:
-        ctx = multiprocessing.get_context("spawn")  # never fork a process with DDS threads
-        self._conn, child = ctx.Pipe()
-        self._process = ctx.Process(target=_serve, args=(child, kwargs), name="mptf_verifier", daemon=True)
+        root = Path(kwargs.get("cache_root") or default_cache_root())
+        self._journal, self._journal_lock = make_locked_folder(root)  # ours: reclaimed only when we are gone
+        self._kwargs = {**kwargs, "journal": str(self._journal)}
         self._lock = threading.Lock()
         self._closed = False
-        self._process.start()
+        self._archive: MapClouds | None = None
+        self._archive_args: tuple[str, str, dict[str, Any] | None] | None = None
+        self.restarts = 0
+        self.last_failure: str | None = None
+        try:
+            self._start()
+        except BaseException:
+            self._remove_journal()
+            raise
+
+    @classmethod
+    def from_config(cls, cfg: Any, sensor: Any) -> VerifierProcess:
+        return cls(**Verifier.config_kwargs(cfg, sensor))
+
+    @property
+    def pid(self) -> int | None:
+        return self._process.pid
+
+    # -- the worker's life ------------------------------------------------------------------
+
+    def _start(self) -> None:
+        ctx = multiprocessing.get_context("spawn")  # never fork a process with DDS threads
+        self._conn, child = ctx.Pipe()
+        self._process = ctx.Process(target=_serve, args=(child, self._kwargs), name="mptf_verifier", daemon=True)
+        # The child inherits the signal mask through fork and exec: blocked, a Ctrl-C that
+        # reaches the group while the worker starts stays pending until it ignores it.
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+        try:
+            self._process.start()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
         child.close()
         if not self._conn.poll(START_TIMEOUT_S):
             self._process.kill()
@@ -82,14 +132,8 @@ class VerifierProcess:
             self._process.join(5.0)
             raise value
         self.voxel_size = float(value)
-
-    @classmethod
-    def from_config(cls, cfg: Any, sensor: Any) -> VerifierProcess:
-        return cls(**Verifier.config_kwargs(cfg, sensor))
-
-    @property
-    def pid(self) -> int | None:
-        return self._process.pid
+        if self._archive_args is not None:
+            self._request("open_archive", *self._archive_args)
 
     def _gone(self) -> VerificationError:
         self._process.join(1.0)
@@ -102,18 +146,39 @@ class VerifierProcess:
         except (EOFError, OSError):
             raise self._gone() from None
 
+    def _request(self, method: str, *args: Any) -> Any:
+        """One request to the live worker (the caller holds the lock); ``VerificationError``
+        when the worker is gone."""
+        try:
+            self._conn.send((method, args))
+        except OSError:  # BrokenPipeError among them
+            raise self._gone() from None
+        kind, value = self._receive()
+        if kind == "error":
+            raise value
+        return value
+
+    def _restart(self, why: VerificationError) -> None:
+        """Start a new worker on the same journal, or raise ``why`` when the restarts are spent."""
+        self._conn.close()
+        if self.restarts >= MAX_RESTARTS:
+            self.last_failure = f"{why}; not started again after {MAX_RESTARTS} restarts"
+            raise VerificationError(self.last_failure) from None
+        self.restarts += 1
+        self.last_failure = f"{why}; started again ({self.restarts} of {MAX_RESTARTS})"
+        self._start()
+
     def _call(self, method: str, *args: Any) -> Any:
         with self._lock:
             if self._closed:
                 raise VerificationError("the verification worker is closed")
             try:
-                self._conn.send((method, args))
-            except OSError:  # BrokenPipeError among them
-                raise self._gone() from None
-            kind, value = self._receive()
-        if kind == "error":
-            raise value
-        return value
+                return self._request(method, *args)
+            except VerificationError as err:
+                if self._process.is_alive() or "is gone" not in str(err):
+                    raise  # the request failed, the worker lives
+                self._restart(err)
+                return self._request(method, *args)  # once more, on the new worker
 
     # -- the Verifier interface the recognizer uses -----------------------------------------
 
@@ -125,11 +190,39 @@ class VerifierProcess:
     def store_cloud(self, keyframe_id: int, xyz: np.ndarray) -> None:
         self._call("store_cloud", keyframe_id, np.ascontiguousarray(xyz, dtype=np.float32))
 
-    def open_archive(self, map_path: str | Path) -> None:
-        self._call("open_archive", str(map_path))
+    def open_archive(self, map_path: str | Path, map_id: str, binding: dict[str, Any] | None) -> int:
+        """As :meth:`Verifier.open_archive`; checked here first (``MapError``), then in the worker."""
+        archive = MapClouds.open(map_path, map_id, binding)
+        args = (str(map_path), map_id, binding)
+        self._call("open_archive", *args)
+        self._archive, self._archive_args = archive, args
+        return len(archive)
 
-    def save_map(self, map_path: str | Path) -> None:
-        self._call("save_map", str(map_path))
+    def save_map(self, map_path: str | Path, map_id: str, keys: list[int]) -> dict[str, Any]:
+        """As :meth:`Verifier.save_map`, from the journal in this process: it works whether or
+        not the worker lives. The lock keeps requests out meanwhile, so every journal file of a
+        stored keyframe is complete."""
+        with self._lock:
+            def load(key: int) -> np.ndarray:
+                path = self._journal / f"keyframe_{int(key)}.npy"
+                if path.is_file():
+                    try:
+                        return np.load(path)
+                    except (OSError, ValueError) as err:
+                        raise CloudStoreError(f"journal cloud of keyframe {key} unreadable: {err}") from err
+                if self._archive is not None and key in self._archive:
+                    return self._archive.get(key)
+                raise KeyError(key)
+
+            binding = MapClouds.save(map_path, map_id, keys, load, self.voxel_size, self._archive)
+            self._archive = MapClouds.open(map_path, map_id, binding)
+            self._archive_args = (str(map_path), map_id, binding)
+            if not self._closed and self._process.is_alive():
+                try:  # the worker reads the map's clouds from the new manifest from now on
+                    self._request("open_archive", *self._archive_args)
+                except VerificationError:
+                    pass  # it died; a restarted one opens the new manifest
+            return binding
 
     def stats(self) -> dict[str, int]:
         return self._call("stats")
@@ -138,7 +231,7 @@ class VerifierProcess:
         return int(self.stats()["clouds_stored"])
 
     def close(self) -> None:
-        """Stop the worker (it removes its spill folder); idempotent."""
+        """Stop the worker and remove the journal; idempotent."""
         with self._lock:
             if self._closed:
                 return
@@ -154,3 +247,8 @@ class VerifierProcess:
                 self._process.kill()
                 self._process.join(5.0)
             self._conn.close()
+            self._remove_journal()
+
+    def _remove_journal(self) -> None:
+        shutil.rmtree(self._journal, ignore_errors=True)
+        self._journal_lock.close()
