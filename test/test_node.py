@@ -242,7 +242,9 @@ def test_node_end_to_end(ros_env: dict[str, str], tmp_path: Path, drive) -> None
         assert int(new.query_id) >= keyframes and frame_of[round(new.match_stamp, 3)] % lap < 12
         # the map's keyframe clouds were saved beside it: its matches are verified after a restart
         assert new.has_pose and 0.3 <= new.fitness <= 1.0
-        assert (tmp_path / "map.mptfdb.clouds" / "manifest.json").is_file()
+        from test_node_stops import map_is_whole
+
+        assert map_is_whole(db_path) == keyframes
         reply = peer.call_save()
         assert reply.success and f"saved {keyframes + 6} keyframes" in reply.message
         ids = sorted(DescriptorDatabase.load(db_path).keyframe_ids.tolist())
@@ -355,34 +357,6 @@ def test_fault_injection_counts_every_bad_input_exactly(ros_env: dict[str, str],
             in_turn += rec.process(cloud, None if nan_odom else pose)
     assert len(live) > 10 and any(c.has_pose for c in live)
     np.testing.assert_array_equal(to_rows(live), to_rows(in_turn))  # NaN where not estimated, on both sides
-
-
-def test_failed_saves_show_in_diagnostics_and_the_exit_status(ros_env: dict[str, str], drive) -> None:  # noqa: ANN001
-    """A database_path that can never be written: every save used to fail with a WARN line
-    only, /diagnostics stayed OK and the node exited 0, having lost every keyframe. An unknown
-    parameter used to be ignored without a word."""
-    clouds, _ = drive
-    proc = start_node(ros_env, descriptor="scan_context", database_path="/etc/hostname/x.mptfdb",
-                      save_every_n_keyframes=3, diagnostics_period_s=0.1, descriptr="mptf")
-    peer = Peer()
-    try:
-        wait_for(lambda: peer.clouds.get_subscription_count() > 0 and peer.diag_value("clouds") == 0, 60,
-                 "the node's subscription", proc)
-        for n, cloud in enumerate(clouds[:4], start=1):
-            peer.publish(cloud)
-            wait_handled(peer, n, proc)
-        wait_for(lambda: peer.diag_value("save_failures") >= 1, 30, "a failed periodic save", proc, peer.diag_state)
-        from diagnostic_msgs.msg import DiagnosticStatus
-
-        wait_for(lambda: peer.got["diag"][-1].status[0].level == DiagnosticStatus.WARN, 10, "WARN", proc)
-        status = peer.got["diag"][-1].status[0]
-        assert "periodic save of /etc/hostname/x.mptfdb failed" in status.message
-    finally:
-        out = stop_node(proc)
-        peer.close()
-    assert proc.returncode == 1, out
-    assert "saving /etc/hostname/x.mptfdb failed" in out
-    assert "ignoring unknown parameters descriptr" in out
 
 
 @pytest.mark.parametrize("param,value,message", [

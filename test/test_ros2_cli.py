@@ -141,6 +141,35 @@ def test_ros2_launch_honours_the_params_file(workspace: dict[str, str], ros_env:
     assert "process has finished cleanly" in out or proc.returncode == 0, out
 
 
+def test_ros2_launch_ctrl_c_saves_the_map_and_a_failed_node_fails_launch(workspace: dict[str, str], ros_env: dict[str, str],
+                                                                         tmp_path: Path) -> None:
+    """Ctrl-C of ``ros2 launch`` (SIGINT to the group: launch and the node) saves the map with
+    its clouds and launch exits 0; a node that fails (here a missing model) used to leave
+    ``ros2 launch`` exiting 0 as well: now 1."""
+    from test_node_stops import map_is_whole
+
+    env = _env(workspace, ros_env)
+    path = tmp_path / "map.mptfdb"
+    proc = start(env, "launch", "mptf_ros", "place_recognizer.launch.py", "descriptor:=scan_context",
+                 f"database_path:={path}", "save_every_n_keyframes:=0")
+    peer = Peer()
+    try:
+        wait_for(lambda: peer.clouds.get_subscription_count() > 0, 60, "the launched node", proc)
+        clouds, _ = drive_clouds(laps=1, side=30.0)
+        for cloud in clouds[:8]:
+            peer.publish(cloud)
+            time.sleep(0.5)
+        time.sleep(2.0)
+    finally:
+        out = stop(proc)
+        peer.close()
+    assert proc.returncode == 0 and "saved" in out, out
+    assert 6 <= map_is_whole(path) <= 8
+    failed = subprocess.run([str(ROS2), "launch", "mptf_ros", "place_recognizer.launch.py", "descriptor:=mptf",
+                             f"model_path:={tmp_path / 'missing.pt'}"], env=env, capture_output=True, text=True, timeout=120)
+    assert failed.returncode == 1 and "missing.pt" in failed.stdout + failed.stderr, failed.stdout + failed.stderr
+
+
 def test_ros2_launch_of_the_pose_graph_node(workspace: dict[str, str], ros_env: dict[str, str], tmp_path: Path) -> None:
     """pose_graph.launch.py: the installed config/pose_graph.yaml by default, a params file of
     one's own honoured as it is, and only the arguments given overriding it."""
