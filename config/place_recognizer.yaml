@@ -54,6 +54,10 @@
     candidates_topic: /mptf/loop_candidates
     # visualization_msgs/MarkerArray of the loop closures (with odom_topic and publish_markers) (node only)
     markers_topic: /mptf/loop_markers
+    # geometry_msgs/PoseWithCovarianceStamped: in localization mode, the robot's (base) pose in the map for every keyframe with a verified candidate (remap it to /initialpose for Nav2) (node only)
+    map_pose_topic: /mptf/map_pose
+    # frame_id of the map poses: the frame of the map's keyframe poses (node only)
+    map_frame: map
     # also publish lio_loop/loop_closure_detection: [query_stamp, match_stamp] (LIO-SAM) (node only)
     lio_sam_compat: false
     # publish /mptf/loop_markers (MarkerArray) when poses are known (node only)

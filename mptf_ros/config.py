@@ -194,6 +194,10 @@ class RecognizerConfig:
                                "a relative name is resolved in the node's namespace", node_only=True, check="topic")
     markers_topic: str = _f("/mptf/loop_markers", "visualization_msgs/MarkerArray of the loop closures (with "
                             "odom_topic and publish_markers)", node_only=True, check="topic")
+    map_pose_topic: str = _f("/mptf/map_pose", "geometry_msgs/PoseWithCovarianceStamped: in localization mode, the "
+                             "robot's (base) pose in the map for every keyframe with a verified candidate (remap it to "
+                             "/initialpose for Nav2)", node_only=True, check="topic")
+    map_frame: str = _f("map", "frame_id of the map poses: the frame of the map's keyframe poses", node_only=True)
     lio_sam_compat: bool = _f(
         False, "also publish lio_loop/loop_closure_detection: [query_stamp, match_stamp] (LIO-SAM)", node_only=True
     )

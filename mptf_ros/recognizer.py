@@ -105,6 +105,9 @@ class Keyframe:
     matches: list[tuple[Any, float, float]]
     inserted: bool
     ms: dict[str, float] = field(default_factory=dict)
+    #: match id -> covariance of the verified registration (6x6, x y z roll pitch yaw, the
+    #: query LiDAR frame), for the candidates that passed
+    covariances: dict[int, np.ndarray] = field(default_factory=dict)
 
     @property
     def stamp_s(self) -> float:
@@ -302,9 +305,9 @@ class PlaceRecognizer:
         results: list[Any] = [None] * len(keyframe.matches)
         if self.verifier is not None:
             pairs = [(int(match.keyframe_id), float(yaw)) for match, _, yaw in keyframe.matches]
-            try:
+            try:  # localisation needs one verified pose: the best match that passes
                 results = self.verifier.check_keyframe(keyframe.id if keyframe.inserted else None,
-                                                       keyframe.cloud.xyz, pairs)
+                                                       keyframe.cloud.xyz, pairs, first_accepted=self.mode == "localization")
             except VerificationError as err:  # the verification worker is gone: nothing checked
                 self.verification_failure = str(err)
         for (match, distance, yaw), result in zip(keyframe.matches, results):
@@ -315,6 +318,8 @@ class PlaceRecognizer:
                     self.stats.rejected_degenerate_registration += result.reason == "degenerate"
                     continue
                 T, fitness, yaw = result.T, result.fitness, result.yaw
+                if result.covariance is not None:
+                    keyframe.covariances[int(match.keyframe_id)] = result.covariance
             elif self.verifier is not None:  # no stored cloud, an unreadable one, no worker
                 self.stats.unverified += 1
                 if not self.publish_unverified:

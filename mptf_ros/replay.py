@@ -33,6 +33,7 @@ from mptf_ros.datasets.base import DatasetError
 from mptf_ros.datasets.rosbag import BagClouds
 from mptf_ros.evaluation.loops import evaluate, evaluate_localization, plot_trajectory
 from mptf_ros.loop_candidates import FIELDS, LoopCandidate
+from mptf_ros.map_pose import MapPose, best_map_pose
 from mptf_ros.poses import invert
 from mptf_ros.live import LivePipeline, PipelineCounters, run_counters
 from mptf_ros.recognizer import Keyframe, PlaceRecognizer
@@ -59,8 +60,10 @@ class ReplayResult:
 class _Collector:
     """Gathers what the recognizer produced, keyframe by keyframe (in keyframe order)."""
 
-    def __init__(self, lidar_to_base: np.ndarray) -> None:
+    def __init__(self, lidar_to_base: np.ndarray, localization: bool = False) -> None:
         self.result = ReplayResult()
+        self.localization = localization
+        self.map_poses: list[MapPose] = []  # localization: the robot's pose in the map per verified keyframe
         self.frames: list[tuple[int, list[LoopCandidate]]] = []
         self.odometry: list[tuple[float, np.ndarray]] = []  # base-frame poses, as the candidates are
         self.critical_ms: list[float] = []
@@ -81,6 +84,10 @@ class _Collector:
         if cands:
             self.result.candidates += cands
             self.frames.append((keyframe.cloud.stamp_ns, cands))
+            if self.localization:
+                found = best_map_pose(keyframe, cands, self.lidar_to_base)
+                if found is not None:
+                    self.map_poses.append(found)
 
     def pose(self, stamp_s: float, odom: np.ndarray | None) -> None:
         if odom is not None:
@@ -134,7 +141,7 @@ def replay(
     # Paced like the node, verification runs in a worker process as the node's does.
     rec = recognizer or PlaceRecognizer.from_config(cfg, log, verifier_process=rate is not None)
     try:
-        collect = _Collector(source.lidar_to_base)
+        collect = _Collector(source.lidar_to_base, localization=rec.mode == "localization")
         iterator: Any = source
         if progress:
             from tqdm import tqdm
@@ -186,7 +193,8 @@ def replay(
         elif map_bag is not None and collect.gt_poses:
             summary["evaluation"] = evaluate_localization(collect.gt_poses, result.keyframes, rec.database,
                                                           BagClouds(map_bag, gt_topic=gt_topic), result.candidates,
-                                                          radius, lidar_to_base=collect.lidar_to_base)
+                                                          radius, lidar_to_base=collect.lidar_to_base,
+                                                          map_poses=collect.map_poses)
         else:
             summary["evaluation"] = None  # matches are in another session's map: give map_bag
         if cfg.database_path and rec.mode == "mapping":
@@ -201,6 +209,8 @@ def replay(
             if output_bag:
                 write_candidates_bag(out / "candidates_bag", collect.frames, cfg.candidates_topic)
                 summary["output_bag"] = str(out / "candidates_bag")
+            if rec.mode == "localization":
+                summary["map_poses"] = str(write_map_poses(out / "map_poses.tum", collect.map_poses))
             result.out_dir = write_results(out, result, cfg)
     finally:
         if recognizer is None:
@@ -258,6 +268,18 @@ def write_optimized_trajectory(out: Path, odometry: list[tuple[float, np.ndarray
     from mptf_ros.mapping.loop_closure_graph import optimise_trajectory
 
     return optimise_trajectory(odometry, candidates).write_tum(out / "optimized_trajectory.tum")
+
+
+def write_map_poses(path: Path, map_poses: list[MapPose]) -> Path:
+    """TUM lines ``stamp x y z qx qy qz qw``: the robot's pose in the map per verified keyframe."""
+    from mptf_ros.poses import quat_from_matrix
+
+    with path.open("w") as fh:
+        for mp in map_poses:
+            x, y, z = (float(v) for v in mp.pose[:3, 3])
+            q = quat_from_matrix(mp.pose[:3, :3])
+            fh.write(f"{mp.stamp_s:.9f} {x:.6f} {y:.6f} {z:.6f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
+    return path
 
 
 def write_results(out: Path, result: ReplayResult, cfg: RecognizerConfig) -> Path:

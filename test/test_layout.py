@@ -22,7 +22,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("model", "database", "world", "gate", "datasets"),
     ("descriptors",),  # cloud -> vector + signature (uses model)
     ("verification",),  # GICP checks (uses the signatures)
-    ("recognizer", "live"),  # the core that ties them together
+    ("recognizer", "live", "map_pose"),  # the core that ties them together
     ("evaluation", "training"),
     ("mapping",),  # pose graph, odometry, slam (drives the recognizer)
     ("replay",),  # a bag through the recognizer, graded and optimised
@@ -139,7 +139,7 @@ def _definitions(pattern: str) -> list[str]:
     (r"np\.trace\(\w+(\[:3, :3\])?\) - 1", "mptf_ros/poses.py"),  # the rotation angle
     (r"% \(2(\.0)? \* (math|np)\.pi\) - (math|np)\.pi", "mptf_ros/poses.py"),  # angle wrapping
     (r"^def (yaw_matrix|wrap_angle|rotation_angle|relative_in_base|relative_in_lidar|invert)\(", "mptf_ros/poses.py"),
-    (r"\bumeyama_alignment\b|\.align\(ref", "mptf_ros/mapping/trajectory_error.py"),  # trajectory alignment
+    (r"\bumeyama_alignment\b|\.align\(ref", "mptf_ros/evaluation/trajectory_error.py"),  # trajectory alignment
     (r"\"/mptf/loop_candidates\"", "mptf_ros/config.py"),  # the candidates topic: a parameter's default
     (r"\"shared\"\s*/\s*\"data\"", "mptf_ros/datasets/real_scans.py"),  # where ../shared/data lies
 ])

@@ -101,7 +101,7 @@ def test_mptf_slam_closes_loops_of_a_drifting_drive(town: Town, tmp_path: Path) 
     # the TUM files are evo's: the same APE from the files
     from evo.tools import file_interface
 
-    from mptf_ros.mapping.trajectory_error import trajectory_metrics
+    from mptf_ros.evaluation.trajectory_error import trajectory_metrics
 
     ref = file_interface.read_tum_trajectory_file(str(out / "ground_truth.tum"))
     est = file_interface.read_tum_trajectory_file(str(out / "optimized.tum"))

@@ -19,6 +19,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     bench.command("pipeline")(bench_pipeline_cmd)
     bench.command("live")(bench_live_cmd)
     bench.command("fault-drive")(bench_fault_drive_cmd)
+    bench.command("kills")(bench_kills_cmd)
 
 
 def _config(config: Path | None, descriptor: str | None, model: Path | None, sensor: str | None):  # noqa: ANN202
@@ -265,3 +266,28 @@ def bench_fault_drive_cmd(
         raise typer.BadParameter("--every must be >= 1")
     n = write_fault_drive(src, dst, every, topic)
     typer.echo(f"{dst}: {n} clouds replaced by degenerate ones (every {every}th)")
+
+
+def bench_kills_cmd(
+    map_bag: Path = typer.Argument(..., help="rosbag2 drive the node maps (with /ground_truth)"),
+    next_bag: Path = typer.Argument(..., help="the next session in the same place, localised in each map left"),
+    kills: int = typer.Option(200, "--kills", help="trials: a fresh map, a random stop at a random instant"),
+    seed: int = typer.Option(0, "--seed", help="seed of the stops and instants"),
+    rate: float = typer.Option(4.0, "--rate", help="the drive played at this multiple of the bag's pace"),
+    save_every: int = typer.Option(10, "--save-every", help="save_every_n_keyframes of the mapping node"),
+    config: Path | None = typer.Option(None, "--config", help="YAML config of the node (descriptor, sensor, ...)"),
+    out: Path = typer.Option(Path("kills_out"), "--out", help="work folder: the map, kills.json"),
+) -> None:
+    """Kill a mapping node at random instants (SIGKILL, SIGINT, SIGTERM; to the node or its
+    process group) and check the map it leaves: loads, every keyframe with its cloud, and the
+    next session localised in it with verified poses (docs/failure-behaviour.md).
+
+    Example: unshare -rn sh -c 'ip link set lo up && ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST mptf bench kills /tmp/k/session_0 /tmp/k/session_1 --kills 200'
+    """
+    from mptf_ros.bench.kills import run_kill_bench
+
+    cfg = _config(config, None, None, None)
+    summary = run_kill_bench(map_bag, next_bag, cfg, kills=kills, seed=seed, rate=rate, save_every=save_every, out=out,
+                             echo=typer.echo)
+    if summary["broken"] or summary["localisation"]["unverified_published"]:
+        raise typer.Exit(1)

@@ -33,6 +33,8 @@ def slam_cmd(
                                        help="GICP from each keyframe to the keyframes this many before it, as graph edges; none: odometry only"),
     deskew: bool = typer.Option(_DEFAULT.deskew, "--deskew/--no-deskew", help="KISS-ICP: deskew with per-point times (time, t, timestamp)"),
     threads: int = typer.Option(_DEFAULT.odometry_threads, "--threads", help="KISS-ICP threads; 0: all cores"),
+    save_map: Path | None = typer.Option(None, "--save-map", help="also write a localisation map (FILE.mptfdb and its keyframe "
+                                         "clouds) with the optimised keyframe poses in the map frame, for mode: localization"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
 ) -> None:
     """Map a bag: odometry (--odom-topic, else KISS-ICP on the clouds), keyframes by distance,
@@ -50,6 +52,8 @@ def slam_cmd(
 
       mptf slam drive.mcap --keyframe-edges none        # odometry and loops only
 
+      mptf slam day1.mcap --save-map town.mptfdb        # then: place_recognizer -p mode:=localization -p database_path:=town.mptfdb
+
       evo_ape tum slam_out/ground_truth.tum slam_out/optimized.tum -a
     """
     from mptf_ros.cli.replay import _config
@@ -63,7 +67,7 @@ def slam_cmd(
         gaps = () if keyframe_edges.strip().lower() in ("", "none", "0") else tuple(int(g) for g in keyframe_edges.split(","))
         settings = SlamSettings(keyframe_distance=keyframe_distance, map_voxel=map_voxel, robust=robust,
                                 session_loops=session_loops, deskew=deskew, odometry_threads=threads, keyframe_edges=gaps)
-        result = slam(bags, cfg, out, settings, topic, odom_topic, gt_topic, progress)
+        result = slam(bags, cfg, out, settings, topic, odom_topic, gt_topic, progress, save_map=save_map)
     except (DescriptorError, ReplayError, SlamError, OdometryError, ValueError) as err:
         typer.echo(f"error: {err}", err=True)
         raise typer.Exit(2) from err
@@ -85,4 +89,7 @@ def slam_cmd(
         elif ev.get("optimized_all_sessions"):
             typer.echo(f"APE (aligned, RMSE): odometry {ev['odometry_rms_of_sessions_ape_rmse_m']:.3f} m (each session "
                        f"aligned alone) -> optimised {ev['optimized_all_sessions']['ape_rmse_m']:.3f} m (one alignment)")
+    if s.get("saved_map"):
+        m = s["saved_map"]
+        typer.echo(f"localisation map {m['path']}: {m['keyframes']} keyframes (clouds of {m['clouds']}), optimised poses")
     typer.echo(f"results in {out}/ ({', '.join(s['files'])})")

@@ -82,11 +82,14 @@ def evaluate(keyframes: list[tuple[int, float, np.ndarray | None]], candidates: 
 
 def evaluate_localization(query_gt: dict[int, np.ndarray], keyframes: list[tuple[int, float, np.ndarray | None]],
                           database: Any, map_source: Any, candidates: list[LoopCandidate], radius: float = 9.0,
-                          lidar_to_base: np.ndarray | None = None) -> dict[str, Any] | None:
+                          lidar_to_base: np.ndarray | None = None, map_poses: list[Any] | None = None) -> dict[str, Any] | None:
     """Top-1 precision and recall of a localisation run against a map, and the error of the
     verified poses, from the ground truth of both sessions (the map's by the stamps of its
     keyframes). A query *has a revisit* when a map keyframe lies within ``radius``.
-    ``lidar_to_base``: the LiDAR's pose in the base frame the candidates' poses are given in."""
+    ``lidar_to_base``: the LiDAR's pose in the base frame the candidates' poses are given in.
+    ``map_poses``: the robot's poses in the map (:class:`~mptf_ros.map_pose.MapPose`), graded
+    after the map frame is aligned onto the ground truth's by the map keyframes' poses (a
+    rigid fit: the map frame of ``mptf slam`` starts at the first keyframe)."""
     if map_source.gt_topic is None:
         return None
     map_ids = [int(k) for k in database.keyframe_ids]
@@ -127,7 +130,46 @@ def evaluate_localization(query_gt: dict[int, np.ndarray], keyframes: list[tuple
         "translation_error_median_m": float(np.median(t_err)) if t_err else None,
         "translation_error_p95_m": float(np.percentile(t_err, 95)) if t_err else None,
         "rotation_error_median_deg": float(np.median(r_err)) if r_err else None,
+        **_grade_map_poses(map_poses or [], database, map_gt, query_gt, lidar_to_base),
     }
+
+
+def _grade_map_poses(map_poses: list[Any], database: Any, map_gt: dict[int, np.ndarray],
+                     query_gt: dict[int, np.ndarray], lidar_to_base: np.ndarray | None) -> dict[str, Any]:
+    """Translation and yaw errors of the map poses against the queries' ground truth, in the
+    ground truth's frame, and whether every covariance is finite and positive definite."""
+    from mptf_ros.evaluation.trajectory_error import rigid_alignment
+    from mptf_ros.poses import invert, wrap_angle, yaw_of
+
+    if not map_poses:
+        return {"map_poses": 0}
+    L = np.eye(4) if lidar_to_base is None else np.asarray(lidar_to_base, dtype=np.float64)
+    rows = [(database.pose(k), map_gt[k]) for k in map_gt if database.pose(k) is not None]
+    out: dict[str, Any] = {"map_poses": len(map_poses)}
+    covs = [np.asarray(mp.covariance) for mp in map_poses]
+    out["map_pose_covariances_positive_definite"] = bool(all(
+        c.shape == (6, 6) and np.all(np.isfinite(c)) and np.linalg.eigvalsh(0.5 * (c + c.T))[0] > 0 for c in covs))
+    if len(rows) < 3:
+        return out
+    align = rigid_alignment(np.stack([m[:3, 3] for m, _ in rows]), np.stack([g[:3, 3] for _, g in rows]))
+    residual = [float(np.linalg.norm((align @ m)[:3, 3] - g[:3, 3])) for m, g in rows]
+    t_err, yaw_err = [], []
+    for mp in map_poses:
+        gt = query_gt.get(mp.query_id)
+        if gt is None:
+            continue
+        base_gt = gt @ invert(L)
+        est = align @ mp.pose
+        t_err.append(float(np.linalg.norm(est[:3, 3] - base_gt[:3, 3])))
+        yaw_err.append(abs(math.degrees(wrap_angle(yaw_of(est) - yaw_of(base_gt)))))
+    out.update({
+        "map_frame_alignment_rmse_m": float(np.sqrt(np.mean(np.square(residual)))),
+        "map_pose_translation_error_median_m": float(np.median(t_err)) if t_err else None,
+        "map_pose_translation_error_p95_m": float(np.percentile(t_err, 95)) if t_err else None,
+        "map_pose_yaw_error_median_deg": float(np.median(yaw_err)) if yaw_err else None,
+        "map_pose_yaw_error_p95_deg": float(np.percentile(yaw_err, 95)) if yaw_err else None,
+    })
+    return out
 
 
 def plot_trajectory(path: Path, result: Any, radius: float = 9.0) -> None:

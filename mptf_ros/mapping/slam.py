@@ -42,7 +42,7 @@ from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.mapping.pose_graph import PoseGraph
 from mptf_ros.mapping.slam_data import Edge, Loop, Session, SlamError, SlamKeyframe, SlamResult, SlamSettings
 from mptf_ros.mapping.slam_files import voxelise, write_results
-from mptf_ros.mapping.trajectory_error import trajectory_metrics
+from mptf_ros.evaluation.trajectory_error import trajectory_metrics
 from mptf_ros.poses import invert, pose_from_xyzrpy, relative_in_lidar, rotation_angle
 from mptf_ros.sensors.pointcloud import Cloud
 
@@ -117,8 +117,10 @@ def slam(
     odom_topic: str | None = None,
     gt_topic: str | None = None,
     progress: bool = True,
+    save_map: str | Path | None = None,
 ) -> SlamResult:
-    """Map ``bags`` (one session each) and write the results folder when ``out_dir`` is given."""
+    """Map ``bags`` (one session each) and write the results folder when ``out_dir`` is given;
+    ``save_map``: also a localisation map there (:func:`save_localization_map`)."""
     from mptf_ros.recognizer import PlaceRecognizer
 
     settings = settings or SlamSettings()
@@ -139,6 +141,11 @@ def slam(
 
     check_model_file(cfg)
     cfg, detection = resolve_sensor(cfg, sources[0].first_messages())  # sensor: auto -> the preset found
+    map_lock = None
+    if save_map is not None:  # the map file this run will write: refuse a second writer before the run
+        from mptf_ros.database import MapLock
+
+        map_lock = MapLock(save_map).acquire()
     rec = PlaceRecognizer.from_config(cfg)
     sensor = rec.descriptor.sensor
     lidar_to_base = pose_from_xyzrpy(cfg.lidar_to_base)
@@ -174,23 +181,50 @@ def slam(
                 usable = [c for c in cands if c.has_pose][: settings.loops_per_query]
                 candidates += usable
             sess.counts["malformed"] = source.bad
+        if not keyframes:
+            raise SlamError("no keyframe: no cloud with odometry and enough points in " + ", ".join(map(str, bags)))
+        loops = [Loop(c, int(c.query_id), int(c.match_id), relative_in_lidar(c.transform(), lidar_to_base))
+                 for c in candidates if int(c.query_id) in keyframes and int(c.match_id) in keyframes]
+        graph = _optimise(sessions, keyframes, loops, edges, settings)
+        optimized = {k: graph.pose(k) for k in graph.keys}
+        _grade_loops(graph, keyframes, loops, settings)
+        result = SlamResult(sessions, keyframes, loops, edges, optimized, {})
+        result.summary = _summary(result, cfg, settings, rec, time.perf_counter() - started)
+        if save_map is not None:
+            result.summary["saved_map"] = save_localization_map(rec, optimized, save_map)
     finally:
         rec.close()
-    if not keyframes:
-        raise SlamError("no keyframe: no cloud with odometry and enough points in " + ", ".join(map(str, bags)))
-    loops = [Loop(c, int(c.query_id), int(c.match_id), relative_in_lidar(c.transform(), lidar_to_base))
-             for c in candidates if int(c.query_id) in keyframes and int(c.match_id) in keyframes]
-    graph = _optimise(sessions, keyframes, loops, edges, settings)
-    optimized = {k: graph.pose(k) for k in graph.keys}
-    _grade_loops(graph, keyframes, loops, settings)
-    result = SlamResult(sessions, keyframes, loops, edges, optimized, {})
-    result.summary = _summary(result, cfg, settings, rec, time.perf_counter() - started)
+        if map_lock is not None:
+            map_lock.release()
     result.summary["sensor"], result.summary["sensor_detection"] = cfg.sensor, detection
     result.summary["keyframe_edges"] = {"gaps": list(settings.keyframe_edges), "edges": len(edges),
                                         "rejected": local.rejected}
     if out_dir is not None:
         result.out_dir = write_results(Path(out_dir), result, cfg, settings)
     return result
+
+
+def save_localization_map(rec: Any, optimized: dict[int, np.ndarray], path: str | Path) -> dict[str, Any]:
+    """Write the keyframes ``optimized`` holds (the placed sessions') as a localisation map at
+    ``path``: their descriptors and yaw signatures from the recognizer's database, their
+    optimised LiDAR poses in the map frame (session 0's odometry frame), their clouds from
+    the verifier; clouds first and the map file last, as the node saves (a new map id)."""
+    from mptf_ros.database import DescriptorDatabase
+    from mptf_ros.verification.cloud_store import MapClouds
+
+    src = rec.database
+    keys = [int(k) for k in src.keyframe_ids if int(k) in optimized]
+    if not keys:
+        raise SlamError("no placed keyframe to save as a map")
+    out = DescriptorDatabase(src.dim, "flat", src.exclude_recent_s, src.exclude_recent_frames, src.model_sha256,
+                             src.descriptor_name, src.sensor)
+    for k in keys:
+        out.add(src.descriptor(k), src.stamp(k), keyframe_id=k, pose=optimized[k], signature=src.signature(k))
+    out.next_keyframe_id = max(keys) + 1
+    binding = rec.verifier.save_map(path, out.map_id, keys)
+    out.save(path, overwrite=True, clouds=binding)
+    MapClouds.collect_garbage(path, out.map_id, binding)
+    return {"path": str(path), "keyframes": len(keys), "clouds": int(binding["keyframes"]), "map_id": out.map_id}
 
 
 def _session_stream(source: BagClouds, sensor: Any, settings: SlamSettings, sess: Session, progress: bool,

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from mptf_ros.config_files import render_yaml
-from mptf_ros.mapping.trajectory_error import aligned_positions
+from mptf_ros.evaluation.trajectory_error import aligned_positions
 
 if TYPE_CHECKING:
     from mptf_ros.config import RecognizerConfig

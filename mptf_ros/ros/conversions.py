@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import Point
+from geometry_msgs.msg import Point, PoseWithCovarianceStamped
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Float64MultiArray, Header, MultiArrayDimension
 from visualization_msgs.msg import Marker, MarkerArray
@@ -22,6 +22,7 @@ __all__ = [
     "lio_sam_msg",
     "markers_msg",
     "diagnostics_msg",
+    "map_pose_msg",
 ]
 
 
@@ -86,3 +87,16 @@ def _fmt(v: object) -> str:
     if isinstance(v, float):
         return "nan" if math.isnan(v) else f"{v:.3f}"
     return str(v)
+
+
+def map_pose_msg(pose: np.ndarray, covariance: np.ndarray, frame_id: str, stamp_ns: int) -> PoseWithCovarianceStamped:
+    """The robot's pose in the map (4x4) with its 6x6 covariance (x y z roll pitch yaw)."""
+    from mptf_ros.poses import quat_from_matrix
+
+    msg = PoseWithCovarianceStamped()
+    msg.header = Header(stamp=time_msg(stamp_ns), frame_id=frame_id)
+    p = msg.pose.pose
+    p.position.x, p.position.y, p.position.z = (float(v) for v in pose[:3, 3])
+    p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = quat_from_matrix(pose[:3, :3])
+    msg.pose.covariance = [float(v) for v in np.asarray(covariance, dtype=np.float64).reshape(36)]
+    return msg

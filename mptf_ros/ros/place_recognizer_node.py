@@ -47,6 +47,7 @@ from mptf_ros.config import (
 from mptf_ros.descriptors import needs_sensor
 from mptf_ros.live import LivePipeline, PipelineCounters, run_counters
 from mptf_ros.loop_candidates import LoopCandidate
+from mptf_ros.map_pose import best_map_pose
 from mptf_ros.poses import PoseBuffer, pose_from_xyzrpy, pose_of_msg, stamp_ns
 from mptf_ros.recognizer import Keyframe, PlaceRecognizer, RecognizerStats
 from mptf_ros.ros import conversions as conv
@@ -79,7 +80,7 @@ class PlaceRecognizerNode(Node):
             self.recognizer = self._build(self.cfg)
         sensor_detect.preload()  # the first cloud's sensor check must not wait for imports
         self.lidar_to_base = pose_from_xyzrpy(self.cfg.lidar_to_base)
-        self.counters = {"odom_refused": 0, "no_pose": 0, "published": 0, "saves": 0, "save_failures": 0}
+        self.counters = {"odom_refused": 0, "no_pose": 0, "published": 0, "map_poses": 0, "saves": 0, "save_failures": 0}
         self._odom_lock = threading.Lock()
         self._db_lock = threading.Lock()
         self._poses = PoseBuffer(self.cfg.odom_tolerance_s)
@@ -102,6 +103,11 @@ class PlaceRecognizerNode(Node):
             from visualization_msgs.msg import MarkerArray
 
             self.pub_markers = self.create_publisher(MarkerArray, self.cfg.markers_topic, OUTPUT_QOS)
+        self.pub_map_pose = None
+        if self.cfg.mode == "localization":
+            from geometry_msgs.msg import PoseWithCovarianceStamped
+
+            self.pub_map_pose = self.create_publisher(PoseWithCovarianceStamped, self.cfg.map_pose_topic, OUTPUT_QOS)
         self.pub_diag = None
         if self.cfg.publish_diagnostics:
             from diagnostic_msgs.msg import DiagnosticArray
@@ -244,6 +250,12 @@ class PlaceRecognizerNode(Node):
                     self.pub_lio.publish(conv.lio_sam_msg(cands[0]))
                 if self.pub_markers is not None and keyframe.pose is not None:
                     self._publish_markers(keyframe, cands)
+                if self.pub_map_pose is not None:
+                    found = best_map_pose(keyframe, cands, self.lidar_to_base)
+                    if found is not None:
+                        self.pub_map_pose.publish(conv.map_pose_msg(found.pose, found.covariance, self.cfg.map_frame,
+                                                                    keyframe.cloud.stamp_ns))
+                        self.counters["map_poses"] += 1
             except Exception as err:  # noqa: BLE001 - publishers are gone while shutting down
                 if not self._stopping.is_set():
                     raise

@@ -20,6 +20,7 @@ from mptf_ros.poses import yaw_matrix, yaw_of
 
 __all__ = [
     "Registrar",
+    "registration_covariance",
     "PreparedCloud",
     "VerificationError",
     "VerificationResult",
@@ -43,8 +44,10 @@ class VerificationError(RuntimeError):
 @dataclass(frozen=True)
 class VerificationResult:
     """Outcome of one check: ``T`` (4x4, T_match_query), ``fitness`` in [0, 1], ``accepted``,
-    ``reason`` (one of :data:`REASONS`), GICP ``iterations`` and ``constraint`` (the weakest
-    translation direction of the Hessian per inlier; NaN where not computed)."""
+    ``reason`` (one of :data:`REASONS`), GICP ``iterations``, ``constraint`` (the weakest
+    translation direction of the Hessian per inlier; NaN where not computed) and, when
+    accepted, ``covariance``: 6x6 of the query pose in the query frame, order x, y, z, roll,
+    pitch, yaw (:func:`registration_covariance`)."""
 
     T: np.ndarray
     fitness: float
@@ -52,6 +55,7 @@ class VerificationResult:
     reason: str = "accepted"
     iterations: int = 0
     constraint: float = math.nan
+    covariance: np.ndarray | None = None
 
     @property
     def yaw(self) -> float:
@@ -84,6 +88,7 @@ class _Registration:
     iterations: int
     H: np.ndarray
     num_inliers: int
+    error: float = math.nan
 
 
 class _Level:
@@ -239,7 +244,8 @@ class Registrar:
         if self.max_translation > 0 and float(np.linalg.norm(T[:3, 3])) > self.max_translation:
             # Registered right, perhaps, but not the same place by the loop radius.
             return VerificationResult(T, fitness, False, "too_far", iterations, constraint)
-        return VerificationResult(T, fitness, True, "accepted", iterations, constraint)
+        return VerificationResult(T, fitness, True, "accepted", iterations, constraint,
+                                  registration_covariance(np.asarray(result.H), result.error, result.num_inliers))
 
     def _coarse(self, source: PreparedCloud, target: PreparedCloud, init: np.ndarray) -> tuple[np.ndarray, float, int]:
         """Coarse GICP from ``init``: the pose, its coarse fitness (-1 when GICP diverged) and
@@ -277,7 +283,7 @@ class Registrar:
             done += int(result.iterations) if result.converged else step
             T = np.asarray(result.T_target_source, dtype=np.float64)
             if result.converged or done >= iterations or not np.all(np.isfinite(T)):
-                return _Registration(T, done, np.asarray(result.H), int(result.num_inliers))
+                return _Registration(T, done, np.asarray(result.H), int(result.num_inliers), float(result.error))
 
     def _fitness(self, source: _Level, target: _Level, T: np.ndarray, scale: float,
                  sample: int | None = None) -> float:
@@ -380,6 +386,36 @@ def bev_shifts(sources: list[np.ndarray], target_xyz: np.ndarray) -> list[np.nda
         i, j = np.unravel_index(int(np.argmax(window)), window.shape)
         out.append(np.array([(i - k) * BEV_SHIFT_CELL, (j - k) * BEV_SHIFT_CELL]))
     return out
+
+
+#: Floors of the registration covariance: one standard deviation of (0.05 m, 0.5 degree) at
+#: least, so a registration of thousands of points never claims millimetres (its residuals
+#: are not independent, and the scan itself is only as exact as the sensor).
+COVARIANCE_FLOOR_M = 0.05
+COVARIANCE_FLOOR_RAD = math.radians(0.5)
+
+
+def registration_covariance(H: np.ndarray, error: float, inliers: int) -> np.ndarray:
+    """Covariance (6x6, x y z roll pitch yaw, the query frame) of a GICP registration: the
+    inverse of its Gauss-Newton Hessian ``H`` (small_gicp's order: rotation, then
+    translation), scaled by the residual variance (``2 * error / (inliers - 6)``, small_gicp's
+    error being half the sum of squared Mahalanobis residuals) and floored at
+    :data:`COVARIANCE_FLOOR_M` / :data:`COVARIANCE_FLOOR_RAD`; finite and positive definite by
+    construction (the floor alone when ``H`` is singular)."""
+    floor = np.diag([COVARIANCE_FLOOR_M ** 2] * 3 + [COVARIANCE_FLOOR_RAD ** 2] * 3)
+    H = np.asarray(H, dtype=np.float64)
+    if H.shape != (6, 6) or not np.all(np.isfinite(H)) or not math.isfinite(error) or inliers <= 6:
+        return floor
+    try:
+        cov_rt = np.linalg.inv(0.5 * (H + H.T)) * (2.0 * float(error) / (inliers - 6))
+    except np.linalg.LinAlgError:
+        return floor
+    order = [3, 4, 5, 0, 1, 2]  # translation first, as ROS PoseWithCovariance
+    cov = cov_rt[np.ix_(order, order)]
+    cov = 0.5 * (cov + cov.T)
+    if not np.all(np.isfinite(cov)) or np.linalg.eigvalsh(cov)[0] < 0:
+        return floor
+    return cov + floor
 
 
 def translation_constraint(H: np.ndarray, inliers: int) -> float:

@@ -241,12 +241,14 @@ class Verifier(Registrar):
     # -- checks ---------------------------------------------------------------------------
 
     def check_keyframe(
-        self, keyframe_id: int | None, xyz: np.ndarray, matches: list[tuple[int, float]]
+        self, keyframe_id: int | None, xyz: np.ndarray, matches: list[tuple[int, float]], first_accepted: bool = False,
     ) -> list[VerificationResult | VerificationError | None]:
         """A keyframe's whole verification: store and prepare its cloud (``keyframe_id`` None:
         a query that is not stored, prepared only when it has matches), then check it against
         each ``(match_id, yaw0)``. Per match: the result, ``None`` when no cloud of the match
-        is stored, or the ``VerificationError`` when its cloud cannot be read."""
+        is stored, or the ``VerificationError`` when its cloud cannot be read.
+        ``first_accepted``: stop after the first accepted match (localisation needs one pose,
+        and the checks of the others cost the most); the list ends there."""
         if keyframe_id is not None:
             query = self.add_cloud(keyframe_id, xyz)
         elif matches:
@@ -260,6 +262,8 @@ class Verifier(Registrar):
                 out.append(self.check(query, match_id, yaw0 if math.isfinite(yaw0) else 0.0))
             except VerificationError as err:
                 out.append(err)
+            if first_accepted and isinstance(out[-1], VerificationResult) and out[-1].accepted:
+                break
         return out
 
     def check(self, query: PreparedCloud, match_id: int, yaw0: float = 0.0) -> VerificationResult:

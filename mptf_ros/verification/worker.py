@@ -183,9 +183,10 @@ class VerifierProcess:
     # -- the Verifier interface the recognizer uses -----------------------------------------
 
     def check_keyframe(
-        self, keyframe_id: int | None, xyz: np.ndarray, matches: list[tuple[int, float]]
+        self, keyframe_id: int | None, xyz: np.ndarray, matches: list[tuple[int, float]], first_accepted: bool = False,
     ) -> list[VerificationResult | VerificationError | None]:
-        return self._call("check_keyframe", keyframe_id, np.ascontiguousarray(xyz, dtype=np.float32), matches)
+        return self._call("check_keyframe", keyframe_id, np.ascontiguousarray(xyz, dtype=np.float32), matches,
+                          first_accepted)
 
     def store_cloud(self, keyframe_id: int, xyz: np.ndarray) -> None:
         self._call("store_cloud", keyframe_id, np.ascontiguousarray(xyz, dtype=np.float32))

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["trajectory_metrics", "aligned_positions"]
+__all__ = ["trajectory_metrics", "aligned_positions", "rigid_alignment"]
 
 
 def trajectory_metrics(estimate: Sequence[np.ndarray], truth: Sequence[np.ndarray], rpe_delta_m: float = 10.0) -> dict[str, float]:
@@ -40,15 +40,25 @@ def trajectory_metrics(estimate: Sequence[np.ndarray], truth: Sequence[np.ndarra
     return out
 
 
+def rigid_alignment(points: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """The 4x4 rigid transform (no scale) that carries ``points`` (N, 3) onto ``reference``
+    (N, 3) best (evo's Umeyama, as ``evo_ape -a``); N >= 3."""
+    from evo.core.geometry import umeyama_alignment
+
+    R, t, _ = umeyama_alignment(np.asarray(points, dtype=np.float64).T, np.asarray(reference, dtype=np.float64).T,
+                                with_scale=False)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
 def aligned_positions(poses: Sequence[np.ndarray], truth: Sequence[np.ndarray | None]) -> np.ndarray:
     """Positions after the rigid fit onto the ground truth (evo's Umeyama, as APE), or as they
     are without it."""
-    from evo.core.geometry import umeyama_alignment
-
     xyz = np.array([T[:3, 3] for T in poses])
     rows = [i for i, g in enumerate(truth) if g is not None]
     if len(rows) < 3:
         return xyz
     ref = np.array([truth[i][:3, 3] for i in rows])  # type: ignore[index]
-    R, t, _ = umeyama_alignment(xyz[rows].T, ref.T, with_scale=False)
-    return xyz @ R.T + t
+    T = rigid_alignment(xyz[rows], ref)
+    return xyz @ T[:3, :3].T + T[:3, 3]
