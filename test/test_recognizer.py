@@ -230,12 +230,19 @@ def test_mptf_backend_with_a_tiny_exported_model(drive, tmp_path: Path) -> None:
 
 
 def test_the_yaml_holds_every_setting_with_its_default_and_a_comment() -> None:
+    """Every setting with a comment above it; a setting whose default depends on the mode is
+    there commented out, so the file brings the defaults of the mode it is used with."""
+    from mptf_ros.config import mode_dependent
+
     yaml_path = REPO / "config" / "place_recognizer.yaml"
     assert load_config(yaml_path) == RecognizerConfig()
+    assert load_config(yaml_path, mode="localization") == load_config(mode="localization")
     text = yaml_path.read_text()
+    by_mode = mode_dependent()
     for name in flatten(RecognizerConfig()):
         leaf = name.split(".")[-1]
-        line = next((ln for ln in text.splitlines() if ln.strip().startswith(f"{leaf}:")), None)
+        key = f"# {leaf}:" if name in by_mode else f"{leaf}:"
+        line = next((ln for ln in text.splitlines() if ln.strip().startswith(key)), None)
         assert line is not None, f"{name} missing from {yaml_path.name}"
         idx = text.splitlines().index(line)
         assert text.splitlines()[idx - 1].strip().startswith("#"), f"{name} has no comment above it"

@@ -358,7 +358,9 @@ def test_localisation_in_a_saved_map_is_verified_and_graded(drive, tmp_path: Pat
     path = tmp_path / "town.mptfdb"
     cfg = CFG.replace(database_path=str(path), verification={"icp": True})
     replay(day1, cfg, progress=False)
-    assert (tmp_path / "town.mptfdb.clouds" / "manifest.json").is_file()
+    from test_node_stops import map_is_whole
+
+    assert map_is_whole(path) == lap
     later = [Cloud(c.xyz, c.intensity, stamp_ns=c.stamp_ns + 86_400_000_000_000) for c in clouds[lap:]]
     day2 = write_bag(tmp_path / "day2", later, poses[lap:])
     result = replay(day2, cfg.replace(mode="localization"), tmp_path / "o2", progress=False, map_bag=day1)
@@ -366,13 +368,19 @@ def test_localisation_in_a_saved_map_is_verified_and_graded(drive, tmp_path: Pat
     assert ev["precision"] == 1.0 and ev["recall"] >= 0.8, ev
     assert ev["true_with_pose"] >= 0.8 * ev["true_positives"] and ev["translation_error_median_m"] < 0.3, ev
     assert all(c.has_pose for c in result.candidates[:5])
-    # a damaged cloud file is never used: that keyframe's candidates go out unverified
+    # a damaged cloud file is never used: that keyframe's candidates cannot be verified, and
+    # go out without a pose only when asked (publish_unverified; the localization default is not to)
+    from mptf_ros.database import read_header
+
     victim = int(result.candidates[0].match_id)
-    (tmp_path / "town.mptfdb.clouds" / f"keyframe_{victim}.npy").write_bytes(b"broken")
+    (tmp_path / "town.mptfdb.clouds" / read_header(path)["map_id"] / f"keyframe_{victim}.npy").write_bytes(b"broken")
     asked = {round(c.query_stamp, 6) for c in result.candidates if int(c.match_id) == victim}
     picked = [i for i, c in enumerate(later) if round(c.stamp_s, 6) in asked]
     assert picked
     day2_victims = write_bag(tmp_path / "day2_victims", [later[i] for i in picked], [poses[lap + i] for i in picked])
-    again = replay(day2_victims, cfg.replace(mode="localization"), progress=False, map_bag=day1)
-    hit = [c for c in again.candidates if int(c.match_id) == victim]
-    assert hit and not any(c.has_pose for c in hit) and again.summary["unverified"] >= len(hit)
+    quiet = replay(day2_victims, cfg.replace(mode="localization", publish_unverified=False), progress=False, map_bag=day1)
+    assert not any(int(c.match_id) == victim for c in quiet.candidates) and quiet.summary["unverified"] >= 1
+    assert all(c.has_pose for c in quiet.candidates)
+    loud = replay(day2_victims, cfg.replace(mode="localization", publish_unverified=True), progress=False, map_bag=day1)
+    hit = [c for c in loud.candidates if int(c.match_id) == victim]
+    assert hit and not any(c.has_pose for c in hit) and loud.summary["unverified"] >= len(hit)

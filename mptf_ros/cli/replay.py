@@ -20,6 +20,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     bench.command("live")(bench_live_cmd)
     bench.command("fault-drive")(bench_fault_drive_cmd)
     bench.command("kills")(bench_kills_cmd)
+    bench.command("relocalise")(bench_relocalise_cmd)
 
 
 def _config(config: Path | None, descriptor: str | None, model: Path | None, sensor: str | None):  # noqa: ANN202
@@ -239,6 +240,10 @@ def print_summary(summary: dict[str, Any], echo: Any = print) -> None:
         echo(f"against {ev['poses_from']} (true within {ev['radius_m']:g} m): top-1 precision {fmt(ev['precision'])}, "
              f"recall {fmt(ev['recall'])} ({ev['true_positives']} true, {ev['false_positives']} false, "
              f"{revisits} keyframes with a revisit)")
+        if ev.get("map_pose_translation_error_median_m") is not None:
+            echo(f"map poses ({ev['map_poses']}, map_poses.tum): translation error {ev['map_pose_translation_error_median_m']:.2f} m "
+                 f"median, {ev['map_pose_translation_error_p95_m']:.2f} m p95; yaw {ev['map_pose_yaw_error_median_deg']:.2f} deg "
+                 f"median; covariances positive definite: {ev['map_pose_covariances_positive_definite']}")
         if ev.get("translation_error_median_m") is not None:
             echo(f"verified poses of the true matches ({ev['true_with_pose']}): translation error "
                  f"{ev['translation_error_median_m']:.2f} m median, {ev['translation_error_p95_m']:.2f} m p95; rotation "
@@ -291,3 +296,26 @@ def bench_kills_cmd(
                              echo=typer.echo)
     if summary["broken"] or summary["localisation"]["unverified_published"]:
         raise typer.Exit(1)
+
+
+def bench_relocalise_cmd(
+    map_path: Path = typer.Argument(..., help="a saved map (.mptfdb with its clouds), e.g. from mptf slam --save-map"),
+    bag: Path = typer.Argument(..., help="rosbag2 drive in the mapped place (with /ground_truth for metres)"),
+    starts: int = typer.Option(20, "--starts", help="random start clouds"),
+    seed: int = typer.Option(0, "--seed", help="seed of the starts"),
+    map_bag: Path | None = typer.Option(None, "--map-bag", help="the bag the map was made from: grades the first fix's pose"),
+    config: Path | None = typer.Option(None, "--config", help="YAML config (mode localization and its defaults when absent)"),
+    out: Path = typer.Option(Path("relocalise_out"), "--out", help="results folder: relocalise.json"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
+) -> None:
+    """Time to first fix: start the drive at random clouds and report, per start, the seconds
+    and metres until the first verified map pose, and its error against the ground truth.
+
+    Example: mptf bench relocalise town.mptfdb day2/ --map-bag day1/ --starts 20
+    """
+    from mptf_ros.bench.relocalise import run_relocalise_bench
+    from mptf_ros.config import load_config
+
+    cfg = load_config(config, mode="localization")
+    run_relocalise_bench(map_path, bag, cfg, starts=starts, seed=seed, map_bag=map_bag, out=out, progress=progress,
+                         echo=typer.echo)
