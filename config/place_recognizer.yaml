@@ -31,8 +31,8 @@
     # mapping: query, then insert | localization: query the loaded database only
     mode: mapping
     # candidates per keyframe at most, best first
-    top_k: 5
-    # accept a match under this descriptor distance; negative: the descriptor's default
+    # top_k: 5  (by mode: mapping 5, localization 10; uncomment to fix it for every mode)
+    # accept a match under this descriptor distance; negative: the descriptor's default (mptf 0.8, scan_context 0.2), widened by 1.25 in localization (mptf 1.0: verification decides)
     distance_threshold: -1.0
     # seconds; entries newer than this before the query are not matched
     exclude_recent_s: 30.0
@@ -72,8 +72,8 @@
     verification:
       # register the best candidates (max_candidates) with GICP from their yaw: fills x..qw and fitness and drops those that fail the checks; false: yaw only, pose and fitness NaN. Keyframes of a loaded map are checked against the clouds saved beside it (<map>.clouds/); without those, unverified (NaN pose)
       icp: true
-      # share of query points with a match point within inlier_distance needed to accept
-      min_fitness: 0.5
+      # share of query points with a match point within inlier_distance needed to accept (localization: scans up to 9 m apart, driven the other way, overlap less)
+      # min_fitness: 0.5  (by mode: mapping 0.5, localization 0.4; uncomment to fix it for every mode)
       # metres; a registered query point within this of a match point is an inlier
       inlier_distance: 0.5
       # metres; voxel grid of the keyframe clouds kept for registration
@@ -87,7 +87,7 @@
       # also start GICP from the bird's-eye translation that overlays the clouds best, with the signature yaw and its opposite (scans metres apart, other lane the other way); the best coarse fitness wins
       start_hypotheses: true
       # when the coarse registration fails, search the yaw too (36 steps of 10 deg, each with its bird's-eye translation) and register again: for localising in a map driven another way; about 40 ms more per rejected candidate
-      yaw_search: false
+      # yaw_search: false  (by mode: mapping false, localization true; uncomment to fix it for every mode)
       # metres; a registration that puts the two scans further apart is not the same place (the loop radius of the evaluation): dropped; 0: no limit
       max_translation: 9.0
       # GICP iterations at most on the voxel_size clouds
@@ -100,8 +100,8 @@
       cache_dir: ""
       # MB of keyframe clouds kept prepared for GICP (covariances, KD-tree: about 1.3 MB a nuScenes keyframe); others are prepared again when matched
       prepared_cache_mb: 256.0
-      # only the best this many candidates of a keyframe are registered (and can be published)
-      max_candidates: 2
+      # only the best this many candidates of a keyframe are registered (and can be published); localization stops at the first that passes
+      # max_candidates: 2  (by mode: mapping 2, localization 10; uncomment to fix it for every mode)
       # keyframes waiting for verification at most (live node, replay --rate); beyond, the oldest waiting keyframe is handled by on_overflow
       queue_size: 10
       # drop: the oldest waiting keyframe's candidates are dropped | publish_unverified: published without a pose (NaN); counted either way

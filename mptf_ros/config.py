@@ -89,8 +89,9 @@ class VerificationConfig:
         "fitness and drops those that fail the checks; false: yaw only, pose and fitness NaN. Keyframes of a "
         "loaded map are checked against the clouds saved beside it (<map>.clouds/); without those, unverified (NaN pose)",
     )
-    min_fitness: float = _f(0.5, "share of query points with a match point within inlier_distance needed to accept",
-                            low=0.0, high=1.0)
+    min_fitness: float = _f(0.5, "share of query points with a match point within inlier_distance needed to accept "
+                            "(localization: scans up to 9 m apart, driven the other way, overlap less)", low=0.0, high=1.0,
+                            mode_defaults={"localization": 0.4})
     inlier_distance: float = _f(0.5, "metres; a registered query point within this of a match point is an inlier",
                                 low=0.01, high=10.0)
     voxel_size: float = _f(0.5, "metres; voxel grid of the keyframe clouds kept for registration", low=0.05, high=10.0)
@@ -108,7 +109,7 @@ class VerificationConfig:
                                 "coarse fitness wins")
     yaw_search: bool = _f(False, "when the coarse registration fails, search the yaw too (36 steps of 10 deg, each with its "
                           "bird's-eye translation) and register again: for localising in a map driven another way; "
-                          "about 40 ms more per rejected candidate")
+                          "about 40 ms more per rejected candidate", mode_defaults={"localization": True})
     max_translation: float = _f(9.0, "metres; a registration that puts the two scans further apart is not the same place "
                                 "(the loop radius of the evaluation): dropped; 0: no limit", low=0.0, high=1000.0)
     fine_iterations: int = _f(FINE_ITERATIONS, "GICP iterations at most on the voxel_size clouds", low=1, high=1000)
@@ -119,8 +120,9 @@ class VerificationConfig:
     cache_dir: str = _f("", "folder for spilled keyframe clouds; empty: $MPTF_CACHE_DIR or ~/.cache/mptf_ros/keyframes")
     prepared_cache_mb: float = _f(256.0, "MB of keyframe clouds kept prepared for GICP (covariances, KD-tree: about "
                                   "1.3 MB a nuScenes keyframe); others are prepared again when matched", low=0.0, high=1e6)
-    max_candidates: int = _f(2, "only the best this many candidates of a keyframe are registered (and can be published)",
-                             low=1, high=100)
+    max_candidates: int = _f(2, "only the best this many candidates of a keyframe are registered (and can be published); "
+                             "localization stops at the first that passes", low=1, high=100,
+                             mode_defaults={"localization": 10})
     queue_size: int = _f(10, "keyframes waiting for verification at most (live node, replay --rate); beyond, the "
                          "oldest waiting keyframe is handled by on_overflow", low=1, high=100_000)
     on_overflow: str = _f("drop", "drop: the oldest waiting keyframe's candidates are dropped | publish_unverified: "
@@ -167,9 +169,10 @@ class RecognizerConfig:
                           low=0, high=256)
     # -- search --------------------------------------------------------------------------
     mode: str = _f("mapping", "mapping: query, then insert | localization: query the loaded database only", choices=MODES)
-    top_k: int = _f(5, "candidates per keyframe at most, best first", low=1, high=100)
+    top_k: int = _f(5, "candidates per keyframe at most, best first", low=1, high=100, mode_defaults={"localization": 10})
     distance_threshold: float = _f(
-        -1.0, "accept a match under this descriptor distance; negative: the descriptor's default"
+        -1.0, "accept a match under this descriptor distance; negative: the descriptor's default (mptf 0.8, scan_context "
+        "0.2), widened by 1.25 in localization (mptf 1.0: verification decides)"
     )
     exclude_recent_s: float = _f(30.0, "seconds; entries newer than this before the query are not matched",
                                  low=0.0, high=1e9)

@@ -38,6 +38,10 @@ from mptf_ros.verification.verifier import VerificationError, VerificationResult
 __all__ = ["PlaceRecognizer", "RecognizerStats", "RecognizerError", "Keyframe", "KeyframePolicy"]
 
 NAN = math.nan
+#: In localization the descriptor's default threshold is widened by this much (mptf: 0.8 ->
+#: 1.0), chosen with the other localization defaults on validation towns 5161 and 5162
+#: (docs/node.md): every match is verified, and the first that passes gives the pose.
+LOCALIZATION_THRESHOLD_SCALE = 1.25
 
 
 class RecognizerError(ValueError):
@@ -157,9 +161,10 @@ class PlaceRecognizer:
         self.verifier = verifier
         self.mode = mode
         self.top_k = int(top_k)
-        self.distance_threshold = (
-            float(descriptor.default_distance_threshold) if distance_threshold is None else float(distance_threshold)
-        )
+        default = float(descriptor.default_distance_threshold)
+        if mode == "localization":  # the map is queried only: let verification decide on more matches
+            default *= LOCALIZATION_THRESHOLD_SCALE
+        self.distance_threshold = default if distance_threshold is None else float(distance_threshold)
         self.max_verified = int(max_verified)
         self.keyframes = keyframes or KeyframePolicy()
         self.gate = gate or CloudGate(min_range=descriptor.sensor.min_range, max_range=descriptor.sensor.max_range)
