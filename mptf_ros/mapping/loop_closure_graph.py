@@ -6,17 +6,43 @@ from __future__ import annotations
 
 import bisect
 import math
+import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mptf_ros.mapping.pose_graph import PoseGraph, _check_pose
-from mptf_ros.poses import interpolate_pose, rotation_angle
+from mptf_ros.mapping.pose_graph import PoseGraph, PoseGraphError, _check_pose
+from mptf_ros.poses import interpolate_pose, pose_from_xyzquat, rotation_angle
 
-__all__ = ["LoopClosureGraph", "optimise_trajectory"]
+__all__ = ["LoopClosureGraph", "optimise_trajectory", "pose_problem", "SKIP_REASONS", "MAX_ODOMETRY_COORDINATE",
+           "QUATERNION_TOLERANCE"]
+
+#: An odometry position further than this (m) from its frame's origin is garbage: more than
+#: twice round the Earth, so even a UTM-frame odometry (y about 5e6 m) stays well inside.
+MAX_ODOMETRY_COORDINATE = 1e8
+#: A quaternion whose norm is off 1 by more than this is not a rotation someone meant: float32
+#: serialisation leaves ~1e-7, a producer that normalises leaves ~1e-15.
+QUATERNION_TOLERANCE = 1e-2
+#: Why a candidate is skipped, each a counter of ``LoopClosureGraph.counts``.
+SKIP_REASONS = ("no_pose", "non_finite", "bad_quaternion", "bad_fitness", "too_far", "low_fitness", "rate_limited",
+                "no_odometry", "same_keyframe", "expired", "inconsistent")
+
+
+def pose_problem(values: Sequence[float], max_translation: float) -> str | None:
+    """Why ``(x, y, z, qx, qy, qz, qw)`` is no usable pose, or None: ``non_finite`` (NaN or
+    inf), ``bad_quaternion`` (zero or not of unit norm), ``too_far`` (translation beyond
+    ``max_translation``)."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.shape != (7,) or not np.isfinite(v).all():
+        return "non_finite"
+    if abs(float(np.linalg.norm(v[3:])) - 1.0) > QUATERNION_TOLERANCE:
+        return "bad_quaternion"
+    if float(np.linalg.norm(v[:3])) > max_translation:
+        return "too_far"
+    return None
 
 
 class LoopClosureGraph:
@@ -32,6 +58,21 @@ class LoopClosureGraph:
     fails); at most ``max_loops_per_query`` of a message's candidates (best first) are used.
     A candidate newer than the newest odometry waits until odometry catches up (at most
     ``max_pending`` wait, the oldest is dropped first).
+
+    Nothing a message carries can stop it; what it cannot use is skipped and counted in
+    ``counts`` (``last_skip`` says the newest reason in words). Odometry: non-finite values, a
+    quaternion that is not a rotation or a position beyond ``MAX_ODOMETRY_COORDINATE``
+    (``odometry_refused``), stamps that do not increase (``out_of_order``). Candidates, in
+    this order (``SKIP_REASONS``): no pose (``no_pose``), NaN or inf in stamps or pose
+    (``non_finite``), a quaternion that is not a rotation (``bad_quaternion``), a fitness
+    outside [0, 1] (``bad_fitness``), a translation beyond ``max_loop_translation``
+    (``too_far``), ``low_fitness``; then more than ``max_loops_per_second`` (a token bucket
+    on ``clock``, 0: no limit) of those left (``rate_limited``); stamps outside the odometry
+    (``no_odometry``) or on one keyframe (``same_keyframe``); and, with ``loop_gate_chi2 >
+    0``, a loop whose squared Mahalanobis distance from the current estimate
+    (:meth:`PoseGraph.loop_mahalanobis`) exceeds it (``inconsistent``). A solve that fails is
+    rolled back by the graph (``optimisation_failures``, the loops dropped in
+    ``rolled_back``); one that cannot be rolled back leaves the last good estimate.
     """
 
     def __init__(
@@ -44,11 +85,17 @@ class LoopClosureGraph:
         max_loops_per_query: int = 1,
         max_pending: int = 1000,
         recent_odometry: int = 2000,
+        max_loop_translation: float = math.inf,
+        loop_gate_chi2: float = 0.0,
+        max_loops_per_second: float = 0.0,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if keyframe_distance <= 0 or keyframe_angle <= 0 or keyframe_interval < 0:
             raise ValueError("keyframe_distance and keyframe_angle must be positive, keyframe_interval >= 0")
         if not 0.0 <= min_fitness <= 1.0 or max_loops_per_query < 1 or max_pending < 1 or recent_odometry < 2:
             raise ValueError("need min_fitness in [0, 1], max_loops_per_query >= 1, max_pending >= 1, recent_odometry >= 2")
+        if not max_loop_translation > 0 or not loop_gate_chi2 >= 0 or not max_loops_per_second >= 0:
+            raise ValueError("need max_loop_translation > 0, loop_gate_chi2 >= 0 and max_loops_per_second >= 0")
         self.graph = graph if graph is not None else PoseGraph(incremental=True)
         self.keyframe_distance = float(keyframe_distance)
         self.keyframe_angle = float(keyframe_angle)
@@ -56,15 +103,24 @@ class LoopClosureGraph:
         self.min_fitness = float(min_fitness)
         self.max_loops_per_query = int(max_loops_per_query)
         self.max_pending = int(max_pending)
+        self.max_loop_translation = float(max_loop_translation)
+        self.loop_gate_chi2 = float(loop_gate_chi2)
+        self.max_loops_per_second = float(max_loops_per_second)
+        self._clock = clock
+        # Token bucket: a second's worth of loops may come at once, then one per 1/rate s.
+        self._burst = max(1.0, self.max_loops_per_second)
+        self._tokens = self._burst
+        self._tokens_at = clock()
         self._recent: deque[tuple[float, np.ndarray]] = deque(maxlen=int(recent_odometry))
         self._kf_stamps: list[float] = []
         self._kf_odom: list[np.ndarray] = []
         self._pending: list[tuple[float, float, np.ndarray]] = []
         self.counts: dict[str, int] = dict.fromkeys(
-            ("odometry", "out_of_order", "keyframes", "candidates", "loops", "no_pose", "low_fitness",
-             "no_odometry", "same_keyframe", "expired"),
+            ("odometry", "odometry_refused", "out_of_order", "keyframes", "candidates", "loops", *SKIP_REASONS,
+             "optimisation_failures", "rolled_back"),
             0,
         )
+        self.last_skip = ""
 
     # -- input -----------------------------------------------------------------------------
 
@@ -81,14 +137,34 @@ class LoopClosureGraph:
     def keyframe_stamps(self) -> list[float]:
         return list(self._kf_stamps)
 
+    def _skip(self, reason: str, text: str) -> None:
+        self.counts[reason] += 1
+        self.last_skip = text
+
+    def add_odometry_xyzquat(self, stamp: float, values: Sequence[float]) -> int | None:
+        """``add_odometry`` from a position and a quaternion ``(x, y, z, qx, qy, qz, qw)`` as a
+        message carries them: refused (``odometry_refused``) unless finite, within
+        ``MAX_ODOMETRY_COORDINATE`` and with a unit quaternion."""
+        problem = pose_problem(values, MAX_ODOMETRY_COORDINATE)
+        if problem is not None:
+            self._skip("odometry_refused", f"odometry refused ({problem}): {[float(v) for v in values]}")
+            return None
+        return self.add_odometry(stamp, pose_from_xyzquat(*(float(v) for v in values)))
+
     def add_odometry(self, stamp: float, pose: np.ndarray) -> int | None:
-        """Add one odometry sample; returns the new keyframe's key when it became one."""
-        stamp = float(stamp)
-        T = _check_pose(pose, "odometry pose")
-        if not math.isfinite(stamp):
-            raise ValueError(f"odometry stamp must be finite, got {stamp}")
+        """Add one odometry sample; returns the new keyframe's key when it became one (None
+        for an ordinary sample and for a refused one, counted)."""
+        try:
+            stamp = float(stamp)
+            T = _check_pose(pose, "odometry pose")
+        except (TypeError, ValueError) as err:
+            self._skip("odometry_refused", f"odometry refused: {err}")
+            return None
+        if not math.isfinite(stamp) or float(np.abs(T[:3, 3]).max()) > MAX_ODOMETRY_COORDINATE:
+            self._skip("odometry_refused", f"odometry refused: stamp {stamp}, position {T[:3, 3].tolist()}")
+            return None
         if self._recent and stamp <= self._recent[-1][0]:
-            self.counts["out_of_order"] += 1
+            self._skip("out_of_order", f"odometry stamp {stamp:.3f} s not after {self._recent[-1][0]:.3f} s")
             return None
         self._recent.append((stamp, T))
         self.counts["odometry"] += 1
@@ -110,6 +186,33 @@ class LoopClosureGraph:
             return True
         return self.keyframe_interval > 0 and stamp - self._kf_stamps[-1] >= self.keyframe_interval
 
+    def candidate_problem(self, c: Any) -> str | None:
+        """Why candidate ``c`` cannot be a loop before any lookup (a ``SKIP_REASONS`` key), or None."""
+        pose = [c.x, c.y, c.z, c.qx, c.qy, c.qz, c.qw]
+        if all(math.isnan(v) for v in pose):
+            return "no_pose"  # not estimated (an unverified candidate)
+        if not (math.isfinite(c.query_stamp) and math.isfinite(c.match_stamp)):
+            return "non_finite"
+        problem = pose_problem(pose, self.max_loop_translation)
+        if problem is not None:
+            return problem
+        if not math.isnan(c.fitness) and not 0.0 <= c.fitness <= 1.0:
+            return "bad_fitness"
+        if self.min_fitness > 0 and not (c.fitness >= self.min_fitness):  # NaN fails
+            return "low_fitness"
+        return None
+
+    def _take_token(self) -> bool:
+        if self.max_loops_per_second <= 0:
+            return True
+        now = self._clock()
+        self._tokens = min(self._burst, self._tokens + (now - self._tokens_at) * self.max_loops_per_second)
+        self._tokens_at = now
+        if self._tokens < 1.0:
+            return False
+        self._tokens -= 1.0
+        return True
+
     def add_candidates(self, candidates: Sequence[Any]) -> int:
         """Add the candidates of one message (``LoopCandidate``s, best first); returns loops added.
 
@@ -118,13 +221,16 @@ class LoopClosureGraph:
         usable = []
         for c in candidates:
             self.counts["candidates"] += 1
-            T = c.transform()
-            if T is None:
-                self.counts["no_pose"] += 1
-            elif self.min_fitness > 0 and not (c.fitness >= self.min_fitness):  # NaN fails
-                self.counts["low_fitness"] += 1
+            try:
+                problem = self.candidate_problem(c)
+            except (TypeError, ValueError):  # not numbers at all
+                problem = "non_finite"
+            if problem is not None:
+                self._skip(problem, f"loop candidate skipped ({problem}): {c}")
+            elif not self._take_token():
+                self._skip("rate_limited", f"loop candidate skipped: more than {self.max_loops_per_second:g} a second")
             else:
-                usable.append((float(c.query_stamp), float(c.match_stamp), T))
+                usable.append((float(c.query_stamp), float(c.match_stamp), c.transform()))
             if len(usable) == self.max_loops_per_query:
                 break
         added = 0
@@ -134,7 +240,7 @@ class LoopClosureGraph:
                 self._pending.append((tq, tm, T))
                 if len(self._pending) > self.max_pending:  # odometry stopped or a clock problem
                     del self._pending[0]
-                    self.counts["expired"] += 1
+                    self._skip("expired", f"more than {self.max_pending} candidates wait for odometry: the oldest dropped")
             else:
                 added += self._add_loop(tq, tm, T)
         return added
@@ -151,13 +257,20 @@ class LoopClosureGraph:
     def _add_loop(self, tq: float, tm: float, T_mq: np.ndarray) -> int:
         oq, om = self.odometry_at(tq), self.odometry_at(tm)
         if oq is None or om is None or not self._kf_stamps:
-            self.counts["no_odometry"] += 1
+            self._skip("no_odometry", f"loop candidate skipped: stamps {tq:.3f}, {tm:.3f} s outside the odometry")
             return 0
         kq, km = self.nearest_keyframe(tq), self.nearest_keyframe(tm)
         if kq == km:
-            self.counts["same_keyframe"] += 1
+            self._skip("same_keyframe", f"loop candidate skipped: stamps {tq:.3f}, {tm:.3f} s on one keyframe")
             return 0
         T = np.linalg.inv(self._kf_odom[km]) @ om @ T_mq @ np.linalg.inv(oq) @ self._kf_odom[kq]
+        if self.loop_gate_chi2 > 0:
+            d2 = self.graph.loop_mahalanobis(kq, km, T)
+            self._sync_graph_counts()
+            if d2 > self.loop_gate_chi2:  # NaN (no covariance) passes: the kernel and rollback remain
+                self._skip("inconsistent", f"loop {kq} -> {km} skipped: squared Mahalanobis distance {d2:.1f} from "
+                           f"the graph's estimate, over loop_gate_chi2 {self.loop_gate_chi2:g}")
+                return 0
         self.graph.add_loop(kq, km, T)
         self.counts["loops"] += 1
         return 1
@@ -203,7 +316,26 @@ class LoopClosureGraph:
     # -- output ----------------------------------------------------------------------------
 
     def optimize(self) -> None:
-        self.graph.optimize()
+        """Optimise the graph; a failure it cannot roll back leaves the last good estimate (counted)."""
+        self._guarded(self.graph.optimize)
+
+    def update(self) -> None:
+        """The cheap per-keyframe step (``PoseGraph.update``), guarded as ``optimize``."""
+        self._guarded(self.graph.update)
+
+    def _guarded(self, step: Callable[[], None]) -> None:
+        try:
+            step()
+        except PoseGraphError as err:
+            self.last_skip = str(err)
+        self._sync_graph_counts()
+
+    def _sync_graph_counts(self) -> None:
+        before = self.counts["optimisation_failures"]
+        self.counts["optimisation_failures"] = self.graph.failures
+        self.counts["rolled_back"] = len(self.graph.rolled_back)
+        if self.graph.failures > before:
+            self.last_skip = f"pose graph optimisation failed, rolled back: {self.graph.last_failure}"
 
     def trajectory(self) -> list[tuple[float, np.ndarray]]:
         """(stamp, optimised pose) of every keyframe, oldest first."""

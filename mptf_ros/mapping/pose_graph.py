@@ -8,11 +8,21 @@ so that a wrong closure that slipped through verification is down-weighted inste
 bending the map; ``robust="gnc"`` runs Graduated Non-Convexity (batch only) instead.
 ``incremental=True`` keeps an iSAM2 instance, the mode of the ``pose_graph`` node.
 
+An optimisation that fails (a GTSAM exception, a non-finite estimate) is rolled back: the loop
+factors added since the last good estimate are dropped (counted in ``failures`` and
+``rolled_back``), the graph is rebuilt without them (iSAM2 cannot take a factor back) and
+solved again; of several such loops only the offending ones stay out. ``loop_mahalanobis``
+tells how far a proposed loop lies from the current estimate, in the estimate's own
+uncertainty plus the loop noise: the consistency gate of
+:class:`~mptf_ros.mapping.loop_closure_graph.LoopClosureGraph`.
+
 Poses are 4x4 homogeneous matrices (rotation + translation, metres).
 """
 
 from __future__ import annotations
 
+import math
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +31,9 @@ from typing import Any
 import numpy as np
 
 from mptf_ros.poses import rotation_angle
+
+#: What a failing solve raises from GTSAM's wrapper (indeterminant systems, cheirality, ...).
+_SOLVER_ERRORS = (RuntimeError, ValueError, ArithmeticError)
 
 __all__ = [
     "PoseGraph",
@@ -34,7 +47,8 @@ ROBUST_KERNELS = ("cauchy", "huber", "geman_mcclure", "tukey", "gnc", "none")
 
 
 class PoseGraphError(RuntimeError):
-    """The optimiser failed (e.g. an indeterminate system)."""
+    """The optimiser failed (e.g. an indeterminate system) and no rollback could help: the graph
+    fails without its newest loops too. The estimate stays the last good one."""
 
 
 @dataclass(frozen=True)
@@ -84,6 +98,9 @@ class PoseGraph:
         max_iterations: iterations of the batch optimiser / extra iSAM2 updates per ``optimize``.
         chain_prior_sigmas: (translation m, rotation rad) of the weak prior on the first key
             of a further odometry chain (``add_odometry(..., new_chain_at=...)``).
+
+    ``failures`` counts the solves that failed and were rolled back, ``rolled_back`` holds the
+    loops that a rollback dropped, ``last_failure`` the newest failure's message.
     """
 
     def __init__(
@@ -115,23 +132,35 @@ class PoseGraph:
         self.max_iterations = int(max_iterations)
         self._odom_noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(*odometry_sigmas))
         self._loop_base = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(*loop_sigmas))
+        self._loop_covariance = np.diag(_sigmas(*loop_sigmas) ** 2)
         self._prior_noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(1e-6, 1e-6))
         self._chain_prior_noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(*chain_prior_sigmas))
         self._loop_noise = self._robust_noise()
+        # Every factor with its loop (None for odometry, priors, edges), in the order added:
+        # the record a rollback rebuilds the graph from.
+        self._factors: list[tuple[Any, LoopFactor | None]] = []
+        self._committed = 0  # factors in the last good estimate; the later ones are on trial
         self._graph = gtsam.NonlinearFactorGraph()  # every factor (batch mode, GNC)
         self._pending = gtsam.NonlinearFactorGraph()  # not yet given to iSAM2
         self._pending_values = gtsam.Values()
-        self._estimate = gtsam.Values()  # latest estimate of every key
+        self._estimate = gtsam.Values()  # latest good estimate, plus the initial guess of newer keys
         self._odometry: dict[int, np.ndarray] = {}
         self._order: list[int] = []
         self._loops: list[LoopFactor] = []
         self._known_inliers: list[int] = []
-        self._isam: Any = None
-        if self.incremental:
-            params = gtsam.ISAM2Params()
-            params.setRelinearizeThreshold(0.01)
-            params.relinearizeSkip = 1
-            self._isam = gtsam.ISAM2(params)
+        self.failures = 0
+        self.rolled_back: list[LoopFactor] = []
+        self.last_failure = ""
+        self._isam: Any = self._new_isam() if self.incremental else None
+
+    @staticmethod
+    def _new_isam() -> Any:
+        import gtsam
+
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(0.01)
+        params.relinearizeSkip = 1
+        return gtsam.ISAM2(params)
 
     def _robust_noise(self) -> Any:
         import gtsam
@@ -187,15 +216,15 @@ class PoseGraph:
         if not self._order:
             if new_chain_at is not None:
                 raise ValueError("the first keyframe is fixed at its odometry pose: it cannot start a new chain")
-            self._add_factor(gtsam.PriorFactorPose3(key, _pose3(T), self._prior_noise), inlier=True)
+            self._add_factor(gtsam.PriorFactorPose3(key, _pose3(T), self._prior_noise))
             guess = _pose3(T)
         elif new_chain_at is not None:
             guess = _pose3(_check_pose(new_chain_at, f"new chain start of keyframe {key}"))
-            self._add_factor(gtsam.PriorFactorPose3(key, guess, self._chain_prior_noise), inlier=True)
+            self._add_factor(gtsam.PriorFactorPose3(key, guess, self._chain_prior_noise))
         else:
             prev = self._order[-1]
             rel = _pose3(np.linalg.inv(self._odometry[prev]) @ T)
-            self._add_factor(gtsam.BetweenFactorPose3(prev, key, rel, self._odom_noise), inlier=True)
+            self._add_factor(gtsam.BetweenFactorPose3(prev, key, rel, self._odom_noise))
             guess = self._estimate.atPose3(prev).compose(rel)
         self._odometry[key] = T
         self._order.append(key)
@@ -213,8 +242,9 @@ class PoseGraph:
         if kq == km:
             raise ValueError(f"a loop needs two different keyframes, got {kq} twice")
         T = _check_pose(T_match_query, "T_match_query")
-        self._add_factor(gtsam.BetweenFactorPose3(km, kq, _pose3(T), self._loop_noise), inlier=False)
-        self._loops.append(LoopFactor(kq, km, T.copy()))
+        loop = LoopFactor(kq, km, T.copy())
+        self._add_factor(gtsam.BetweenFactorPose3(km, kq, _pose3(T), self._loop_noise), loop=loop)
+        self._loops.append(loop)
 
     def add_edge(self, key_from: int, key_to: int, T_from_to: np.ndarray, sigmas: tuple[float, float]) -> None:
         """A Gaussian between-factor measured by registering two keyframes (nearby keyframes of
@@ -230,67 +260,167 @@ class PoseGraph:
             raise ValueError(f"an edge needs two different keyframes and two positive sigmas, got {a}, {b}, {sigmas}")
         T = _check_pose(T_from_to, "edge transform")
         noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(*sigmas))
-        self._add_factor(gtsam.BetweenFactorPose3(a, b, _pose3(T), noise), inlier=True)
+        self._add_factor(gtsam.BetweenFactorPose3(a, b, _pose3(T), noise))
 
-    def _add_factor(self, factor: Any, inlier: bool) -> None:
-        if inlier:
+    def _add_factor(self, factor: Any, loop: LoopFactor | None = None) -> None:
+        if loop is None:  # odometry, priors and edges are inliers by construction (GNC)
             self._known_inliers.append(self._graph.size())
+        self._factors.append((factor, loop))
         self._graph.add(factor)
         self._pending.add(factor)
 
     # -- optimisation ----------------------------------------------------------------------
 
     def optimize(self) -> None:
-        """Optimise to convergence (batch LM / GNC), or update iSAM2 and iterate it."""
-        import gtsam
+        """Optimise to convergence (batch LM / GNC), or update iSAM2 and iterate it.
 
-        if not self._order:
-            return
-        try:
-            if self.incremental:
-                result = self._isam.update(self._pending, self._pending_values)
-                for _ in range(min(self.max_iterations, 20)):
-                    # Extra iSAM2 updates relinearise until no variable moves past the threshold.
-                    if result.getVariablesRelinearized() == 0:
-                        break
-                    result = self._isam.update()
-                self._estimate = self._isam.calculateEstimate()
-            elif self.robust == "gnc" and self._loops:
-                params = gtsam.GncLMParams(gtsam.LevenbergMarquardtParams())
-                params.setLossType(gtsam.GncLossType.TLS)
-                params.setKnownInliers(self._known_inliers)
-                optimizer = gtsam.GncLMOptimizer(self._graph, self._estimate, params)
-                # Inlier threshold on the factor error 0.5 * |r|^2 (r whitened, 6 dof).
-                optimizer.setInlierCostThresholds(0.5 * self.robust_param**2 * 6.0)
-                self._estimate = optimizer.optimize()
-            else:
-                params = gtsam.LevenbergMarquardtParams()
-                params.setMaxIterations(self.max_iterations)
-                params.setRelativeErrorTol(1e-9)
-                params.setAbsoluteErrorTol(1e-9)
-                self._estimate = gtsam.LevenbergMarquardtOptimizer(self._graph, self._estimate, params).optimize()
-        except RuntimeError as err:
-            raise PoseGraphError(f"pose graph optimisation failed: {err}") from err
-        self._pending = gtsam.NonlinearFactorGraph()
-        self._pending_values = gtsam.Values()
+        A failed solve is rolled back (see the module); ``PoseGraphError`` only when the graph
+        fails without its newest loops too (the estimate then stays the last good one).
+        """
+        if self._order:
+            self._solve(converge=True)
 
     def update(self) -> None:
         """Cheap step for every new keyframe: one iSAM2 update with the new factors (no extra
-        relinearisation rounds); in batch mode the same as ``optimize``."""
-        import gtsam
-
+        relinearisation rounds); in batch mode the same as ``optimize``. Rolled back as
+        ``optimize`` when it fails."""
         if not self.incremental:
             self.optimize()
             return
         if self._pending.size() == 0 and self._pending_values.size() == 0:
             return
+        self._solve(converge=False)
+
+    def _solve(self, converge: bool) -> None:
         try:
-            self._isam.update(self._pending, self._pending_values)
-        except RuntimeError as err:
-            raise PoseGraphError(f"pose graph update failed: {err}") from err
-        self._estimate = self._isam.calculateEstimate()
+            estimate = self._run(converge)
+            if not _finite(estimate):
+                raise ArithmeticError("the optimised estimate is not finite")
+            if not self.incremental and not math.isfinite(self._graph.error(estimate)):
+                # Levenberg-Marquardt does not raise: it keeps the start when no step lowers an
+                # infinite error, and so would stay stuck there from now on.
+                raise ArithmeticError("the graph's error is not finite (a factor overflows)")
+        except _SOLVER_ERRORS as err:
+            self._roll_back(err, converge)
+            return
+        self._accept(estimate)
+
+    def _run(self, converge: bool) -> Any:
+        """One solve of the graph as it is; returns the new estimate (raises what GTSAM raises)."""
+        import gtsam
+
+        if self.incremental:
+            result = self._isam.update(self._pending, self._pending_values)
+            for _ in range(min(self.max_iterations, 20) if converge else 0):
+                # Extra iSAM2 updates relinearise until no variable moves past the threshold.
+                if result.getVariablesRelinearized() == 0:
+                    break
+                result = self._isam.update()
+            return self._isam.calculateEstimate()
+        if self.robust == "gnc" and self._loops:
+            params = gtsam.GncLMParams(gtsam.LevenbergMarquardtParams())
+            params.setLossType(gtsam.GncLossType.TLS)
+            params.setKnownInliers(self._known_inliers)
+            optimizer = gtsam.GncLMOptimizer(self._graph, self._estimate, params)
+            # Inlier threshold on the factor error 0.5 * |r|^2 (r whitened, 6 dof).
+            optimizer.setInlierCostThresholds(0.5 * self.robust_param**2 * 6.0)
+            return optimizer.optimize()
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(self.max_iterations)
+        params.setRelativeErrorTol(1e-9)
+        params.setAbsoluteErrorTol(1e-9)
+        return gtsam.LevenbergMarquardtOptimizer(self._graph, self._estimate, params).optimize()
+
+    def _accept(self, estimate: Any) -> None:
+        import gtsam
+
+        self._estimate = estimate
+        self._committed = len(self._factors)
         self._pending = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
+
+    def _roll_back(self, err: Exception, converge: bool) -> None:
+        """Back to the last good estimate without the loops on trial, then solve again: all
+        of them out when there was one, else each one back in on its own, so only those that
+        fail stay out."""
+        self.failures += 1
+        self.last_failure = " ".join(str(err).split())[:300] or type(err).__name__
+        on_trial = [loop for _, loop in self._factors[self._committed:] if loop is not None]
+        if not on_trial:
+            self._rebuild(drop=[])
+            raise PoseGraphError(f"pose graph optimisation failed: {self.last_failure}") from err
+        self._rebuild(drop=on_trial)
+        if len(on_trial) == 1:
+            self.rolled_back.append(on_trial[0])
+            self._solve(converge)  # the keyframes that came with it
+            return
+        try:
+            self._solve(converge)
+        except PoseGraphError:
+            self.rolled_back.extend(on_trial)
+            raise
+        for loop in on_trial:
+            self.add_loop(loop.key_query, loop.key_match, loop.T_match_query)
+            self._solve(converge)
+
+    def _rebuild(self, drop: list[LoopFactor]) -> None:
+        """The factor record without ``drop``; every factor after the last good estimate on
+        trial again, from that estimate (and the initial guesses of newer keys). iSAM2 holds
+        what it was given: a fresh instance gets the whole graph."""
+        import gtsam
+
+        dropped = {id(loop) for loop in drop}
+        good = self._factors[: self._committed]
+        trial = [(f, loop) for f, loop in self._factors[self._committed:] if loop is None or id(loop) not in dropped]
+        self._factors = []
+        self._committed = 0
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._pending = gtsam.NonlinearFactorGraph()
+        self._known_inliers = []
+        for factor, loop in good + trial:
+            self._add_factor(factor, loop)
+        self._committed = len(good)
+        if self.incremental:
+            self._isam = self._new_isam()
+            self._pending_values = gtsam.Values(self._estimate)
+        self._loops = [loop for _, loop in self._factors if loop is not None]
+
+    def loop_mahalanobis(self, key_query: int, key_match: int, T_match_query: np.ndarray) -> float:
+        """Squared Mahalanobis distance of a proposed loop from the current estimate.
+
+        The residual is the loop factor's own (``Log(T_match_query^-1 * X_match^-1 X_query)``);
+        its covariance is the estimate's joint marginal covariance of the two keyframes carried
+        to their relative pose, plus the loop noise. Where the graph leaves the two keyframes
+        loose (a long odometry chain, no loop near them) that covariance is wide and almost
+        any loop fits; once loops tie them, a loop that disagrees with the graph lies far
+        out. Compare with a chi-square quantile of 6 degrees of freedom. NaN when the
+        covariance cannot be computed (an indeterminate graph). Incremental graphs are
+        updated first (the keys must be in iSAM2).
+        """
+        import gtsam
+
+        kq, km = int(key_query), int(key_match)
+        T = _check_pose(T_match_query, "T_match_query")
+        for k in (kq, km):
+            if k not in self._odometry:
+                raise ValueError(f"loop refers to keyframe {k}, which has no odometry pose yet")
+        try:
+            if self.incremental:
+                self.update()
+                cov = self._isam.jointMarginalCovariance(gtsam.KeyVector([km, kq]))
+            else:
+                cov = gtsam.Marginals(self._graph, self._estimate).jointMarginalCovariance(gtsam.KeyVector([km, kq]))
+            S_mm, S_qq, S_mq = cov.at(km, km), cov.at(kq, kq), cov.at(km, kq)
+        except (*_SOLVER_ERRORS, PoseGraphError):
+            return float("nan")
+        X_m, X_q = self._estimate.atPose3(km), self._estimate.atPose3(kq)
+        relative = X_m.between(X_q)
+        # X = X_hat Exp(xi) for both keys: the relative pose moves by xi_q - Ad(relative^-1) xi_m.
+        A = relative.inverse().AdjointMap()
+        S_rel = A @ S_mm @ A.T + S_qq - A @ S_mq - S_mq.T @ A.T
+        residual = gtsam.Pose3.Logmap(_pose3(T).between(relative))
+        S = S_rel + self._loop_covariance
+        return float(residual @ np.linalg.solve(S, residual))
 
     # -- results ---------------------------------------------------------------------------
 
@@ -340,8 +470,21 @@ class PoseGraph:
         return _write_lines(path, lines)
 
 
+def _finite(estimate: Any) -> bool:
+    import gtsam
+
+    return bool(np.isfinite(gtsam.utilities.extractPose3(estimate)).all())
+
+
 def _write_lines(path: str | Path, lines: list[str]) -> Path:
+    """Write through a temporary file and a rename: a kill while writing (a second Ctrl-C at
+    shutdown) leaves the previous file, never half of one."""
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines) + ("\n" if lines else ""))
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text("\n".join(lines) + ("\n" if lines else ""))
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
     return out
