@@ -44,3 +44,15 @@
     map_topic: /mptf/map
     # PLY file the ~/save_map service writes (optimised keyframe centres)
     map_path: "map.ply"
+    # skip a candidate whose T_match_query moves further than this (m): a loop claims one place (the recognizer verifies up to 9 m)
+    max_loop_translation: 30.0
+    # skip a loop whose squared Mahalanobis distance from the graph's estimate (its covariance plus loop_sigmas, 6 dof) exceeds this; 40: a chance under 1e-6 for a loop the model explains; 0: no gate
+    loop_gate_chi2: 40.0
+    # loops taken a second at most (a burst of one second's worth); the excess is skipped and counted; 0: no limit
+    max_loops_per_second: 10.0
+    # publish /diagnostics (counters of what was skipped) every diagnostics_period_s
+    publish_diagnostics: true
+    # seconds between /diagnostics messages
+    diagnostics_period_s: 1.0
+    # seconds between repeated warnings about skipped messages
+    log_throttle_s: 5.0

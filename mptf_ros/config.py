@@ -261,6 +261,18 @@ class PoseGraphConfig:
     map_topic: str = _f("/mptf/map", "sensor_msgs/PointCloud2 of the optimised keyframe centres (transient local)",
                         check="topic")
     map_path: str = _f("map.ply", "PLY file the ~/save_map service writes (optimised keyframe centres)")
+    # -- what the node refuses (docs/verification-and-pose-graph.md, the pose_graph node) --
+    max_loop_translation: float = _f(30.0, "skip a candidate whose T_match_query moves further than this (m): a loop "
+                                     "claims one place (the recognizer verifies up to 9 m)", low=0.1, high=1e6)
+    loop_gate_chi2: float = _f(40.0, "skip a loop whose squared Mahalanobis distance from the graph's estimate (its "
+                               "covariance plus loop_sigmas, 6 dof) exceeds this; 40: a chance under 1e-6 for a loop "
+                               "the model explains; 0: no gate", low=0.0, high=1e9)
+    max_loops_per_second: float = _f(10.0, "loops taken a second at most (a burst of one second's worth); the excess "
+                                     "is skipped and counted; 0: no limit", low=0.0, high=1e6)
+    publish_diagnostics: bool = _f(True, "publish /diagnostics (counters of what was skipped) every "
+                                   "diagnostics_period_s")
+    diagnostics_period_s: float = _f(1.0, "seconds between /diagnostics messages", low=0.05, high=60.0)
+    log_throttle_s: float = _f(5.0, "seconds between repeated warnings about skipped messages", low=0.0, high=3600.0)
 
     def __post_init__(self) -> None:
         _validate(self)

@@ -22,7 +22,7 @@ from test_pose_graph import _candidate, _drive
 
 from mptf_ros.loop_candidates import encode
 from conftest import ate_rmse
-from mptf_ros.poses import pose_from_xyzquat, quat_from_matrix
+from mptf_ros.poses import pose_from_xyzquat, quat_from_matrix, rotation_angle
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -70,6 +70,7 @@ def odometry_msg(stamp: float, T: np.ndarray) -> object:
 
 def test_pose_graph_node_optimises_a_drifting_drive(ros_env: dict[str, str], tmp_path: Path) -> None:
     import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import TransformStamped
     from nav_msgs.msg import Odometry
     from nav_msgs.msg import Path as PathMsg
@@ -90,10 +91,11 @@ def test_pose_graph_node_optimises_a_drifting_drive(ros_env: dict[str, str], tmp
     map_file = tmp_path / "map.ply"
     log = tmp_path / "pose_graph.log"
     node_proc = start(
-        # keyframe_distance as an integer (a double parameter takes one), a misspelt parameter (named once)
+        # keyframe_distance as an integer (a double parameter takes one), a misspelt parameter (named
+        # once); max_loops_per_second: the drive goes in at ten times its own rate, its loops too
         [str(BIN / "pose_graph"), "--ros-args", "-p", "keyframe_distance:=2", "-p", "max_loops_per_query:=2",
          "-p", "publish_every_n_keyframes:=100000", "-p", f"trajectory_path:={trajectory}", "-p", f"map_path:={map_file}",
-         "-p", "min_fitnes:=0.9"],
+         "-p", "min_fitnes:=0.9", "-p", "max_loops_per_second:=50.0", "-p", "diagnostics_period_s:=0.2"],
         ros_env, log,
     )
     rclpy.init()
@@ -107,6 +109,8 @@ def test_pose_graph_node_optimises_a_drifting_drive(ros_env: dict[str, str], tmp
         markers: list = []
         node.create_subscription(PathMsg, "/mptf/optimized_path", paths.append, latched)
         node.create_subscription(MarkerArray, "/mptf/pose_graph_markers", markers.append, latched)
+        diagnostics: list = []
+        node.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, reliable)
         corrections: dict[float, object] = {}
         corrected: dict[float, object] = {}
         maps: list = []
@@ -154,12 +158,15 @@ def test_pose_graph_node_optimises_a_drifting_drive(ros_env: dict[str, str], tmp
         ate_odometry, ate = ate_rmse(odometry, truth, align=True), ate_rmse(optimised, truth, align=True)
         print(f"published candidates: {len(path.poses)} keyframes, aligned ATE odometry {ate_odometry:.2f} m -> {ate:.2f} m")
         assert ate * 5.0 <= ate_odometry, (ate, ate_odometry)
-        # Markers: one line per loop; the wrong candidates (red) are those the graph overruled.
-        spin_until(node, lambda: bool(markers), 10, "loop markers")
+        # Markers: one line per loop; the wrong candidates are those the consistency gate kept out
+        # (/diagnostics: inconsistent) and those the graph overruled (red).
+        spin_until(node, lambda: bool(markers) and bool(diagnostics), 10, "loop markers and diagnostics")
         lines = markers[-1].markers[0]
         colors = [(round(c.r), round(c.g)) for c in lines.colors[::2]]
         assert len(lines.points) == 2 * len(colors) and len(colors) > 10
-        assert colors.count((1, 0)) == drive.wrong, (colors.count((1, 0)), drive.wrong)
+        counts = {kv.key: int(float(kv.value)) for kv in diagnostics[-1].status[0].values}
+        assert counts["rate_limited"] == 0
+        assert colors.count((1, 0)) + counts["inconsistent"] == drive.wrong, (colors.count((1, 0)), counts, drive.wrong)
         # The map: the latched keyframe centres of the newest path (the node may still be
         # publishing: compare the newest of both), and the same on request.
         spin_until(node, lambda: bool(maps) and maps[-1].width == len(paths[-1].poses), 30, "the map cloud")
@@ -315,3 +322,163 @@ def test_a_bad_parameter_stops_the_node_with_one_line(ros_env: dict[str, str], t
     assert proc.wait(timeout=60) == 1, log.read_text()
     lines = [line for line in log.read_text().splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("pose_graph: ") and message in lines[0], log.read_text()
+
+
+def _garbage_candidates(rng: np.random.Generator, n: int, t_max: float) -> list:
+    """``n`` candidates no pose graph should believe: random stamps (some NaN, inf, 1e18),
+    random poses (unit, zero and non-unit quaternions, translations from 1 m to 1e308, NaN,
+    inf), random fitness (some NaN, negative, 5). A fixed seed: the same flood every run."""
+    from mptf_ros.loop_candidates import LoopCandidate
+
+    out = []
+    for _ in range(n):
+        scale = rng.choice([1.0, 5.0, 10.0, 20.0, 1e3, 1e308])
+        xyz = scale * rng.uniform(-1.0, 1.0, 3)
+        if rng.random() < 0.1:
+            xyz[rng.integers(3)] = rng.choice([np.nan, np.inf, -np.inf])
+        q = rng.normal(size=4)
+        r = rng.random()
+        q = np.zeros(4) if r < 0.1 else q * rng.uniform(0.0, 5.0) if r < 0.2 else q / np.linalg.norm(q)
+        stamps = rng.uniform(-10.0, t_max + 10.0, 2)
+        if rng.random() < 0.05:
+            stamps[rng.integers(2)] = rng.choice([np.nan, np.inf, 1e18, -1e18])
+        fitness = rng.random() if rng.random() < 0.8 else rng.choice([np.nan, 5.0, -1.0, np.inf])
+        out.append(LoopCandidate(stamps[0], stamps[1], float(rng.integers(10**6)), float(rng.integers(10**6)),
+                                 rng.random(), rng.normal(), *xyz, *q, fitness))
+    return out
+
+
+def test_pose_graph_node_survives_a_1e308_candidate_and_a_flood_and_writes_its_trajectory_on_sigterm(
+        ros_env: dict[str, str], tmp_path: Path) -> None:
+    """The rows of issue 22: one candidate with x = 1e308 (fitness 1) stopped the node with a
+    PoseGraphError and no trajectory; 10,000 garbage candidates moved map_to_odom by metres."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from geometry_msgs.msg import TransformStamped
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+    drive = _drive(laps=2, step=2.0, every=10)
+    stamps = 0.1 * np.arange(len(drive.truth))
+    held_back = drive.loops[-1]  # a true loop kept for after the flood
+    by_query = {q: _candidate(drive, q, m, T, stamps) for q, m, T in drive.loops[:-1]}
+    trajectory = tmp_path / "optimised.tum"
+    log = tmp_path / "pose_graph.log"
+    node_proc = start(
+        [str(BIN / "pose_graph"), "--ros-args", "-p", "keyframe_distance:=2.0", "-p", f"trajectory_path:={trajectory}",
+         "-p", "publish_every_n_keyframes:=100000", "-p", "diagnostics_period_s:=0.1", "-p", "log_throttle_s:=1.0"],
+        ros_env, log,
+    )
+    rclpy.init()
+    node = rclpy.create_node("pose_graph_garbage_feeder")
+    diagnostics: list = []
+    corrections: dict[float, object] = {}
+
+    def counters() -> dict[str, float]:
+        if not diagnostics:
+            return {}
+        return {kv.key: float(kv.value) for kv in diagnostics[-1].status[0].values}
+
+    def correction_at(stamp: float) -> np.ndarray:
+        odom_pub.publish(odometry_msg(stamp, drive.odometry[-1]))
+        key = round(stamp, 3)
+        spin_until(node, lambda: key in corrections, 30, f"the correction of odometry at {stamp:.1f} s; log: {log.read_text()}")
+        t, q = corrections[key].transform.translation, corrections[key].transform.rotation
+        return pose_from_xyzquat(t.x, t.y, t.z, q.x, q.y, q.z, q.w)
+
+    try:
+        reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        odom_pub = node.create_publisher(Odometry, "/odom", reliable)
+        cand_pub = node.create_publisher(Float64MultiArray, "/mptf/loop_candidates", reliable)
+        node.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, reliable)
+        node.create_subscription(TransformStamped, "/mptf/map_to_odom", lambda m: corrections.__setitem__(
+            round(m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec, 3), m), reliable)
+        spin_until(node, lambda: odom_pub.get_subscription_count() > 0 and cand_pub.get_subscription_count() > 0
+                   and bool(diagnostics), 60, f"the pose_graph node (log: {log.read_text() if log.exists() else ''})")
+
+        def send(cands: list) -> None:
+            cand_pub.publish(encode(cands, Float64MultiArray(), MultiArrayDimension))
+
+        began = time.monotonic()
+        for i, (stamp, T) in enumerate(zip(stamps, drive.odometry)):
+            odom_pub.publish(odometry_msg(float(stamp), T))
+            if i in by_query:
+                send([by_query[i]])
+            while time.monotonic() < began + (i + 1) / 50.0:  # 5 loops a second: under max_loops_per_second
+                rclpy.spin_once(node, timeout_sec=0.002)
+        # Best-effort odometry may lose a message on busy cores: more odometry until no candidate waits.
+        flush = [float(stamps[-1])]
+
+        def settled() -> bool:
+            c = counters()
+            if c.get("candidates", 0) == len(by_query) and c.get("waiting", 1) == 0:
+                return True
+            flush[0] += 0.01
+            odom_pub.publish(odometry_msg(flush[0], drive.odometry[-1]))
+            end = time.monotonic() + 0.2
+            while time.monotonic() < end:
+                rclpy.spin_once(node, timeout_sec=0.02)
+            return False
+
+        spin_until(node, settled, 60, f"the true loops ({counters()}); log: {log.read_text()}")
+        true_loops = counters()["loops"]
+        assert true_loops >= 0.9 * len(by_query), counters()
+        # One candidate 1e308 m away with fitness 1 on a true pair: skipped, the node stays up.
+        q, m, T = held_back
+        absurd = _candidate(drive, q, m, T, stamps, fitness=1.0)
+        absurd.x = 1e308
+        send([absurd])
+        spin_until(node, lambda: counters().get("too_far", 0) == 1, 30, f"the 1e308 candidate counted ({counters()})")
+        assert node_proc.poll() is None, log.read_text()
+        before = correction_at(flush[0] + 0.1)
+        # 10,000 garbage candidates, one a message, 100 at a time (the queue's depth: every one arrives).
+        flood = _garbage_candidates(np.random.default_rng(22), 10_000, float(stamps[-1]))
+        seen = counters()["candidates"]
+        began = time.monotonic()
+        for k in range(0, len(flood), 100):
+            for c in flood[k:k + 100]:
+                send([c])
+            spin_until(node, lambda: counters().get("candidates", 0) >= seen + k + 100, 60,
+                       f"the flood counted ({counters()})")
+        print(f"10,000 garbage candidates in {time.monotonic() - began:.1f} s")
+        assert node_proc.poll() is None, log.read_text()
+        flooded = counters()
+        after = correction_at(flush[0] + 0.2)
+        # The true correction is the one the true loops gave (before the flood); where it puts the
+        # robot against the ground truth is the graph's accuracy, the same before and after.
+        moved = np.linalg.norm(after[:3, 3] - before[:3, 3])
+        turned = np.degrees(rotation_angle(np.linalg.inv(before) @ after))
+        off = np.linalg.norm((after @ drive.odometry[-1])[:3, 3] - drive.truth[-1][:3, 3])
+        print(f"flood: {flooded}; map_to_odom moved {100 * moved:.2f} cm, {turned:.4f} deg (before "
+              f"{before[:3, 3].round(3)}, after {after[:3, 3].round(3)}); corrected pose {100 * off:.1f} cm from the truth")
+        assert moved < 0.03 and turned < 0.05, (before, after)
+        assert flooded["candidates"] == seen + len(flood) and flooded["loops"] <= true_loops + 5
+        skipped = sum(flooded[k] for k in ("non_finite", "bad_quaternion", "bad_fitness", "too_far", "low_fitness",
+                                           "rate_limited", "no_odometry", "same_keyframe", "inconsistent"))
+        assert skipped + flooded["loops"] - true_loops + flooded["waiting"] + flooded["expired"] >= len(flood)
+        assert diagnostics[-1].status[0].level == DiagnosticStatus.WARN  # things were skipped just now
+        # A true loop after the flood still gets in.
+        time.sleep(0.2)  # the rate limit refills
+        send([_candidate(drive, q, m, T, stamps, fitness=0.9)])
+        spin_until(node, lambda: counters().get("loops", 0) == flooded["loops"] + 1, 30,
+                   f"the good loop after the flood ({counters()})")
+        closer = np.linalg.norm((correction_at(flush[0] + 0.3) @ drive.odometry[-1])[:3, 3] - drive.truth[-1][:3, 3])
+        print(f"after the good loop: corrected pose {100 * closer:.1f} cm from the truth")
+        assert closer < off
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        if node_proc.poll() is None:
+            node_proc.send_signal(signal.SIGTERM)
+        try:
+            rc = node_proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            node_proc.kill()
+            raise AssertionError(f"pose_graph ignored SIGTERM:\n{log.read_text()}") from None
+    assert rc == 0, log.read_text()
+    tum = np.loadtxt(trajectory)
+    assert tum.ndim == 2 and tum.shape[1] == 8 and len(tum) == counters()["keyframes"], tum.shape
+    assert np.isfinite(tum).all()
+    text = log.read_text()
+    assert "skipped:" in text and "too_far" in text and "Traceback" not in text, text

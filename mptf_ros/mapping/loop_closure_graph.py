@@ -206,7 +206,7 @@ class LoopClosureGraph:
         if self.max_loops_per_second <= 0:
             return True
         now = self._clock()
-        self._tokens = min(self._burst, self._tokens + (now - self._tokens_at) * self.max_loops_per_second)
+        self._tokens = min(self._burst, self._tokens + max(0.0, now - self._tokens_at) * self.max_loops_per_second)
         self._tokens_at = now
         if self._tokens < 1.0:
             return False

@@ -16,12 +16,22 @@ the ``~/save_map`` service.
 Its parameters are :class:`mptf_ros.config.PoseGraphConfig` (``config/pose_graph.yaml``,
 ``launch/pose_graph.launch.py``): a bad value stops the node with one line and exit status 1,
 a parameter it does not know is named in one warning, and parameters are read at start.
+
+No message stops it: what the core cannot use is skipped and counted (``LoopClosureGraph``:
+non-finite or absurd poses, too many loops a second, loops the graph contradicts, solves
+that fail and are rolled back), an error in a callback is counted (``failed``) and logged,
+and the counters go out on ``/diagnostics`` (WARN while one grew in the last 10 s). The
+trajectory file (``trajectory_path``) is written at shutdown whatever came before (Ctrl-C,
+SIGTERM, an error); the exit status is 0 unless that write fails.
 """
 
 from __future__ import annotations
 
 import math
 import sys
+import time
+import traceback
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -39,10 +49,16 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from mptf_ros.config import PoseGraphConfig, config_from_dict, flatten, parameter_help, unknown_parameters
 from mptf_ros.loop_candidates import decode
-from mptf_ros.mapping.loop_closure_graph import LoopClosureGraph
+from mptf_ros.mapping.loop_closure_graph import SKIP_REASONS, LoopClosureGraph
 from mptf_ros.mapping.pose_graph import PoseGraph
 from mptf_ros.poses import pose_from_xyzquat, quat_from_matrix, stamp_ns
-from mptf_ros.ros.conversions import cloud_to_msg
+from mptf_ros.ros.conversions import cloud_to_msg, diagnostics_msg
+
+#: A problem counter that grew within this many seconds turns /diagnostics to WARN.
+WARN_WINDOW_S = 10.0
+#: The counters that say something was skipped or went wrong (the rest count what went in).
+PROBLEMS = ("odometry_refused", "out_of_order", *SKIP_REASONS, "optimisation_failures", "rolled_back",
+            "malformed_messages", "failed")
 
 
 def _to_stamp(msg_stamp: Any, seconds: float) -> None:
@@ -71,12 +87,18 @@ class PoseGraphNode(Node):
             keyframe_angle=cfg.keyframe_angle,
             min_fitness=cfg.min_fitness,
             max_loops_per_query=cfg.max_loops_per_query,
+            max_loop_translation=cfg.max_loop_translation,
+            loop_gate_chi2=cfg.loop_gate_chi2,
+            max_loops_per_second=cfg.max_loops_per_second,
         )
         self.frame_id = cfg.frame_id or cfg.map_frame
         self.publish_every = cfg.publish_every_n_keyframes
         self.trajectory_path = cfg.trajectory_path
         self._loops_optimised = 0
-        self.bad_messages = 0
+        self.node_counts = {"malformed_messages": 0, "failed": 0}
+        self._problems_logged = 0
+        self._problem_seen: dict[str, tuple[int, float]] = {}
+        self._last_problem = ""
 
         latched = QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=1,
@@ -96,8 +118,15 @@ class PoseGraphNode(Node):
         self.map_path = cfg.map_path
         self.tf_broadcaster = _tf_broadcaster(self) if cfg.publish_tf else None
         self.create_service(Trigger, "~/save_map", self.on_save_map)
-        self.create_subscription(Odometry, cfg.odom_topic, self.on_odometry, odom_qos)
-        self.create_subscription(Float64MultiArray, cfg.candidates_topic, self.on_candidates, candidates_qos)
+        self.create_subscription(Odometry, cfg.odom_topic, self._guard(self.on_odometry), odom_qos)
+        self.create_subscription(Float64MultiArray, cfg.candidates_topic, self._guard(self.on_candidates),
+                                 candidates_qos)
+        self.diagnostics_pub = None
+        if cfg.publish_diagnostics:
+            from diagnostic_msgs.msg import DiagnosticArray
+
+            self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", per_message)
+            self.create_timer(cfg.diagnostics_period_s, self._guard(self.publish_diagnostics))
         self.add_on_set_parameters_callback(self._refuse_changes)
         self.get_logger().info(
             f"pose_graph: odometry {cfg.odom_topic}, candidates {cfg.candidates_topic} -> {cfg.path_topic} "
@@ -128,21 +157,43 @@ class PoseGraphNode(Node):
 
     # -- callbacks -------------------------------------------------------------------------
 
+    def _guard(self, callback: Callable[..., None]) -> Callable[..., None]:
+        """``callback`` as the executor calls it: an error is counted (``failed``) and logged
+        with its traceback (throttled), never raised into ``rclpy.spin``; skips it caused are
+        logged (throttled)."""
+
+        def guarded(*args: Any) -> None:
+            try:
+                callback(*args)
+            except Exception as err:  # noqa: BLE001 - a node that survives any message
+                self.node_counts["failed"] += 1
+                self._last_problem = f"{callback.__name__} failed: {err!r}"
+                self.get_logger().error(f"{self._last_problem}\n{traceback.format_exc()}", throttle_duration_sec=self.cfg.log_throttle_s)
+            self._log_skips()
+
+        return guarded
+
+    def _log_skips(self) -> None:
+        skipped = sum(self.driver.counts[k] for k in PROBLEMS if k in self.driver.counts)
+        if skipped > self._problems_logged:
+            self._problems_logged = skipped
+            self._last_problem = self.driver.last_skip
+            self.get_logger().warning(self.driver.last_skip, throttle_duration_sec=self.cfg.log_throttle_s)
+
     def on_odometry(self, msg: Odometry) -> None:
         pos, q = msg.pose.pose.position, msg.pose.pose.orientation
-        try:
-            pose = pose_from_xyzquat(pos.x, pos.y, pos.z, q.x, q.y, q.z, q.w)
-            key = self.driver.add_odometry(stamp_ns(msg.header) * 1e-9, pose)
-        except ValueError as err:
-            self._bad(f"odometry skipped: {err}")
-            return
+        values = (pos.x, pos.y, pos.z, q.x, q.y, q.z, q.w)
+        refused = self.driver.counts["odometry_refused"]
+        key = self.driver.add_odometry_xyzquat(stamp_ns(msg.header) * 1e-9, values)
+        if self.driver.counts["odometry_refused"] > refused:
+            return  # no pose to correct
         if self.driver.counts["loops"] > self._loops_optimised:  # a waiting candidate came in
             self._optimise_and_publish()
         elif key is not None:
-            self.driver.graph.update()
+            self.driver.update()
             if key % self.publish_every == 0:
                 self.publish()
-        self.publish_correction(msg, pose)
+        self.publish_correction(msg, pose_from_xyzquat(*values))
 
     def publish_correction(self, msg: Odometry, pose: Any) -> None:
         """map -> odom (topic, TF) and the corrected odometry, for one odometry message."""
@@ -190,15 +241,44 @@ class PoseGraphNode(Node):
         try:
             candidates = decode(msg)
         except ValueError as err:
-            self._bad(f"loop candidate message skipped: {err}")
+            self.node_counts["malformed_messages"] += 1
+            self._last_problem = f"loop candidate message skipped: {err}"
+            self.get_logger().warning(self._last_problem, throttle_duration_sec=self.cfg.log_throttle_s)
             return
         self.driver.add_candidates(candidates)
         if self.driver.counts["loops"] > self._loops_optimised:
             self._optimise_and_publish()
 
-    def _bad(self, text: str) -> None:
-        self.bad_messages += 1
-        self.get_logger().warning(text, throttle_duration_sec=5.0)
+    # -- diagnostics -----------------------------------------------------------------------
+
+    def diagnostics_values(self) -> dict[str, object]:
+        values: dict[str, object] = dict(self.driver.counts)
+        values.update(self.node_counts)
+        values["waiting"] = self.driver.waiting
+        values["loops_in_graph"] = len(self.driver.graph.loops)
+        correction = self.driver.map_to_odom()
+        values["map_to_odom_x"], values["map_to_odom_y"], values["map_to_odom_z"] = (float(v) for v in correction[:3, 3])
+        return values
+
+    def _warning(self, values: dict[str, object]) -> str | None:
+        """WARN (the newest problem in words) while a problem counter grew in the last
+        ``WARN_WINDOW_S`` seconds; None (OK) otherwise."""
+        now = time.monotonic()
+        recent = False
+        for key in PROBLEMS:
+            count = int(values.get(key, 0))  # type: ignore[call-overload]
+            seen = self._problem_seen.get(key, (0, -math.inf))
+            if count > seen[0]:
+                seen = (count, now)
+                self._problem_seen[key] = seen
+            recent = recent or now - seen[1] <= WARN_WINDOW_S
+        return (self._last_problem or "messages skipped") if recent else None
+
+    def publish_diagnostics(self) -> None:
+        values = self.diagnostics_values()
+        warn = self._warning(values)
+        self.diagnostics_pub.publish(diagnostics_msg("mptf_ros: pose_graph", values, warn,
+                                                     self.get_clock().now().nanoseconds))
 
     # -- output ----------------------------------------------------------------------------
 
@@ -248,22 +328,32 @@ class PoseGraphNode(Node):
             lines.action = Marker.DELETE
         return MarkerArray(markers=[lines])
 
-    def shutdown(self) -> None:
-        """Final optimisation and the trajectory file, when one was asked for."""
+    def shutdown(self) -> bool:
+        """Final optimisation and the trajectory file, when one was asked for (written even
+        with no keyframe: an empty file); False when the file could not be written."""
         counts = self.driver.counts
-        if counts["keyframes"] == 0:
-            return
-        self.driver.optimize()
+        try:
+            if counts["keyframes"]:
+                self.driver.optimize()  # a failure leaves the last good estimate
+        except Exception as err:  # noqa: BLE001 - the trajectory is written all the same
+            print(f"pose_graph: final optimisation failed, writing the last good estimate: {err!r}", flush=True)
+        ok = True
         if self.trajectory_path:
-            out = self.driver.write_tum(self.trajectory_path)
-            self.get_logger().info(f"optimised trajectory written to {out}")
-        self.get_logger().info(
+            try:
+                out = self.driver.write_tum(self.trajectory_path)
+                print(f"pose_graph: optimised trajectory ({counts['keyframes']} keyframes) written to {out}", flush=True)
+            except (OSError, ValueError) as err:
+                print(f"pose_graph: writing the trajectory to {self.trajectory_path} failed: {err}", file=sys.stderr,
+                      flush=True)
+                ok = False
+        skipped = {k: v for k, v in {**counts, **self.node_counts}.items() if k in PROBLEMS and v}
+        print(
             f"pose_graph: {counts['keyframes']} keyframes from {counts['odometry']} odometry messages, "
-            f"{counts['loops']} loops of {counts['candidates']} candidates ({counts['low_fitness']} under "
-            f"min_fitness, {counts['no_pose']} without pose, {counts['no_odometry']} outside the odometry, "
-            f"{counts['same_keyframe']} within one keyframe, {counts['expired']} expired, "
-            f"{self.driver.waiting} still waiting for odometry), {self.bad_messages} bad messages"
+            f"{counts['loops']} loops of {counts['candidates']} candidates, {self.driver.waiting} still waiting for "
+            f"odometry; skipped: {', '.join(f'{k} {v}' for k, v in skipped.items()) or 'none'}",
+            flush=True,
         )
+        return ok
 
 
 def _tf_broadcaster(node: Node) -> Any:
@@ -286,17 +376,20 @@ def main(args: list[str] | None = None) -> None:
         print(f"pose_graph: {err}", file=sys.stderr, flush=True)
         rclpy.try_shutdown()
         raise SystemExit(1) from None
+    written = False
     try:
-        rclpy.spin(node)
+        rclpy.spin(node)  # Ctrl-C and SIGTERM end it (rclpy's signal handlers)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:  # noqa: BLE001 - callbacks are guarded; this is rclpy itself
+        print(f"pose_graph: stopped by an error, the trajectory is written all the same:\n{traceback.format_exc()}",
+              file=sys.stderr, flush=True)
     finally:
-        try:
-            node.shutdown()
-        except Exception as err:  # noqa: BLE001 - report, never mask the shutdown
-            print(f"pose_graph: final optimisation failed: {err}")
+        written = node.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
+    if not written:
+        raise SystemExit(1)
 
 
 if __name__ == "__main__":
