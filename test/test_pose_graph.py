@@ -295,3 +295,156 @@ def test_offline_trajectory_from_odometry_and_candidates(tmp_path: Path) -> None
     tum = np.loadtxt(driver.write_tum(tmp_path / "optimised.tum"))
     assert tum.shape == (len(driver.graph), 8)
     np.testing.assert_allclose(tum[:, 0], driver.keyframe_stamps)
+
+
+# ---------------------------------------------------------------- what the stream driver refuses
+
+
+def _lap_driver(now: list[float] | None = None, **settings: object) -> tuple[LoopClosureGraph, Drive, np.ndarray]:
+    """Two laps of the block at 2 m steps, every step a keyframe, the true loops of the second
+    lap added (so the graph is constrained), iSAM2 as in the node. ``now``: the time the
+    driver's clock reads (a one-element list), ten seconds on with every odometry message."""
+    drive = _drive(laps=2, step=2.0, every=10)
+    stamps = 0.1 * np.arange(len(drive.truth))
+    driver = LoopClosureGraph(graph=PoseGraph(incremental=True), keyframe_distance=1.0, **settings)
+    by_query = {q: (m, T) for q, m, T in drive.loops[:-1]}  # the last one is left for the test
+    for i, (t, T) in enumerate(zip(stamps, drive.odometry)):
+        if now is not None:
+            now[0] += 10.0
+        driver.add_odometry(t, T)
+        driver.update()
+        if i in by_query:
+            m, L = by_query[i]
+            assert driver.add_candidates([_candidate(drive, i, m, L, stamps)]) == 1
+            driver.optimize()
+    return driver, drive, stamps
+
+
+def test_stream_driver_skips_and_counts_every_candidate_it_cannot_use() -> None:
+    now = [0.0]
+    driver, drive, stamps = _lap_driver(now, max_loop_translation=30.0, loop_gate_chi2=40.0, max_loops_per_second=2.0,
+                                        max_pending=1, clock=lambda: now[0])
+    loops = driver.counts["loops"]
+    q, m, T = drive.loops[-1]
+    good = _candidate(drive, q, m, T, stamps)
+
+    def changed(c: LoopCandidate) -> LoopCandidate:
+        now[0] += 10.0  # the rate limit never bites here
+        return c
+
+    def with_(**values: float) -> LoopCandidate:
+        c = _candidate(drive, q, m, T, stamps)
+        for k, v in values.items():
+            setattr(c, k, v)
+        return c
+
+    far = np.eye(4)
+    far[0, 3] = 31.0
+    skipped = {
+        "no_pose": LoopCandidate(query_stamp=stamps[q], match_stamp=stamps[m], fitness=0.9),
+        "non_finite": with_(x=math.inf),
+        "bad_quaternion": with_(qx=0.0, qy=0.0, qz=0.0, qw=0.0),
+        "bad_fitness": with_(fitness=1.5),
+        "too_far": _candidate(drive, q, m, far, stamps),
+        "low_fitness": with_(fitness=0.1),
+        "no_odometry": with_(match_stamp=-50.0),
+        "same_keyframe": with_(match_stamp=stamps[q]),
+    }
+    for reason, c in skipped.items():
+        before = dict(driver.counts)
+        assert driver.add_candidates([changed(c)]) == 0, reason
+        grew = {k for k in driver.counts if driver.counts[k] != before[k]} - {"candidates"}
+        assert grew == {reason}, (reason, grew)
+        assert reason in driver.last_skip
+    for c in (with_(query_stamp=math.nan), with_(y=math.nan), with_(qw=2.0), with_(x=1e308)):  # the same reasons again
+        assert driver.add_candidates([changed(c)]) == 0
+    assert (driver.counts["non_finite"], driver.counts["bad_quaternion"], driver.counts["too_far"]) == (3, 2, 2)
+    # Consistency: a loop 5 m off the constrained graph is skipped; loose it would have passed.
+    shifted = T.copy()
+    shifted[0, 3] += 5.0
+    assert driver.add_candidates([changed(_candidate(drive, q, m, shifted, stamps))]) == 0
+    assert driver.counts["inconsistent"] == 1 and "Mahalanobis" in driver.last_skip
+    # Rate: two a second (a burst of two), the third in the same second waits for a token.
+    now[0] += 10.0
+    assert [driver.add_candidates([with_(match_stamp=-50.0)]) for _ in range(3)] == [0, 0, 0]
+    assert driver.counts["rate_limited"] == 1 and driver.counts["no_odometry"] == 3
+    # Waiting: one candidate may wait for odometry; a second pushes it out.
+    future = [with_(query_stamp=stamps[-1] + 5.0 + k) for k in range(2)]
+    driver.add_candidates([changed(future[0])])
+    driver.add_candidates([changed(future[1])])
+    assert driver.waiting == 1 and driver.counts["expired"] == 1
+    # And a good loop still gets in.
+    assert driver.add_candidates([changed(good)]) == 1 and driver.counts["loops"] == loops + 1
+    driver.optimize()
+    assert driver.counts["optimisation_failures"] == 0
+
+
+def test_stream_driver_refuses_odometry_it_cannot_use_and_goes_on() -> None:
+    driver = LoopClosureGraph(graph=PoseGraph(incremental=True), keyframe_distance=1.0)
+    assert driver.add_odometry_xyzquat(0.0, (0, 0, 0, 0, 0, 0, 1)) == 0
+    sheared = np.eye(4)
+    sheared[0, 1] = 0.5
+    refused = [(1.0, (math.nan, 0, 0, 0, 0, 0, 1)), (1.0, (0, 0, 0, 0, 0, 0, 0)), (1.0, (0, 0, 0, 0, 0, 0, 3.0)),
+               (1.0, (1e9, 0, 0, 0, 0, 0, 1)), (math.inf, (1, 0, 0, 0, 0, 0, 1))]
+    for stamp, values in refused:
+        assert driver.add_odometry_xyzquat(stamp, values) is None
+    assert driver.add_odometry(1.0, sheared) is None and driver.add_odometry(1.0, np.full((4, 4), np.inf)) is None
+    assert driver.counts["odometry_refused"] == 7 and driver.counts["odometry"] == 1
+    assert driver.add_odometry_xyzquat(0.0, (2, 0, 0, 0, 0, 0, 1)) is None and driver.counts["out_of_order"] == 1
+    assert driver.add_odometry_xyzquat(1.0, (2, 0, 0, 0, 0, 0, 1)) == 1
+    driver.update()
+    np.testing.assert_allclose(driver.trajectory()[-1][1][:3, 3], [2, 0, 0], atol=1e-6)
+
+
+@pytest.mark.parametrize("incremental", [True, False])
+def test_a_failed_optimisation_rolls_back_to_the_last_good_estimate(incremental: bool) -> None:
+    """A loop 1e308 m long overflows GTSAM (iSAM2: an indeterminate system; batch LM: an infinite
+    error it cannot lower, so it would stay at its start for good): the solve is rolled back
+    without that loop, counted, and later loops go in as before."""
+    drive = _drive(laps=2, step=2.0, every=10)
+    graph = PoseGraph(incremental=incremental)
+    for key, pose in enumerate(drive.odometry):
+        graph.add_odometry(key, pose)
+    for q, m, T in drive.loops[:5]:
+        graph.add_loop(q, m, T)
+    graph.optimize()
+    good = graph.poses()
+    q, m, T = drive.loops[5]
+    absurd = T.copy()
+    absurd[0, 3] = 1e308
+    graph.add_loop(q, m, absurd)
+    graph.optimize()
+    assert graph.failures == 1 and len(graph.rolled_back) == 1 and graph.rolled_back[0].T_match_query[0, 3] == 1e308
+    assert len(graph.loops) == 5 and graph.last_failure
+    for key, pose in graph.poses().items():
+        np.testing.assert_allclose(pose, good[key], atol=0.05)  # iSAM2 starts again from the last good estimate
+    # Of several loops on trial only the one that fails stays out.
+    for q, m, T in drive.loops[5:8]:
+        graph.add_loop(q, m, T)
+    graph.add_loop(q, m, absurd)
+    for q, m, T in drive.loops[8:10]:
+        graph.add_loop(q, m, T)
+    graph.optimize()
+    assert graph.failures == 3 and len(graph.rolled_back) == 2 and len(graph.loops) == 10
+    assert all(np.isfinite(p).all() for p in graph.poses().values())
+    assert max(metres for _, metres, _ in graph.loop_errors()) < 1.0
+
+
+def test_loop_mahalanobis_is_wide_where_the_graph_is_loose_and_tight_where_loops_tie_it() -> None:
+    drive = _drive(laps=2, step=2.0, every=10)
+    graph = PoseGraph(incremental=True)
+    loops = {q: (m, T) for q, m, T in drive.loops}
+    first = min(loops)
+    distances = []
+    for key, pose in enumerate(drive.odometry):
+        graph.add_odometry(key, pose)
+        if key in loops:
+            m, T = loops[key]
+            shifted = T.copy()
+            shifted[0, 3] += 5.0  # the same pair, claimed 5 m off
+            distances.append((key, graph.loop_mahalanobis(key, m, T), graph.loop_mahalanobis(key, m, shifted)))
+            graph.add_loop(key, m, T)
+            graph.optimize()
+    key, true_first, shifted_first = distances[0]
+    assert key == first and true_first < 40.0 and shifted_first < 40.0  # after a lap of odometry alone: both fit
+    assert all(d_true < 10.0 and d_shifted > 40.0 for _, d_true, d_shifted in distances[2:]), distances

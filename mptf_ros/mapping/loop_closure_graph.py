@@ -40,8 +40,9 @@ def pose_problem(values: Sequence[float], max_translation: float) -> str | None:
         return "non_finite"
     if abs(float(np.linalg.norm(v[3:])) - 1.0) > QUATERNION_TOLERANCE:
         return "bad_quaternion"
-    if float(np.linalg.norm(v[:3])) > max_translation:
-        return "too_far"
+    with np.errstate(over="ignore"):  # 1e308 squared: inf, as far as anything goes
+        if float(np.linalg.norm(v[:3])) > max_translation:
+            return "too_far"
     return None
 
 
@@ -228,7 +229,7 @@ class LoopClosureGraph:
             if problem is not None:
                 self._skip(problem, f"loop candidate skipped ({problem}): {c}")
             elif not self._take_token():
-                self._skip("rate_limited", f"loop candidate skipped: more than {self.max_loops_per_second:g} a second")
+                self._skip("rate_limited", f"loop candidate skipped (rate_limited): more than {self.max_loops_per_second:g} a second")
             else:
                 usable.append((float(c.query_stamp), float(c.match_stamp), c.transform()))
             if len(usable) == self.max_loops_per_query:
@@ -240,7 +241,7 @@ class LoopClosureGraph:
                 self._pending.append((tq, tm, T))
                 if len(self._pending) > self.max_pending:  # odometry stopped or a clock problem
                     del self._pending[0]
-                    self._skip("expired", f"more than {self.max_pending} candidates wait for odometry: the oldest dropped")
+                    self._skip("expired", f"loop candidate dropped (expired): more than {self.max_pending} wait for odometry")
             else:
                 added += self._add_loop(tq, tm, T)
         return added
@@ -257,18 +258,18 @@ class LoopClosureGraph:
     def _add_loop(self, tq: float, tm: float, T_mq: np.ndarray) -> int:
         oq, om = self.odometry_at(tq), self.odometry_at(tm)
         if oq is None or om is None or not self._kf_stamps:
-            self._skip("no_odometry", f"loop candidate skipped: stamps {tq:.3f}, {tm:.3f} s outside the odometry")
+            self._skip("no_odometry", f"loop candidate skipped (no_odometry): stamps {tq:.3f}, {tm:.3f} s outside the odometry")
             return 0
         kq, km = self.nearest_keyframe(tq), self.nearest_keyframe(tm)
         if kq == km:
-            self._skip("same_keyframe", f"loop candidate skipped: stamps {tq:.3f}, {tm:.3f} s on one keyframe")
+            self._skip("same_keyframe", f"loop candidate skipped (same_keyframe): stamps {tq:.3f}, {tm:.3f} s on one keyframe")
             return 0
         T = np.linalg.inv(self._kf_odom[km]) @ om @ T_mq @ np.linalg.inv(oq) @ self._kf_odom[kq]
         if self.loop_gate_chi2 > 0:
             d2 = self.graph.loop_mahalanobis(kq, km, T)
             self._sync_graph_counts()
             if d2 > self.loop_gate_chi2:  # NaN (no covariance) passes: the kernel and rollback remain
-                self._skip("inconsistent", f"loop {kq} -> {km} skipped: squared Mahalanobis distance {d2:.1f} from "
+                self._skip("inconsistent", f"loop {kq} -> {km} skipped (inconsistent): squared Mahalanobis distance {d2:.1f} from "
                            f"the graph's estimate, over loop_gate_chi2 {self.loop_gate_chi2:g}")
                 return 0
         self.graph.add_loop(kq, km, T)
