@@ -482,3 +482,74 @@ def test_pose_graph_node_survives_a_1e308_candidate_and_a_flood_and_writes_its_t
     assert np.isfinite(tum).all()
     text = log.read_text()
     assert "skipped:" in text and "too_far" in text and "Traceback" not in text, text
+
+
+def test_an_error_in_a_callback_is_counted_and_the_trajectory_still_written(ros_env: dict[str, str],
+                                                                          tmp_path: Path) -> None:
+    """In one process: a callback that raises is counted (``failed``), the node goes on, and
+    shutdown writes the trajectory; a trajectory that cannot be written is the one failure."""
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+    from mptf_ros.ros.pose_graph_node import PoseGraphNode
+
+    drive = _drive(laps=1, step=2.0)
+    stamps = 0.1 * np.arange(len(drive.truth))
+    trajectory = tmp_path / "optimised.tum"
+    rclpy.init()
+    try:
+        graph = PoseGraphNode(parameter_overrides=[Parameter("trajectory_path", value=str(trajectory)),
+                                                   Parameter("keyframe_distance", value=1.0)])
+        feeder = rclpy.create_node("pose_graph_error_feeder")
+        executor = SingleThreadedExecutor()
+        executor.add_node(graph)
+        executor.add_node(feeder)
+        reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        odom_pub = feeder.create_publisher(Odometry, "/odom", reliable)
+        cand_pub = feeder.create_publisher(Float64MultiArray, "/mptf/loop_candidates", reliable)
+
+        def spin_until_true(condition: Callable[[], bool], what: str) -> None:
+            deadline = time.monotonic() + 30
+            while not condition():
+                assert time.monotonic() < deadline, f"timed out waiting for {what}"
+                executor.spin_once(timeout_sec=0.02)
+
+        spin_until_true(lambda: odom_pub.get_subscription_count() > 0 and cand_pub.get_subscription_count() > 0,
+                        "discovery")
+
+        def broken(candidates: object) -> int:
+            raise RuntimeError("a bug in the core")
+
+        graph.driver.add_candidates = broken
+        cand_pub.publish(encode([_candidate(drive, 1, 0, np.eye(4), stamps)], Float64MultiArray(), MultiArrayDimension))
+        spin_until_true(lambda: graph.node_counts["failed"] == 1, "the failing callback")
+        for stamp, T in zip(stamps, drive.odometry):
+            odom_pub.publish(odometry_msg(float(stamp), T))
+        spin_until_true(lambda: graph.driver.counts["odometry"] == len(stamps), "the odometry after the error")
+        assert graph.diagnostics_values()["failed"] == 1
+        assert graph.shutdown()
+        assert len(np.loadtxt(trajectory)) == graph.driver.counts["keyframes"] > 10
+        graph.trajectory_path = str(trajectory / "cannot_be")  # under a file: the write fails
+        assert not graph.shutdown()
+        graph.destroy_node()
+        feeder.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+
+
+def test_a_trajectory_that_cannot_be_written_is_the_exit_status(ros_env: dict[str, str], tmp_path: Path) -> None:
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    log = tmp_path / "pose_graph.log"
+    proc = start([str(BIN / "pose_graph"), "--ros-args", "-p", f"trajectory_path:={blocker / 'optimised.tum'}"],
+                 ros_env, log)
+    deadline = time.monotonic() + 60
+    while "pose_graph: odometry" not in (log.read_text() if log.exists() else ""):
+        assert time.monotonic() < deadline and proc.poll() is None, log.read_text()
+        time.sleep(0.1)
+    assert stop(proc, log) == 1, log.read_text()
+    assert "pose_graph: writing the trajectory to" in log.read_text() and "Traceback" not in log.read_text()

@@ -143,6 +143,9 @@ def test_mptf_slam_runs_kiss_icp_on_raw_sweeps_without_odometry(town: Town, tmp_
     truth = {i: f.pose for i, f in enumerate(frames)}
     travelled = np.linalg.norm(frames[-1].pose[:3, 3] - frames[0].pose[:3, 3])
     assert travelled > 10.0 and ate_rmse(odometry, truth, align=True) < 0.1
+    # every scan of the drive: KISS-ICP can be trusted, and nothing says otherwise
+    assert session["odometry_check"]["trusted"] and summary["odometry_warnings"] == []
+    assert session["odometry_check"]["kiss_icp_threshold_m"]["max"] <= 2.0
 
 
 def test_a_bag_without_clouds_fails_with_one_line(tmp_path: Path) -> None:
@@ -209,3 +212,87 @@ def test_keyframe_edges_register_nearby_keyframes_and_drop_what_the_odometry_can
     wild = odom.copy()
     wild[:3, 3] += [3.0, 0.0, 0.0]  # a guess 3 m off: GICP lands far from it, the edge is dropped
     assert edges.add(7, wild, frames[-1].xyz) == [] and edges.rejected >= 1
+
+
+@pytest.fixture(scope="module")
+def short_bag(town: Town, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Three scans with /odom: a complete run takes seconds."""
+    return write_rosbag(tmp_path_factory.mktemp("short") / "bag", simulate_drive(town, "nuscenes", frames=3), "nuscenes")
+
+
+def _out_cases(tmp_path: Path) -> list[tuple[Path, str]]:
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    cases = [(blocker, "is an existing file, not a folder"),
+             (blocker / "slam_out", f"cannot be created: {blocker} is a file")]
+    sysfs = Path("/sys")  # a folder nobody may create files in, root included
+    if sysfs.is_dir() and _probe_fails(sysfs):
+        cases += [(sysfs, "is not writable"), (sysfs / "slam_out", "cannot be created: /sys is not writable")]
+    return cases
+
+
+def _probe_fails(folder: Path) -> bool:
+    import tempfile
+
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            return False
+    except OSError:
+        return True
+
+
+def test_mptf_slam_refuses_an_output_folder_it_cannot_write_before_the_run(short_bag: Path, tmp_path: Path) -> None:
+    """It used to map the whole bag and then stop on a traceback while writing."""
+    for out, message in _out_cases(tmp_path):
+        result = CliRunner().invoke(app, ["slam", str(short_bag), "--odom-topic", "/odom", "--descriptor", "scan_context",
+                                          "--out", str(out), "--no-progress"])
+        lines = [line for line in result.output.splitlines() if line.strip()]
+        assert result.exit_code == 2 and len(lines) == 1, result.output
+        assert lines[0].startswith(f"error: --out {out} {message}") and "Traceback" not in result.output, lines
+        assert not (tmp_path / "a_file" / "slam_out").exists()
+    # --verbose: the same error with its traceback
+    result = CliRunner().invoke(app, ["slam", str(short_bag), "--out", str(tmp_path / "a_file"), "--verbose"])
+    assert result.exit_code != 0 and "is an existing file" in str(result.exception)
+
+
+def test_mptf_slam_refuses_a_read_only_output_folder(short_bag: Path, tmp_path: Path) -> None:
+    """A read-only file system (a tmpfs mounted read-only in a user and mount namespace)."""
+    import shutil
+    import subprocess
+    import sys
+
+    unshare = shutil.which("unshare")
+    folder = tmp_path / "read_only"
+    folder.mkdir()
+    mptf = Path(sys.executable).parent / "mptf"
+    script = (f"mount -t tmpfs -o ro none {folder} || exit 99; "
+              f"exec {mptf} slam {short_bag} --odom-topic /odom --no-progress --out {folder / 'slam_out'}")
+    if unshare is None:
+        pytest.skip("no unshare")
+    proc = subprocess.run([unshare, "-rm", "sh", "-c", script], capture_output=True, text=True, timeout=120)
+    if proc.returncode == 99:
+        pytest.skip(f"cannot mount a read-only tmpfs here: {proc.stderr.strip()}")
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert proc.stderr.strip() == (f"error: --out {folder / 'slam_out'} cannot be created: {folder} is not writable "
+                                   "(Read-only file system)"), proc.stderr
+
+
+def test_mptf_slam_warns_when_the_clouds_are_too_far_apart_for_kiss_icp(town: Town, tmp_path: Path) -> None:
+    """Every 10th scan of the 20 Hz drive (3.5 m and up to 14 degrees between clouds): KISS-ICP
+    used to drift by tens of metres without a word. The run goes on; the log and summary.json
+    say it (the check itself: docs/slam.md; the normal drive stays quiet, above)."""
+    frames = simulate_drive(town, "nuscenes", frames=18, stride=10, traffic=False)
+    bag = write_rosbag(tmp_path / "sparse", frames, "nuscenes")
+    config = tmp_path / "scan_context.yaml"
+    config.write_text(SCAN_CONTEXT)
+    out = tmp_path / "slam_out"
+    result = CliRunner().invoke(app, ["slam", str(bag), "--out", str(out), "--config", str(config), "--no-progress",
+                                      "--threads", "1", "--keyframe-edges", "none"])
+    assert result.exit_code == 0, result.output + repr(result.exception)
+    summary = json.loads((out / "summary.json").read_text())
+    check = summary["sessions"][0]["odometry_check"]
+    print(check, summary["odometry_warnings"])
+    assert not check["trusted"] and check["kiss_icp_threshold_m"]["max"] > 3.0 and check["clouds_over_limit"] >= 1
+    assert len(summary["odometry_warnings"]) == 1 and "KISS-ICP odometry cannot be trusted" in summary["odometry_warnings"][0]
+    assert f"warning: {summary['odometry_warnings'][0]}" in result.output
+    assert (out / "optimized.tum").exists()

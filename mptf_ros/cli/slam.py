@@ -34,6 +34,7 @@ def slam_cmd(
     deskew: bool = typer.Option(_DEFAULT.deskew, "--deskew/--no-deskew", help="KISS-ICP: deskew with per-point times (time, t, timestamp)"),
     threads: int = typer.Option(_DEFAULT.odometry_threads, "--threads", help="KISS-ICP threads; 0: all cores"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
+    verbose: bool = typer.Option(False, "--verbose", help="on an error, the traceback too (else one line)"),
 ) -> None:
     """Map a bag: odometry (--odom-topic, else KISS-ICP on the clouds), keyframes by distance,
     verified loop closures from the place recognizer, a GTSAM pose graph under a robust kernel.
@@ -64,10 +65,14 @@ def slam_cmd(
         settings = SlamSettings(keyframe_distance=keyframe_distance, map_voxel=map_voxel, robust=robust,
                                 session_loops=session_loops, deskew=deskew, odometry_threads=threads, keyframe_edges=gaps)
         result = slam(bags, cfg, out, settings, topic, odom_topic, gt_topic, progress)
-    except (DescriptorError, ReplayError, SlamError, OdometryError, ValueError) as err:
+    except (DescriptorError, ReplayError, SlamError, OdometryError, ValueError, OSError) as err:
+        if verbose:
+            raise
         typer.echo(f"error: {err}", err=True)
-        raise typer.Exit(2) from err
+        raise typer.Exit(2) from None
     s = result.summary
+    for warning in s["odometry_warnings"]:
+        typer.echo(f"warning: {warning}", err=True)
     loops = s["loops"]
     typer.echo(f"{s['keyframes']} keyframes in {len(s['sessions'])} session(s), {s['keyframe_edges']['edges']} keyframe "
                f"edges, {loops['verified_candidates_used']} verified loops, {loops['kept_by_robust_kernel']} kept by the "

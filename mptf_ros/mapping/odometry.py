@@ -20,10 +20,17 @@ from mptf_ros.poses import stamp_ns
 from mptf_ros.sensors.pointcloud import POINTFIELD_DTYPES
 from mptf_ros.sensors.sensor_config import SensorConfig
 
-__all__ = ["LidarOdometry", "OdometryError", "point_times", "TIME_FIELDS"]
+__all__ = ["LidarOdometry", "OdometryCheck", "OdometryError", "point_times", "TIME_FIELDS", "UNTRUSTED_THRESHOLD_M"]
 
 #: Per-point time fields, in the order they are looked for.
 TIME_FIELDS = ("time", "t", "timestamp")
+
+#: KISS-ICP's adaptive threshold (m) beyond which its odometry is not to be trusted. Measured on
+#: ``mptf simulate --town-seed 7 --sensor nuscenes --frames 300`` (docs/slam.md): every scan
+#: (``--stride 1``, 0.36 m apart) stays at 0.5-1.45 m after the first scans (which start at
+#: KISS-ICP's initial 2 m), APE 0.09 m; every 10th scan (3.5 m and up to 16 degrees apart)
+#: passes 3 m in the first turn and stays at 5-7 m, APE 30 m.
+UNTRUSTED_THRESHOLD_M = 3.0
 
 #: A sweep whose times span less than this (s) is treated as compensated (no deskew): KISS-ICP
 #: normalises times by their span and aborts the process on a zero span.
@@ -102,6 +109,12 @@ class LidarOdometry:
     skipped scans do not over-correct). ``deskewed`` then holds the last scan's points in the
     frame of the returned pose, in input order (for maps and place recognition).
 
+    How far to trust it: after each scan ``threshold`` is KISS-ICP's adaptive threshold (m;
+    the root mean square of its motion model's errors so far, each a translation plus the
+    rotation's arc at ``max_range``; correspondences are sought within three of it), and
+    ``model_deviation`` the correction the registration made to the constant-velocity
+    prediction (4x4).
+
     Args:
         max_range, min_range: metres; points outside are not registered (``min_range`` drops
             the own vehicle's returns).
@@ -138,6 +151,8 @@ class LidarOdometry:
         self.deskewed: np.ndarray = np.zeros((0, 3))
         self.frames = 0
         self.deskewed_frames = 0
+        self.threshold = float(self._kiss.adaptive_threshold.get_threshold())
+        self.model_deviation = np.eye(4)
 
     @classmethod
     def for_sensor(cls, sensor: SensorConfig, **settings: Any) -> LidarOdometry:
@@ -174,8 +189,11 @@ class LidarOdometry:
             self.deskewed_frames += 1
         else:
             points = xyz
+        prediction = self._kiss.last_pose @ self._kiss.last_delta  # KISS-ICP's own initial guess
         self._kiss.register_frame(points, np.zeros(0))
         pose_ref = np.asarray(self._kiss.last_pose, dtype=np.float64)
+        self.model_deviation = np.linalg.inv(prediction) @ pose_ref
+        self.threshold = float(self._kiss.adaptive_threshold.get_threshold())
         pose = pose_ref
         if t_ref != 0.0:
             # back from the last point's time to the stamp along the newest motion estimate
@@ -190,3 +208,76 @@ class LidarOdometry:
             self._last_stamp = float(stamp_s)
         self.frames += 1
         return pose
+
+
+class OdometryCheck:
+    """Watches a :class:`LidarOdometry` scan by scan and says when its poses cannot be trusted.
+
+    The sign is KISS-ICP's own adaptive threshold (``LidarOdometry.threshold``): the root mean
+    square of the corrections its constant-velocity model needed. It stays well under a metre
+    when consecutive clouds overlap and move smoothly, and grows to metres when they are too
+    far apart for the model (clouds dropped from the bag, a low rate in sharp turns), where
+    KISS-ICP then seeks correspondences metres apart and drifts by tens of metres. Above
+    ``limit_m`` at any scan: a warning (:meth:`warning`). Not seen: a bag that starts in
+    motion with clouds far apart, where KISS-ICP (which starts at rest) registers the first
+    few clouds metres short without a large correction; a turn later gives it away.
+    """
+
+    def __init__(self, limit_m: float = UNTRUSTED_THRESHOLD_M) -> None:
+        self.limit_m = float(limit_m)
+        self.thresholds: list[float] = []
+        self.stamps: list[float] = []
+        self.turns_deg: list[float] = []
+        self.model_errors_m: list[float] = []
+        self.max_range = 100.0
+
+    def add(self, odometry: LidarOdometry, stamp_s: float) -> None:
+        """Record the scan ``odometry`` just registered."""
+        from mptf_ros.poses import rotation_angle
+
+        delta, deviation = np.asarray(odometry._kiss.last_delta), odometry.model_deviation
+        self.max_range = float(odometry.config.data.max_range)
+        self.thresholds.append(odometry.threshold)
+        self.stamps.append(float(stamp_s))
+        self.turns_deg.append(float(np.degrees(rotation_angle(delta))))
+        # KISS-ICP's own measure of a model error: the translation plus the rotation's arc at max range
+        arc = 2.0 * self.max_range * np.sin(rotation_angle(deviation) / 2.0)
+        self.model_errors_m.append(float(np.linalg.norm(deviation[:3, 3]) + arc))
+
+    @property
+    def over(self) -> list[int]:
+        """Indices of the scans whose threshold was over ``limit_m``."""
+        return [i for i, t in enumerate(self.thresholds) if t > self.limit_m]
+
+    def summary(self) -> dict[str, Any] | None:
+        """What ``summary.json`` says per session (None before any scan)."""
+        if not self.thresholds:
+            return None
+        th = np.asarray(self.thresholds)
+        over = self.over
+        return {
+            "kiss_icp_threshold_m": {"median": round(float(np.median(th)), 3),
+                                     "p95": round(float(np.percentile(th, 95)), 3), "max": round(float(th.max()), 3)},
+            "limit_m": self.limit_m,
+            "clouds_over_limit": len(over),
+            "first_over_limit": {"cloud": over[0], "stamp": self.stamps[over[0]]} if over else None,
+            "interval_s_median": round(self._interval(), 4),
+            "kiss_icp_turn_deg_max": round(float(max(self.turns_deg)), 2),
+            "model_error_m_max": round(float(max(self.model_errors_m)), 3),
+            "trusted": not over,
+        }
+
+    def warning(self) -> str | None:
+        """One line when the odometry cannot be trusted, None otherwise."""
+        over = self.over
+        if not over:
+            return None
+        first = over[0]
+        return (f"KISS-ICP odometry cannot be trusted: its adaptive threshold reached {max(self.thresholds):.1f} m "
+                f"(over {self.limit_m:g} m first at cloud {first}, {self.stamps[first] - self.stamps[0]:.1f} s in; "
+                f"{len(over)} of {len(self.thresholds)} clouds; consecutive overlapping clouds stay under 1.5 m): the "
+                f"clouds are too far apart for its motion model ({self._interval():.2f} s between clouds, turns up to "
+                f"{max(self.turns_deg):.0f} degrees between two). Give a bag with every scan, or --odom-topic.")
+
+    def _interval(self) -> float:
+        return float(np.median(np.diff(self.stamps))) if len(self.stamps) > 1 else 0.0

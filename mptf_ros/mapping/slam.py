@@ -41,7 +41,7 @@ from mptf_ros.datasets.rosbag import BagClouds
 from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.mapping.pose_graph import PoseGraph
 from mptf_ros.mapping.slam_data import Edge, Loop, Session, SlamError, SlamKeyframe, SlamResult, SlamSettings
-from mptf_ros.mapping.slam_files import voxelise, write_results
+from mptf_ros.mapping.slam_files import check_output_dir, voxelise, write_results
 from mptf_ros.mapping.trajectory_error import trajectory_metrics
 from mptf_ros.poses import invert, pose_from_xyzrpy, relative_in_lidar, rotation_angle
 from mptf_ros.sensors.pointcloud import Cloud
@@ -124,6 +124,8 @@ def slam(
     settings = settings or SlamSettings()
     if not bags:
         raise SlamError("no bag given")
+    if out_dir is not None:
+        check_output_dir(Path(out_dir))
     if not cfg.verification.icp:
         raise SlamError("mptf slam needs verified loops with a pose: set verification.icp: true")
     if cfg.mode != "mapping":
@@ -189,7 +191,10 @@ def slam(
     result.summary["keyframe_edges"] = {"gaps": list(settings.keyframe_edges), "edges": len(edges),
                                         "rejected": local.rejected}
     if out_dir is not None:
-        result.out_dir = write_results(Path(out_dir), result, cfg, settings)
+        try:
+            result.out_dir = write_results(Path(out_dir), result, cfg, settings)
+        except OSError as err:  # checked before the run; a disk that fills up meanwhile
+            raise SlamError(f"writing the results into {out_dir} failed: {err}") from err
     return result
 
 
@@ -201,9 +206,10 @@ def _session_stream(source: BagClouds, sensor: Any, settings: SlamSettings, sess
     if source.odom_topic:
         stream = source
     else:
-        from mptf_ros.mapping.odometry import LidarOdometry
+        from mptf_ros.mapping.odometry import LidarOdometry, OdometryCheck
 
         odometry = LidarOdometry.for_sensor(sensor, deskew=settings.deskew, max_threads=settings.odometry_threads)
+        sess.odometry_check = check = OdometryCheck()
 
         def kiss() -> Iterator[tuple[Cloud, np.ndarray | None, np.ndarray | None]]:
             for cloud, times, gt in _scans_with_times(source):
@@ -211,6 +217,7 @@ def _session_stream(source: BagClouds, sensor: Any, settings: SlamSettings, sess
                     yield cloud, None, gt
                     continue
                 pose = odometry.register(cloud.xyz, times, cloud.stamp_s)
+                check.add(odometry, cloud.stamp_s)
                 sess.counts["deskewed"] = odometry.deskewed_frames
                 yield Cloud(odometry.deskewed.astype(np.float32), cloud.intensity, cloud.stamp_ns, cloud.frame_id), pose, gt
 
@@ -336,9 +343,15 @@ def _summary(result: SlamResult, cfg: RecognizerConfig, settings: SlamSettings, 
         "bags": [s.bag for s in result.sessions],
         "descriptor": rec.descriptor.name,
         "sessions": [
-            {"bag": s.bag, "odometry": s.odometry_source, **s.counts, "placed": s.placed, **({"placement": s.placement} if s.placement else {})}
+            {"bag": s.bag, "odometry": s.odometry_source, **s.counts, "placed": s.placed,
+             **({"placement": s.placement} if s.placement else {}),
+             "odometry_check": s.odometry_check.summary() if s.odometry_check is not None else None}
             for s in result.sessions
         ],
+        # One line per session whose odometry cannot be trusted (the run goes on: the map is
+        # still written, but its poses are suspect).
+        "odometry_warnings": [f"session {k} ({s.bag}): {s.odometry_check.warning()}" for k, s in enumerate(result.sessions)
+                              if s.odometry_check is not None and s.odometry_check.warning()],
         "keyframes": len(result.keyframes),
         "keyframe_distance_m": cfg.keyframe_distance,
         "recognizer": {k: v for k, v in rec.stats.to_dict().items() if k != "last_ms"},

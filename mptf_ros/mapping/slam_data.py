@@ -76,6 +76,7 @@ class Session:
     counts: dict[str, int] = field(default_factory=dict)
     placed: bool = False
     placement: dict[str, Any] = field(default_factory=dict)
+    odometry_check: Any = None  # odometry.OdometryCheck of KISS-ICP odometry; None with an odometry topic
 
 
 @dataclass

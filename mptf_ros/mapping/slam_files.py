@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -13,13 +14,36 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from mptf_ros.config_files import render_yaml
+from mptf_ros.mapping.slam_data import SlamError
 from mptf_ros.mapping.trajectory_error import aligned_positions
 
 if TYPE_CHECKING:
     from mptf_ros.config import RecognizerConfig
     from mptf_ros.mapping.slam_data import SlamResult, SlamSettings
 
-__all__ = ["write_results", "write_ply", "plot_trajectories", "voxelise"]
+__all__ = ["check_output_dir", "write_results", "write_ply", "plot_trajectories", "voxelise"]
+
+
+def check_output_dir(out: Path) -> None:
+    """``SlamError`` (one line) when the results could not be written into ``out``: it is an
+    existing file, a folder on the way to it is a file or cannot be created, or the folder
+    (or, before it exists, the nearest existing folder above it) cannot be written into.
+    Checked before the run, so a long run does not end in a traceback; nothing is left
+    behind (a probe file is created and removed)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise SlamError(f"--out {out} is an existing file, not a folder")
+    existing = out
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise SlamError(f"--out {out} cannot be created: {existing} is a file")
+    try:
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as err:
+        what = "is not writable" if existing == out else f"cannot be created: {existing} is not writable"
+        raise SlamError(f"--out {out} {what} ({err.strerror or err})") from None
 
 
 def voxelise(xyz: np.ndarray, voxel: float) -> np.ndarray:
