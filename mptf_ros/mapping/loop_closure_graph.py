@@ -27,7 +27,7 @@ MAX_ODOMETRY_COORDINATE = 1e8
 #: serialisation leaves ~1e-7, a producer that normalises leaves ~1e-15.
 QUATERNION_TOLERANCE = 1e-2
 #: Why a candidate is skipped, each a counter of ``LoopClosureGraph.counts``.
-SKIP_REASONS = ("no_pose", "non_finite", "bad_quaternion", "bad_fitness", "too_far", "low_fitness", "rate_limited",
+SKIP_REASONS = ("no_pose", "non_finite", "bad_quaternion", "too_far", "bad_fitness", "low_fitness", "rate_limited",
                 "no_odometry", "same_keyframe", "expired", "inconsistent")
 
 
@@ -65,15 +65,17 @@ class LoopClosureGraph:
     quaternion that is not a rotation or a position beyond ``MAX_ODOMETRY_COORDINATE``
     (``odometry_refused``), stamps that do not increase (``out_of_order``). Candidates, in
     this order (``SKIP_REASONS``): no pose (``no_pose``), NaN or inf in stamps or pose
-    (``non_finite``), a quaternion that is not a rotation (``bad_quaternion``), a fitness
-    outside [0, 1] (``bad_fitness``), a translation beyond ``max_loop_translation``
-    (``too_far``), ``low_fitness``; then more than ``max_loops_per_second`` (a token bucket
+    (``non_finite``), a quaternion that is not a rotation (``bad_quaternion``), a translation
+    beyond ``max_loop_translation`` (``too_far``), a fitness outside [0, 1] (``bad_fitness``),
+    ``low_fitness``; then more than ``max_loops_per_second`` (a token bucket
     on ``clock``, 0: no limit) of those left (``rate_limited``); stamps outside the odometry
     (``no_odometry``) or on one keyframe (``same_keyframe``); and, with ``loop_gate_chi2 >
     0``, a loop whose squared Mahalanobis distance from the current estimate
     (:meth:`PoseGraph.loop_mahalanobis`) exceeds it (``inconsistent``). A solve that fails is
     rolled back by the graph (``optimisation_failures``, the loops dropped in
     ``rolled_back``); one that cannot be rolled back leaves the last good estimate.
+    The defaults here (no translation bound, no gate, no rate limit) are offline replay's, which
+    solves once at the end; the node's are ``PoseGraphConfig``'s.
     """
 
     def __init__(
