@@ -168,7 +168,8 @@ class PoseGraphNode(Node):
             except Exception as err:  # noqa: BLE001 - a node that survives any message
                 self.node_counts["failed"] += 1
                 self._last_problem = f"{callback.__name__} failed: {err!r}"
-                self.get_logger().error(f"{self._last_problem}\n{traceback.format_exc()}", throttle_duration_sec=self.cfg.log_throttle_s)
+                self.get_logger().error(f"{self._last_problem}\n{traceback.format_exc()}",
+                                        throttle_duration_sec=self.cfg.log_throttle_s)
             self._log_skips()
 
         return guarded
