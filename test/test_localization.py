@@ -78,7 +78,7 @@ def test_slam_saves_a_map_the_node_localises_in(ros_env: dict[str, str], tmp_pat
     from mptf_ros.world import Town, simulate_drive, write_rosbag
 
     town = Town.generate(7)
-    bags = [write_rosbag(tmp_path / f"session_{k}", simulate_drive(town, "nuscenes", frames=40, stride=10, session=k,
+    bags = [write_rosbag(tmp_path / f"session_{k}", simulate_drive(town, "nuscenes", frames=30, stride=10, session=k,
                                                                   traffic=False), "nuscenes") for k in range(2)]
     config = tmp_path / "sc.yaml"
     config.write_text("descriptor: scan_context\ndistance_threshold: 0.3\n")

@@ -78,8 +78,8 @@ def _error(c, stamp_pose, clouds, poses) -> float:  # noqa: ANN001
 @pytest.fixture(scope="module")
 def two_towns():  # noqa: ANN201
     """Two box worlds: one lap to map, the second lap to localise, in each."""
-    a = drive_clouds(laps=2, world_seed=7)
-    b = drive_clouds(laps=2, world_seed=8, seed=4)
+    a = drive_clouds(laps=2, world_seed=7, side=36.0)
+    b = drive_clouds(laps=2, world_seed=8, seed=4, side=36.0)
     return a, b
 
 

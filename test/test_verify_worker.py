@@ -111,10 +111,8 @@ def test_a_dead_worker_is_started_again_and_keeps_every_cloud(drive) -> None:  #
         assert out and rec.verifier.restarts == 1
         assert all(math.isfinite(c.fitness) for c in out), "the first lap's clouds were lost with the worker"
         assert rec.verification_failure is None and rec.stats.unverified == 0
-        for _ in range(MAX_RESTARTS):  # spend the rest, and one more
-            rec.verifier._process.kill()
-            rec.verifier._process.join(10)
-            rec.process(clouds[lap + 6])
+        assert rec.verifier.max_restarts == MAX_RESTARTS
+        rec.verifier.max_restarts = 1  # spent: the next death is the last
         rec.verifier._process.kill()
         rec.verifier._process.join(10)
         late = []

@@ -52,6 +52,7 @@ def replay_cmd(
                                            "its ground truth grades the matches (precision, recall, pose error)"),
     rate: float | None = typer.Option(None, "--rate", help="hand the clouds over at this multiple of the bag's pace "
                                          "through the node's live pipeline (drops, latency); default: every cloud in turn"),
+    verbose: bool = typer.Option(False, "--verbose", help="on an error, the traceback too (else one line)"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
 ) -> None:
     """Replay a bag through the place recognizer and write candidates.csv, summary.json,
@@ -73,6 +74,8 @@ def replay_cmd(
         result = replay(bag, cfg, out, topic, odom_topic, gt_topic, output_bag, radius, progress, rate=rate,
                         log=typer.echo, map_bag=map_bag)
     except (DescriptorError, ReplayError, ValueError, OSError) as err:
+        if verbose:
+            raise
         typer.echo(f"error: {err}", err=True)
         raise typer.Exit(2) from err
     print_summary(result.summary, typer.echo)

@@ -83,10 +83,10 @@ class VerifierProcess:
     """A :class:`~mptf_ros.verification.Verifier` in a worker process (same arguments).
 
     Thread-safe: one request at a time goes through the pipe. ``restarts``: how often a dead
-    worker was started again.
+    worker was started again, at most ``max_restarts``.
     """
 
-    def __init__(self, **kwargs: Any) -> None:
+    def __init__(self, max_restarts: int = MAX_RESTARTS, **kwargs: Any) -> None:
         root = Path(kwargs.get("cache_root") or default_cache_root())
         self._journal, self._journal_lock = make_locked_folder(root)  # ours: reclaimed only when we are gone
         self._kwargs = {**kwargs, "journal": str(self._journal)}
@@ -95,6 +95,7 @@ class VerifierProcess:
         self._archive: MapClouds | None = None
         self._archive_args: tuple[str, str, dict[str, Any] | None] | None = None
         self.restarts = 0
+        self.max_restarts = int(max_restarts)
         self.last_failure: str | None = None
         try:
             self._start()
@@ -161,11 +162,11 @@ class VerifierProcess:
     def _restart(self, why: VerificationError) -> None:
         """Start a new worker on the same journal, or raise ``why`` when the restarts are spent."""
         self._conn.close()
-        if self.restarts >= MAX_RESTARTS:
-            self.last_failure = f"{why}; not started again after {MAX_RESTARTS} restarts"
+        if self.restarts >= self.max_restarts:
+            self.last_failure = f"{why}; not started again after {self.max_restarts} restarts"
             raise VerificationError(self.last_failure) from None
         self.restarts += 1
-        self.last_failure = f"{why}; started again ({self.restarts} of {MAX_RESTARTS})"
+        self.last_failure = f"{why}; started again ({self.restarts} of {self.max_restarts})"
         self._start()
 
     def _call(self, method: str, *args: Any) -> Any:
