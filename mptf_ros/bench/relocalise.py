@@ -115,9 +115,12 @@ def run_relocalise_bench(map_path: str | Path, bag: str | Path, cfg: RecognizerC
         fmt = lambda v: "-" if v is None else f"{v:8.2f}"  # noqa: E731
         echo(f"{r['start']:>6} {r['start_stamp']:>12.1f} {r['seconds']:8.2f} {fmt(r['metres'])} {fmt(r.get('error_m'))} "
              f"{fmt(r.get('yaw_error_deg'))}")
-    echo(f"first fix from {len(rows_out)} random starts: {len(fixed)} fixed; median {summary['seconds_to_first_fix_median']} s "
-         f"and {summary['metres_to_first_fix_median']} m of driving; error median {summary['first_fix_error_median_m']} m "
-         f"({summary['clouds_with_a_fix']} of {len(clouds)} clouds have a verified map pose)")
+    r = lambda v, d=2: "n/a" if v is None else f"{v:.{d}f}"  # noqa: E731
+    metres = [x["metres"] for x in fixed if x.get("metres") is not None]
+    echo(f"first fix from {len(rows_out)} random starts: {len(fixed)} fixed; median {r(summary['seconds_to_first_fix_median'])} s "
+         f"and {r(summary['metres_to_first_fix_median'])} m of driving (at most {r(summary['seconds_to_first_fix_max'])} s, "
+         f"{r(max(metres) if metres else None)} m); error median {r(summary['first_fix_error_median_m'], 3)} m, at most "
+         f"{r(summary['first_fix_error_max_m'], 3)} m ({summary['clouds_with_a_fix']} of {len(clouds)} clouds have a verified map pose)")
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "relocalise.json").write_text(json.dumps(summary, indent=2) + "\n")
