@@ -201,6 +201,12 @@ class PlaceRecognizer:
         verifier = None
         try:
             database = open_database(cfg, descriptor, log)
+            if lock is not None and not database.map_id:  # a file saved before maps had an identity
+                import uuid
+
+                database.map_id = uuid.uuid4().hex
+                say(f"map {cfg.database_path}: saved by an older mptf_ros, it gets a map id now (its old keyframe "
+                    "clouds are not used and are removed at its next save)")
             if lock is not None and Path(cfg.database_path).exists():
                 remove_stale_saves(Path(cfg.database_path))
                 MapClouds.collect_garbage(cfg.database_path, database.map_id, database.clouds)

@@ -284,3 +284,31 @@ print(saved, failed)
     assert out.returncode == 0, out.stderr[-3000:]
     saved, failed = (int(v) for v in out.stdout.split())
     assert saved > 0 and failed > 0, out.stdout  # the disk filled up part way
+
+
+def test_a_map_without_an_identity_gets_one_when_mapped_into(two_towns, tmp_path: Path) -> None:
+    """A map file of the first format version has no map id (simulated: an id-less file, its
+    clouds in the old flat layout). Mapped into, it gets a map id; its next save keeps every
+    keyframe's cloud under that id and removes the old layout, which is never used."""
+    (clouds, _), _ = two_towns
+    path = tmp_path / "map.mptfdb"
+    build_map(path, clouds[:10])
+    db = DescriptorDatabase.load(path)
+    db.map_id = ""
+    db.save(path, overwrite=True)  # the database as version 1 saved it: no identity, no clouds bound
+    shutil.rmtree(map_clouds_folder(path))
+    map_clouds_folder(path).mkdir()
+    (map_clouds_folder(path) / "manifest.json").write_text("{}")  # the old flat layout
+    lines: list[str] = []
+    rec = PlaceRecognizer.from_config(mapping(path), log=lines.append)
+    try:
+        assert rec.database.map_id and any("older mptf_ros" in ln for ln in lines), lines
+        for c in clouds[10:20]:
+            rec.process(c)
+        rec.save_database(path)
+    finally:
+        rec.close()
+    db = DescriptorDatabase.load(path)
+    assert [p.name for p in map_clouds_folder(path).iterdir()] == [db.map_id]
+    held = MapClouds.open(path, db.map_id, db.clouds)
+    assert sorted(held.entries) == list(range(10, 20))  # the old keyframes have no cloud: never a wrong one

@@ -360,6 +360,8 @@ class MapClouds:
         import io
         import json
 
+        if not map_id:
+            raise CloudStoreError("a map's clouds need its map id (the database's map_id is empty)")
         folder = map_clouds_folder(database_path) / map_id
         try:
             folder.mkdir(parents=True, exist_ok=True)
