@@ -121,14 +121,23 @@ def test_ros2_pkg_and_run_with_parameters(workspace: dict[str, str], ros_env: di
     assert proc.returncode == 0, out
 
 
-def test_ros2_launch_honours_the_params_file(workspace: dict[str, str], ros_env: dict[str, str], tmp_path: Path) -> None:
+def test_ros2_launch_honours_the_params_file_and_ctrl_c_saves_the_map(workspace: dict[str, str], ros_env: dict[str, str],
+                                                                     tmp_path: Path) -> None:
     """The launch file used to re-declare eight defaults and pass them after the params file,
-    so a file saying sensor: kitti, descriptor: scan_context ran with nuscenes and mptf."""
+    so a file saying sensor: kitti, descriptor: scan_context ran with nuscenes and mptf. Ctrl-C
+    of ``ros2 launch`` (SIGINT to the group: launch and the node) saves the map with its clouds
+    and launch exits 0; a node that fails (here a missing model) used to leave ``ros2 launch``
+    exiting 0 as well: now 1."""
+    from test_node_stops import map_is_whole
+
     env = _env(workspace, ros_env)
     params = tmp_path / "my.yaml"
     params.write_text("/**:\n  ros__parameters:\n    sensor: kitti\n    descriptor: scan_context\n    top_k: 3\n"
                       "    exclude_recent_s: 12.5\n")
-    proc = start(env, "launch", "mptf_ros", "place_recognizer.launch.py", f"params_file:={params}", "top_k:=4")
+    path = tmp_path / "map.mptfdb"
+    proc = start(env, "launch", "mptf_ros", "place_recognizer.launch.py", f"params_file:={params}", "top_k:=4",
+                 f"database_path:={path}", "save_every_n_keyframes:=0")
+    peer = Peer()
     try:
         got = dump_params(env)
         assert got["sensor"] == "kitti"
@@ -136,24 +145,6 @@ def test_ros2_launch_honours_the_params_file(workspace: dict[str, str], ros_env:
         assert got["exclude_recent_s"] == 12.5
         assert got["top_k"] == 4  # given on the command line: overrides the file
         assert got["cloud_topic"] == "/points"  # neither: the node's default
-    finally:
-        out = stop(proc)
-    assert "process has finished cleanly" in out or proc.returncode == 0, out
-
-
-def test_ros2_launch_ctrl_c_saves_the_map_and_a_failed_node_fails_launch(workspace: dict[str, str], ros_env: dict[str, str],
-                                                                         tmp_path: Path) -> None:
-    """Ctrl-C of ``ros2 launch`` (SIGINT to the group: launch and the node) saves the map with
-    its clouds and launch exits 0; a node that fails (here a missing model) used to leave
-    ``ros2 launch`` exiting 0 as well: now 1."""
-    from test_node_stops import map_is_whole
-
-    env = _env(workspace, ros_env)
-    path = tmp_path / "map.mptfdb"
-    proc = start(env, "launch", "mptf_ros", "place_recognizer.launch.py", "descriptor:=scan_context",
-                 f"database_path:={path}", "save_every_n_keyframes:=0")
-    peer = Peer()
-    try:
         wait_for(lambda: peer.clouds.get_subscription_count() > 0, 60, "the launched node", proc)
         clouds, _ = drive_clouds(laps=1, side=30.0)
         for cloud in clouds[:8]:
