@@ -22,6 +22,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from mptf_ros.config import RecognizerConfig, flatten
 from mptf_ros.datasets.rosbag import BagClouds
 from mptf_ros.loop_candidates import LoopCandidate
@@ -79,9 +81,14 @@ def run_live_bench(bag: str | Path, cfg: RecognizerConfig, rate: float = 1.0, ra
     rclpy.init()
     node = rclpy.create_node("mptf_live_bench")
     lock = threading.Lock()
-    got: dict[str, list] = {"cands": [], "diag": []}
+    got: dict[str, list] = {"cands": [], "diag": [], "map_poses": []}
     node.create_subscription(Float64MultiArray, cfg.candidates_topic,
                              lambda m: got["cands"].append((time.monotonic(), m)), OUTPUT_QOS)
+    if cfg.mode == "localization":
+        from geometry_msgs.msg import PoseWithCovarianceStamped
+
+        node.create_subscription(PoseWithCovarianceStamped, cfg.map_pose_topic, lambda m: got["map_poses"].append(m),
+                                 OUTPUT_QOS)
     node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: got["diag"].append(m), OUTPUT_QOS)
     pub = node.create_publisher(PointCloud2, cfg.cloud_topic, qos_profile_sensor_data)
     executor = SingleThreadedExecutor()
@@ -148,9 +155,18 @@ def run_live_bench(bag: str | Path, cfg: RecognizerConfig, rate: float = 1.0, ra
 
         graded = [LoopCandidate(**{**vars(c), "query_id": index[round(c.query_stamp, 6)]})
                   for c in candidates if round(c.query_stamp, 6) in index]
+        from mptf_ros.map_pose import MapPose
+        from mptf_ros.poses import pose_of_msg
+
+        map_poses = []
+        for m in got["map_poses"]:  # the node's published poses, graded like replay's map_poses.tum
+            stamp = round(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9, 6)
+            if stamp in index:
+                cov = np.array(m.pose.covariance, dtype=np.float64).reshape(6, 6)
+                map_poses.append(MapPose(stamp, index[stamp], -1, pose_of_msg(m), cov))
         evaluation = evaluate_localization({i: gt for i, (_, gt) in enumerate(clouds)}, keyframes,
                                            DescriptorDatabase.load(cfg.database_path), BagClouds(map_bag), graded,
-                                           radius, lidar_to_base=pose_from_xyzrpy(cfg.lidar_to_base))
+                                           radius, lidar_to_base=pose_from_xyzrpy(cfg.lidar_to_base), map_poses=map_poses)
     summary: dict[str, Any] = {
         "bag": str(bag), "rate": rate, "clouds_in_bag": len(clouds), "descriptor": cfg.descriptor,
         "received": int(state["received"]), "dropped": int(state["dropped"]),
@@ -172,6 +188,10 @@ def run_live_bench(bag: str | Path, cfg: RecognizerConfig, rate: float = 1.0, ra
     revisits = ev.get("keyframes_with_revisit", ev.get("queries_with_revisit"))
     echo(f"top-1 precision {ev.get('precision')}, recall {ev.get('recall')} ({ev.get('true_positives')} true, "
          f"{ev.get('false_positives')} false, {revisits} clouds with a revisit)")
+    if ev.get("map_pose_translation_error_median_m") is not None:
+        echo(f"map poses published: {ev['map_poses']}; error {ev['map_pose_translation_error_median_m']:.3f} m median, "
+             f"{ev['map_pose_translation_error_p95_m']:.3f} m p95, yaw {ev['map_pose_yaw_error_median_deg']:.3f} deg median; "
+             f"covariances positive definite: {ev['map_pose_covariances_positive_definite']}")
     if map_bag is not None:
         echo(f"verified poses: translation error median {ev.get('translation_error_median_m')} m, "
              f"p95 {ev.get('translation_error_p95_m')} m")
