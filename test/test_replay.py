@@ -107,7 +107,7 @@ def write_bag(path: Path, clouds: list[Cloud], poses: list[np.ndarray] | None, k
 
 @pytest.fixture(scope="module")
 def drive():  # noqa: ANN201
-    return drive_clouds(laps=2)
+    return drive_clouds(laps=2, side=36.0)
 
 
 @pytest.fixture(scope="module")
@@ -201,10 +201,10 @@ def test_cli_replay(drive, tmp_path: Path) -> None:  # noqa: ANN001
     assert res.exit_code == 2 and "not found" in res.output
 
 
-def test_demo_on_the_synthetic_world_matches_a_direct_feed(tmp_path: Path) -> None:
-    """The demo path on a short world drive: the cached bag is replayed, the loop closures are
-    printed against the ground truth, and feeding the simulated frames straight to the
-    recognizer gives the very same candidates."""
+def test_demo_on_the_synthetic_world(tmp_path: Path) -> None:
+    """The demo path on a short world drive: the cached bag is replayed and the loop closures
+    are printed against the ground truth (that a replay gives what feeding the recognizer
+    directly gives is test_replay_equals_feeding_the_recognizer_directly)."""
     from typer.testing import CliRunner
 
     from mptf_ros.cli.main import app
@@ -220,13 +220,7 @@ def test_demo_on_the_synthetic_world_matches_a_direct_feed(tmp_path: Path) -> No
     assert f"plot: {tmp_path / 'results' / 'trajectory.png'}" in res.output
     summary = json.loads((tmp_path / "results" / "summary.json").read_text())
     assert summary["evaluation"]["true_positives"] >= 1 and summary["evaluation"]["precision"] == 1.0
-
-    cfg = load_config(tmp_path / "results" / "config.yaml")
-    rec = PlaceRecognizer.from_config(cfg)
-    direct = [c for f in frames for c in rec.process(Cloud(f.xyz, f.intensity, f.stamp_ns), f.odom_pose)]
-    with (tmp_path / "results" / "candidates.csv").open() as fh:
-        rows = np.array([[float(v) for v in r] for r in list(csv.reader(fh))[1:]])
-    np.testing.assert_array_equal(np.nan_to_num(rows, nan=-999.0), np.nan_to_num(to_rows(direct), nan=-999.0))
+    assert len(list(csv.reader((tmp_path / "results" / "candidates.csv").open()))) - 1 == summary["candidates"]
 
 
 def test_replay_writes_the_optimised_trajectory(tmp_path: Path) -> None:
