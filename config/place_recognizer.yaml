@@ -86,7 +86,7 @@
       coarse_min_fitness: 0.5
       # also start GICP from the bird's-eye translation that overlays the clouds best, with the signature yaw and its opposite (scans metres apart, other lane the other way); the best coarse fitness wins
       start_hypotheses: true
-      # when the coarse registration fails, search the yaw too (36 steps of 10 deg, each with its bird's-eye translation) and register again: for localising in a map driven another way; about 40 ms more per rejected candidate
+      # when the coarse registration fails, search the yaw too (36 steps of 10 deg, each with its bird's-eye translation) and register again: for localising in a map driven another way; about 40 ms more per rejected candidate; the best 3 candidates of a keyframe only
       # yaw_search: false  (by mode: mapping false, localization true; uncomment to fix it for every mode)
       # metres; a registration that puts the two scans further apart is not the same place (the loop radius of the evaluation): dropped; 0: no limit
       max_translation: 9.0
@@ -102,6 +102,8 @@
       prepared_cache_mb: 256.0
       # only the best this many candidates of a keyframe are registered (and can be published); localization stops at the first that passes
       # max_candidates: 2  (by mode: mapping 2, localization 10; uncomment to fix it for every mode)
+      # localization while localised (a verified pose in the last 10 keyframes): the candidates within 20 m of that pose's map keyframe are checked first, and at most this many in all; lost, max_candidates
+      tracked_candidates: 3
       # keyframes waiting for verification at most (live node, replay --rate); beyond, the oldest waiting keyframe is handled by on_overflow
       queue_size: 10
       # drop: the oldest waiting keyframe's candidates are dropped | publish_unverified: published without a pose (NaN); counted either way

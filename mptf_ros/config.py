@@ -109,7 +109,7 @@ class VerificationConfig:
                                 "coarse fitness wins")
     yaw_search: bool = _f(False, "when the coarse registration fails, search the yaw too (36 steps of 10 deg, each with its "
                           "bird's-eye translation) and register again: for localising in a map driven another way; "
-                          "about 40 ms more per rejected candidate", mode_defaults={"localization": True})
+                          "about 40 ms more per rejected candidate; the best 3 candidates of a keyframe only", mode_defaults={"localization": True})
     max_translation: float = _f(9.0, "metres; a registration that puts the two scans further apart is not the same place "
                                 "(the loop radius of the evaluation): dropped; 0: no limit", low=0.0, high=1000.0)
     fine_iterations: int = _f(FINE_ITERATIONS, "GICP iterations at most on the voxel_size clouds", low=1, high=1000)
@@ -123,6 +123,9 @@ class VerificationConfig:
     max_candidates: int = _f(2, "only the best this many candidates of a keyframe are registered (and can be published); "
                              "localization stops at the first that passes", low=1, high=100,
                              mode_defaults={"localization": 10})
+    tracked_candidates: int = _f(3, "localization while localised (a verified pose in the last 10 keyframes): the "
+                                 "candidates within 20 m of that pose's map keyframe are checked first, and at most "
+                                 "this many in all; lost, max_candidates", low=1, high=100)
     queue_size: int = _f(10, "keyframes waiting for verification at most (live node, replay --rate); beyond, the "
                          "oldest waiting keyframe is handled by on_overflow", low=1, high=100_000)
     on_overflow: str = _f("drop", "drop: the oldest waiting keyframe's candidates are dropped | publish_unverified: "

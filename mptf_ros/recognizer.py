@@ -42,6 +42,10 @@ NAN = math.nan
 #: 1.0), chosen with the other localization defaults on validation towns 5161 and 5162
 #: (docs/node.md): every match is verified, and the first that passes gives the pose.
 LOCALIZATION_THRESHOLD_SCALE = 1.25
+#: Localization tracking (``_tracked_order``): keyframes a verified pose stays the prior, and
+#: the radius around its map keyframe whose matches are checked first.
+TRACK_KEYFRAMES = 10
+TRACK_RADIUS_M = 20.0
 
 
 class RecognizerError(ValueError):
@@ -144,6 +148,7 @@ class PlaceRecognizer:
         top_k: int = 5,
         distance_threshold: float | None = None,
         max_verified: int = 2,
+        tracked_verified: int | None = None,
         keyframes: KeyframePolicy | None = None,
         gate: CloudGate | None = None,
         lidar_to_base: np.ndarray | None = None,
@@ -152,8 +157,10 @@ class PlaceRecognizer:
     ) -> None:
         if mode not in ("mapping", "localization"):
             raise RecognizerError(f"mode must be mapping or localization, got {mode!r}")
-        if top_k < 1 or max_verified < 1:
-            raise RecognizerError(f"need top_k >= 1 and max_verified >= 1, got {top_k}, {max_verified}")
+        tracked_verified = max_verified if tracked_verified is None else tracked_verified
+        if top_k < 1 or max_verified < 1 or tracked_verified < 1:
+            raise RecognizerError(f"need top_k, max_verified and tracked_verified >= 1, got {top_k}, {max_verified}, "
+                                  f"{tracked_verified}")
         if mode == "localization" and len(database) == 0:
             raise RecognizerError("localization mode needs a map: load a database with entries (database_path)")
         self.descriptor = descriptor
@@ -166,6 +173,9 @@ class PlaceRecognizer:
             default *= LOCALIZATION_THRESHOLD_SCALE
         self.distance_threshold = default if distance_threshold is None else float(distance_threshold)
         self.max_verified = int(max_verified)
+        self.tracked_verified = int(tracked_verified)
+        #: localization: (query keyframe id, map x, y) of the last verified pose, None before one
+        self._last_fix: tuple[int, float, float] | None = None
         self.keyframes = keyframes or KeyframePolicy()
         self.gate = gate or CloudGate(min_range=descriptor.sensor.min_range, max_range=descriptor.sensor.max_range)
         self.lidar_to_base = np.eye(4) if lidar_to_base is None else np.asarray(lidar_to_base, dtype=np.float64)
@@ -244,6 +254,7 @@ class PlaceRecognizer:
             top_k=cfg.top_k,
             distance_threshold=cfg.threshold,
             max_verified=cfg.verification.max_candidates,
+            tracked_verified=cfg.verification.tracked_candidates,
             keyframes=KeyframePolicy(cfg.keyframe_every_n, cfg.keyframe_distance),
             gate=gate,
             lidar_to_base=pose_from_xyzrpy(cfg.lidar_to_base),
@@ -315,6 +326,8 @@ class PlaceRecognizer:
         out: list[LoopCandidate] = []
         results: list[Any] = [None] * len(keyframe.matches)
         if self.verifier is not None:
+            if self.mode == "localization":
+                keyframe.matches = self._tracked_order(keyframe)
             pairs = [(int(match.keyframe_id), float(yaw)) for match, _, yaw in keyframe.matches]
             try:  # localisation needs one verified pose: the best match that passes
                 results = self.verifier.check_keyframe(keyframe.id if keyframe.inserted else None,
@@ -336,9 +349,28 @@ class PlaceRecognizer:
                 if not self.publish_unverified:
                     continue
             out.append(self._candidate(keyframe, match, distance, yaw, T, fitness))
+            if T is not None and self.mode == "localization":
+                fix = self.database.pose(int(match.keyframe_id))
+                self._last_fix = None if fix is None else (keyframe.id, float(fix[0, 3]), float(fix[1, 3]))
         keyframe.ms["verify"] = (time.perf_counter() - t0) * 1e3
         self._count(out)
         return out
+
+    def _tracked_order(self, keyframe: Keyframe) -> list[Any]:
+        """Localization: the matches to check, in order. While localised (a verified pose in
+        the last ``TRACK_KEYFRAMES`` keyframes) the robot is near that pose's map keyframe: the
+        matches within ``TRACK_RADIUS_M`` of it first, and only ``tracked_verified`` in all
+        (each failed check costs a GICP; lost, all ``max_verified`` are tried). Measured on
+        validation drives, this halved the worker's load at 10 Hz for 1-4 points of recall."""
+        fix = self._last_fix
+        if fix is None or keyframe.id - fix[0] > TRACK_KEYFRAMES:
+            return keyframe.matches
+        near, far = [], []
+        for m in keyframe.matches:
+            pose = self.database.pose(int(m[0].keyframe_id))
+            close = pose is not None and math.hypot(pose[0, 3] - fix[1], pose[1, 3] - fix[2]) <= TRACK_RADIUS_M
+            (near if close else far).append(m)
+        return (near + far)[:self.tracked_verified]
 
     def unverified(self, keyframe: Keyframe) -> list[LoopCandidate]:
         """The keyframe's matches as candidates without a check (NaN pose and fitness); its

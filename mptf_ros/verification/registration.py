@@ -202,9 +202,11 @@ class Registrar:
         result = self._align(self.prepare(query_down), self.prepare(match_down), yaw0, reject=False)
         return result.T, result.fitness
 
-    def _align(self, source: PreparedCloud, target: PreparedCloud, yaw0: float, reject: bool = True) -> VerificationResult:
+    def _align(self, source: PreparedCloud, target: PreparedCloud, yaw0: float, reject: bool = True,
+               yaw_search: bool | None = None) -> VerificationResult:
         """Coarse, then fine GICP from ``Rz(yaw0)``; fitness and constraint. ``reject=False``:
-        the whole registration whatever the coarse fitness."""
+        the whole registration whatever the coarse fitness; ``yaw_search`` None: as configured."""
+        yaw_search = self.yaw_search if yaw_search is None else yaw_search
         if not math.isfinite(yaw0):
             raise ValueError(f"yaw0 must be finite, got {yaw0}")
         init = yaw_matrix(yaw0)
@@ -220,7 +222,7 @@ class Registrar:
         if coarse and self.coarse_iterations > 0:
             T, fitness, n = self._coarse(source, target, init)
             iterations += n
-            if self.yaw_search and fitness < self.coarse_min_fitness:
+            if yaw_search and fitness < self.coarse_min_fitness:
                 # Out of reach from the signature's yaw: search the yaw, then register again.
                 T2, fitness2, n = self._coarse(source, target, self._best_start(source, target, init, YAW_SEARCH_STEPS))
                 iterations += n

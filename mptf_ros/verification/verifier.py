@@ -49,7 +49,12 @@ from mptf_ros.verification.registration import (
 if TYPE_CHECKING:
     from mptf_ros.config import VerificationConfig as VerificationConfigT
 
-__all__ = ["Verifier", "relative_yaw", "refine"]
+__all__ = ["Verifier", "relative_yaw", "refine", "YAW_SEARCH_CANDIDATES"]
+
+#: ``yaw_search`` runs for the first this many matches of a keyframe only: a true match that
+#: needs it is nearly always among them, and on a drive outside the map every wrong one paid
+#: about 40 ms more (validation drives 5161/5162: same recall, a fifth less verification).
+YAW_SEARCH_CANDIDATES = 3
 
 
 def _check_xyz(xyz: np.ndarray, name: str = "xyz") -> np.ndarray:
@@ -254,21 +259,24 @@ class Verifier(Registrar):
         elif matches:
             query = self.prepare(self.downsample(xyz))
         out: list[VerificationResult | VerificationError | None] = []
-        for match_id, yaw0 in matches:
+        for rank, (match_id, yaw0) in enumerate(matches):
             if match_id not in self:
                 out.append(None)
                 continue
             try:
-                out.append(self.check(query, match_id, yaw0 if math.isfinite(yaw0) else 0.0))
+                out.append(self.check(query, match_id, yaw0 if math.isfinite(yaw0) else 0.0,
+                                      yaw_search=self.yaw_search and rank < YAW_SEARCH_CANDIDATES))
             except VerificationError as err:
                 out.append(err)
             if first_accepted and isinstance(out[-1], VerificationResult) and out[-1].accepted:
                 break
         return out
 
-    def check(self, query: PreparedCloud, match_id: int, yaw0: float = 0.0) -> VerificationResult:
-        """Register a prepared query onto stored keyframe ``match_id`` from ``Rz(yaw0)``."""
-        return self._align(query, self.prepared(match_id), yaw0)
+    def check(self, query: PreparedCloud, match_id: int, yaw0: float = 0.0,
+              yaw_search: bool | None = None) -> VerificationResult:
+        """Register a prepared query onto stored keyframe ``match_id`` from ``Rz(yaw0)``
+        (``yaw_search``: None, as configured)."""
+        return self._align(query, self.prepared(match_id), yaw0, yaw_search=yaw_search)
 
 
 def refine(

@@ -59,9 +59,9 @@ def _serve(conn: Any, kwargs: dict[str, Any]) -> None:
     try:
         verifier = Verifier(**kwargs)
     except Exception as err:  # noqa: BLE001 - reported to the parent, which raises it
-        conn.send(("error", err))
+        conn.send(("error", err, {}))
         return
-    conn.send(("ready", verifier.voxel_size))
+    conn.send(("ready", verifier.voxel_size, verifier.stats()))
     try:
         while True:
             try:
@@ -72,9 +72,11 @@ def _serve(conn: Any, kwargs: dict[str, Any]) -> None:
                 conn.send(("ok", None))
                 return
             try:
-                conn.send(("ok", getattr(verifier, method)(*args)))
+                value = getattr(verifier, method)(*args)
             except Exception as err:  # noqa: BLE001 - the caller gets the exception
-                conn.send(("error", err))
+                conn.send(("error", err, verifier.stats()))
+            else:
+                conn.send(("ok", value, verifier.stats()))
     finally:
         verifier.close()
 
@@ -94,6 +96,7 @@ class VerifierProcess:
         self._closed = False
         self._archive: MapClouds | None = None
         self._archive_args: tuple[str, str, dict[str, Any] | None] | None = None
+        self._stats: dict[str, int] = {}
         self.restarts = 0
         self.max_restarts = int(max_restarts)
         self.last_failure: str | None = None
@@ -128,11 +131,11 @@ class VerifierProcess:
         if not self._conn.poll(START_TIMEOUT_S):
             self._process.kill()
             raise VerificationError(f"the verification worker did not start in {START_TIMEOUT_S:.0f} s")
-        kind, value = self._receive()
+        kind, value, stats = self._receive()
         if kind == "error":
             self._process.join(5.0)
             raise value
-        self.voxel_size = float(value)
+        self.voxel_size, self._stats = float(value), stats
         if self._archive_args is not None:
             self._request("open_archive", *self._archive_args)
 
@@ -154,7 +157,8 @@ class VerifierProcess:
             self._conn.send((method, args))
         except OSError:  # BrokenPipeError among them
             raise self._gone() from None
-        kind, value = self._receive()
+        kind, value, stats = self._receive()
+        self._stats = stats
         if kind == "error":
             raise value
         return value
@@ -227,6 +231,13 @@ class VerifierProcess:
             return binding
 
     def stats(self) -> dict[str, int]:
+        """As :meth:`Verifier.stats`; while another thread's request is in the worker, the
+        figures of the worker's last answer (every answer carries them): a caller such as the
+        node's diagnostics timer must never wait behind a keyframe's checks, or the clouds
+        arriving meanwhile pile up in the executor."""
+        if not self._lock.acquire(blocking=False):
+            return dict(self._stats)
+        self._lock.release()
         return self._call("stats")
 
     def __len__(self) -> int:
