@@ -318,3 +318,43 @@ def test_a_loaded_map_follows_the_config(drive, tmp_path: Path) -> None:  # noqa
     from mptf_ros.database import read_header
 
     assert read_header(path)["index"] == "hnsw"
+
+
+def test_localised_the_candidates_near_the_last_pose_go_first_and_few(drive, tmp_path: Path) -> None:  # noqa: ANN001
+    """While localised, the matches within TRACK_RADIUS_M of the last verified pose's map
+    keyframe are checked first and at most tracked_candidates in all; lost, every one."""
+    from mptf_ros.recognizer import TRACK_KEYFRAMES, TRACK_RADIUS_M
+
+    clouds, poses = drive
+    lap = len(clouds) // 2
+    mapper = PlaceRecognizer.from_config(RecognizerConfig(descriptor="scan_context", exclude_recent_s=20.0,
+                                                          exclude_recent_frames=10))
+    for cloud, pose in zip(clouds[:lap], poses[:lap]):
+        mapper.process(cloud, pose)
+    path = mapper.save_database(tmp_path / "map.mptfdb")
+    mapper.close()
+    cfg = RecognizerConfig(descriptor="scan_context", mode="localization", database_path=str(path), top_k=8,
+                           distance_threshold=1.0, verification={"max_candidates": 8, "tracked_candidates": 2})
+    loc = PlaceRecognizer.from_config(cfg)
+    try:
+        fix, tracked, widest = None, 0, 0
+        for i in range(lap, len(clouds)):
+            shifted = Cloud(clouds[i].xyz, clouds[i].intensity, stamp_ns=clouds[i - lap].stamp_ns)
+            kf = loc.describe(shifted, None)
+            raw = list(kf.matches)
+            widest = max(widest, len(raw))
+            out = loc.verify(kf)
+            if fix is not None and kf.id - fix[0] <= TRACK_KEYFRAMES:
+                tracked += 1
+                assert len(kf.matches) <= 2 and all(m in raw for m in kf.matches)
+                near = [np.hypot(*(loc.database.pose(int(m.keyframe_id))[:2, 3] - fix[1])) <= TRACK_RADIUS_M
+                        for m, _, _ in kf.matches]
+                assert near == sorted(near, reverse=True), near  # the near ones first
+            else:
+                assert kf.matches == raw  # lost: every match
+            if out and math.isfinite(out[0].x):
+                fix = (kf.id, loc.database.pose(int(out[0].match_id))[:2, 3])
+        assert tracked >= lap // 2, "hardly ever localised"
+        assert widest > 2, "too few matches for the budget to matter"
+    finally:
+        loc.close()

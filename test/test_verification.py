@@ -376,6 +376,24 @@ def test_a_registration_beyond_max_translation_is_not_the_same_place() -> None:
         Verifier(max_translation=float("nan"))
 
 
+def test_a_keyframe_searches_the_yaw_of_its_best_candidates_only() -> None:
+    """The quarter-turn pair passes as a keyframe's first candidate and fails as its fourth:
+    the yaw search runs for the best YAW_SEARCH_CANDIDATES matches only."""
+    from mptf_ros.verification.verifier import YAW_SEARCH_CANDIDATES
+
+    query, match, _ = _box_world_pair(8, [2.0, 5.0])
+    far = query + np.array([40.0, 0.0, 0.0])  # nothing alike within reach: rejected
+    verifier = Verifier(yaw_search=True)
+    verifier.add_cloud(0, match)
+    for k in range(1, YAW_SEARCH_CANDIDATES + 1):
+        verifier.add_cloud(k, far)
+    first = verifier.check_keyframe(None, query, [(0, math.pi / 2)])
+    assert first[0].accepted, first
+    late = verifier.check_keyframe(None, query, [(k, 0.0) for k in range(1, YAW_SEARCH_CANDIDATES + 1)]
+                                   + [(0, math.pi / 2)])
+    assert len(late) == YAW_SEARCH_CANDIDATES + 1 and not any(r.accepted for r in late), late
+
+
 def test_yaw_search_registers_a_signature_yaw_a_quarter_turn_off() -> None:
     query, match, T_gt = _box_world_pair(8, [2.0, 5.0])
     yaw_off = math.pi / 2  # neither the yaw nor its opposite

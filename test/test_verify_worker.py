@@ -4,6 +4,7 @@ in-process Verifier, the recognizer's candidates unchanged, and a dead worker sh
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +55,38 @@ def test_the_worker_checks_like_the_verifier(drive, tmp_path: Path) -> None:  # 
     finally:
         here.close()
         there.close()
+
+
+def test_stats_never_wait_behind_a_keyframes_checks(drive, tmp_path: Path) -> None:  # noqa: ANN001
+    """The node's diagnostics timer asks for the stats in the executor thread: waiting there
+    behind a long verification piled up the clouds arriving meanwhile (a tenth of them dropped
+    at 10 Hz in localisation). While a request is in the worker, the stats of its last answer."""
+    import threading
+
+    clouds, _ = drive
+    worker = VerifierProcess(cache_root=tmp_path)
+    try:
+        far = clouds[0].xyz + np.array([60.0, 0.0, 0.0], dtype=np.float32)
+        for i in range(3):
+            worker.store_cloud(i, far)
+        started, done = threading.Event(), threading.Event()
+
+        def long_check() -> None:
+            started.set()
+            worker.check_keyframe(None, clouds[1].xyz, [(i % 3, 0.0) for i in range(300)])
+            done.set()
+
+        thread = threading.Thread(target=long_check)
+        thread.start()
+        started.wait(5.0)
+        time.sleep(0.3)  # the request is in the worker now
+        stats = worker.stats()
+        assert not done.is_set(), "stats() waited for the checks to finish"
+        assert stats["clouds_stored"] == 3
+        thread.join(60.0)
+        assert done.is_set() and worker.stats()["clouds_stored"] == 3
+    finally:
+        worker.close()
 
 
 def test_bad_settings_are_refused_at_start() -> None:
