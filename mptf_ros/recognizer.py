@@ -33,6 +33,7 @@ from mptf_ros.gate import DEGENERATE, SPARSE, CloudGate, GateResult
 from mptf_ros.loop_candidates import LoopCandidate
 from mptf_ros.poses import pose_from_xyzrpy, quat_from_matrix, relative_in_base
 from mptf_ros.sensors.pointcloud import Cloud
+from mptf_ros.sensors.sensor_config import SensorConfig
 from mptf_ros.verification.verifier import VerificationError, VerificationResult
 
 __all__ = ["PlaceRecognizer", "RecognizerStats", "RecognizerError", "Keyframe", "KeyframePolicy"]
@@ -163,6 +164,8 @@ class PlaceRecognizer:
         #: why verification last failed as a whole (its worker process gone), None while it works
         self.verification_failure: str | None = None
         self._local_id = int(database.next_keyframe_id)
+        #: the map file the database was loaded from ("" for one made here), for log lines
+        self.database_path = ""
 
     @classmethod
     def from_config(cls, cfg: Any, log: Any = None, verifier_process: bool = False) -> PlaceRecognizer:
@@ -190,7 +193,7 @@ class PlaceRecognizer:
                 verifier.open_archive(cfg.database_path)  # a saved map's clouds: verifiable
         gate = CloudGate(cfg.min_points, cfg.min_extent, cfg.min_occupied_cells,
                          descriptor.sensor.min_range, descriptor.sensor.max_range)
-        return cls(
+        rec = cls(
             descriptor,
             database,
             verifier,
@@ -202,6 +205,26 @@ class PlaceRecognizer:
             gate=gate,
             lidar_to_base=pose_from_xyzrpy(cfg.lidar_to_base),
         )
+        rec.database_path = str(cfg.database_path or "")
+        return rec
+
+    def use_sensor(self, sensor: SensorConfig, log: Any = None) -> None:
+        """The clouds come from ``sensor`` (told by the first clouds, when the recognizer was
+        built before them with ``sensor: auto``): the descriptor projects with its intensity
+        units, or refuses a sensor its model does not serve (:class:`DescriptorError`, one
+        line). A new map records the sensor; a loaded map made with another sensor is used as
+        it is, and ``log(line)`` hears one line about it."""
+        from mptf_ros.database import sensor_note
+
+        use = getattr(self.descriptor, "use_input_sensor", None)
+        if use is not None:
+            use(sensor)
+        if len(self.database) == 0:
+            self.database.sensor = sensor.name
+            return
+        note = sensor_note(self.database, sensor.name, self.database_path or None)
+        if note and log is not None:
+            log(note)
 
     # ------------------------------------------------------------------------------------
 

@@ -97,3 +97,26 @@ def ate_rmse(estimate: Mapping[int, np.ndarray], truth: Mapping[int, np.ndarray]
         est = (est - mu_e) @ R.T + mu_r
     diff = est - ref
     return float(np.sqrt(np.mean(np.sum(diff * diff, axis=1))))
+
+
+#: The presets a tiny universal test model records as trained on: every preset the world
+#: simulates but the PandarXT-32 (left out of the shipped model's training data as well).
+UNIVERSAL_PRESETS = ("nuscenes", "kitti", "vlp16", "vlp32c", "hdl32e", "hdl64e", "os0_32", "os0_64", "os0_128",
+                     "os1_32", "os1_64", "os1_128", "os2_32", "os2_64", "os2_128", "pandar64")
+
+
+@pytest.fixture(scope="session")
+def universal_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A models folder holding one tiny ``mptf_synthetic.pt`` (``ModelConfig.small``, random
+    weights) in the nuScenes grid that records :data:`UNIVERSAL_PRESETS` as its trained
+    sensors, as the shipped file does: point ``model.shipped._model_folders`` at it."""
+    import torch
+
+    from mptf_ros.model import ModelConfig, MPTFNet, export_torchscript
+    from mptf_ros.sensors.sensor_config import SensorConfig
+
+    folder = tmp_path_factory.mktemp("universal_models")
+    torch.manual_seed(21)
+    export_torchscript(MPTFNet(ModelConfig.small(rows=32)).eval(), folder / "mptf_synthetic.pt", SensorConfig.nuscenes(),
+                       half=True, trained_sensors=[SensorConfig.preset(p) for p in UNIVERSAL_PRESETS])
+    return folder

@@ -309,3 +309,78 @@ def test_a_loaded_map_follows_the_config(drive, tmp_path: Path) -> None:  # noqa
     from mptf_ros.database import read_header
 
     assert read_header(path)["index"] == "hnsw"
+
+
+# --------------------------------------------------------------------------- one model, every sensor
+
+
+def _universal_cfg(universal_models: Path, **kw) -> RecognizerConfig:  # noqa: ANN003
+    pytest.importorskip("torch")
+    base = dict(descriptor="mptf", model_path=str(universal_models / "mptf_synthetic.pt"), device="cpu", cpu_threads=1,
+                exclude_recent_s=20.0, exclude_recent_frames=10, verification={"icp": False})
+    return RecognizerConfig(**{**base, **kw})
+
+
+def test_every_sensor_is_seen_in_the_models_grid_with_its_own_intensity_units(universal_models: Path, drive) -> None:  # noqa: ANN001
+    """KITTI's reflectance (0..1) reads as the HDL-64E driver's 0..255 does: the views are the
+    model's 32 rows either way, and a recognizer built before the clouds told the sensor (the
+    node with sensor: auto) takes the units when told, or refuses a sensor outside the model's
+    envelope in one line."""
+    from mptf_ros.sensors.sensor_config import SensorConfig
+
+    clouds, _ = drive
+    c = clouds[0]
+    unit = np.random.default_rng(0).random(len(c.xyz)).astype(np.float32)
+    kitti = make_descriptor(_universal_cfg(universal_models, sensor="kitti"))
+    hdl = make_descriptor(_universal_cfg(universal_models, sensor="hdl64e"))
+    assert kitti.sensor.height == 32 and kitti.sensor.intensity_max == 1.0 and hdl.sensor.intensity_max == 255.0
+    riv, _, _ = kitti.project(Cloud(c.xyz, unit, c.stamp_ns))
+    assert riv[1].max() > 0.9  # not KITTI's reflectance divided by 255
+    np.testing.assert_allclose(kitti.describe(Cloud(c.xyz, unit, c.stamp_ns))[0],
+                               hdl.describe(Cloud(c.xyz, unit * 255.0, c.stamp_ns))[0], atol=1e-5)
+    rec = PlaceRecognizer.from_config(_universal_cfg(universal_models))  # sensor: auto, built before any cloud
+    assert rec.descriptor.input_sensor is None and rec.database.sensor == ""
+    rec.use_sensor(SensorConfig.kitti())
+    assert rec.descriptor.input_sensor == SensorConfig.kitti() and rec.descriptor.sensor.intensity_max == 1.0
+    assert rec.database.sensor == "kitti"
+    with pytest.raises(DescriptorError, match=r"^model mptf_synthetic.pt was trained for .*sensor dome.*mptf train"):
+        rec.use_sensor(SensorConfig(name="dome", height=128, fov_up=90.0, fov_down=0.0))
+
+
+def test_a_map_of_one_sensor_localises_another_with_the_same_model(universal_models: Path, drive, tmp_path: Path) -> None:  # noqa: ANN001
+    """A map made with the HDL-32E preset is loaded for OS1-64 clouds with one line saying so
+    (the map's sensor is not checked, its model is) and localises them; a map of another
+    model is still refused."""
+    pytest.importorskip("torch")
+    from mptf_ros.database import DatabaseError
+    from mptf_ros.model import ModelConfig, MPTFNet, export_torchscript
+    from mptf_ros.sensors.sensor_config import SensorConfig
+
+    clouds, _ = drive
+    lap = len(clouds) // 2
+    path = tmp_path / "map.mptfdb"
+    rec = PlaceRecognizer.from_config(_universal_cfg(universal_models, sensor="hdl32e"))
+    for cloud in clouds[:lap]:
+        rec.process(cloud)
+    rec.save_database(path)
+    said: list[str] = []
+    loc_cfg = _universal_cfg(universal_models, sensor="os1_64", mode="localization", database_path=str(path))
+    loc = PlaceRecognizer.from_config(loc_cfg, log=said.append)
+    assert len(loc.database) == lap and loc.database.sensor == "hdl32e"
+    assert said == [f"{path}: the map was made with sensor hdl32e, these clouds come from os1_64: the same model "
+                    "describes both, so the map serves them"]
+    same: list[str] = []
+    PlaceRecognizer.from_config(loc_cfg.replace(sensor="hdl32e"), log=same.append)
+    assert same == []
+    cands = loc.process(Cloud(clouds[lap + 3].xyz, clouds[lap + 3].intensity, clouds[3].stamp_ns))
+    assert cands and int(cands[0].match_id) in range(1, 6)
+    # the pre-built recognizer of the node: told the sensor after loading, the same one line
+    told: list[str] = []
+    pre = PlaceRecognizer.from_config(loc_cfg.replace(sensor="auto"))
+    pre.use_sensor(SensorConfig.os1_64(), told.append)
+    assert told == said and pre.database.sensor == "hdl32e"
+    other = tmp_path / "other.pt"
+    export_torchscript(MPTFNet(ModelConfig.small()).eval(), other, SensorConfig.nuscenes(),
+                       trained_sensors=[SensorConfig.hdl32e(), SensorConfig.os1_64()])
+    with pytest.raises(DatabaseError, match="made by another model"):
+        PlaceRecognizer.from_config(loc_cfg.replace(model_path=str(other)))

@@ -1,5 +1,7 @@
 """``sensor: auto``: the right preset for every real scan in ../shared/data and for a simulated
-scan of every preset the world has; ring extraction; refusals; the model-fit rule."""
+scan of every preset the world has, and the shipped (universal) model that serves each;
+ring extraction; refusals; the model-fit rule (a model's trained envelope, a datasheet LiDAR
+added without training)."""
 
 from __future__ import annotations
 
@@ -8,11 +10,11 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from conftest import SHARED_DATA, real_scan_path
+from conftest import SHARED_DATA, UNIVERSAL_PRESETS, real_scan_path
 
 from mptf_ros.sensors.detect import CloudLayout, check_model_fits, detect_from_msgs, detect_sensor, ring_values
 from mptf_ros.sensors.pointcloud import Cloud, cloud_from_msg, load_scan
-from mptf_ros.sensors.sensor_config import SensorConfig
+from mptf_ros.sensors.sensor_config import SensorConfig, beam_geometry
 from mptf_ros.world import Town, simulate_drive, write_rosbag
 from mptf_ros.world.sensor import WORLD_SENSORS
 
@@ -71,12 +73,32 @@ def town() -> Town:
     return Town.generate(11)
 
 
+@pytest.fixture(scope="module")
+def universal_descriptor(universal_models: Path):
+    """The tiny universal model of conftest as the node builds it for ``sensor: auto``."""
+    pytest.importorskip("torch")
+    from mptf_ros.descriptors import MptfDescriptor
+
+    return MptfDescriptor(universal_models / "mptf_synthetic.pt", device="cpu", cpu_threads=1)
+
+
+def _served(descriptor, det, cloud: Cloud) -> None:
+    """The universal model serves the detected preset: the views in its own 32-row grid with
+    the preset's intensity units, a finite unit descriptor."""
+    descriptor.use_input_sensor(det.sensor)
+    assert descriptor.input_sensor == det.sensor and descriptor.sensor.height == 32
+    assert descriptor.sensor.intensity_max == det.sensor.intensity_max
+    vec, sig = descriptor.describe(cloud)
+    assert np.isfinite(vec).all() and abs(float(np.linalg.norm(vec)) - 1.0) < 1e-3 and sig.any()
+
+
 @pytest.mark.parametrize("name", WORLD_SENSORS)
-def test_simulated_scan_of_every_preset_is_detected(town: Town, name: str, tmp_path: Path) -> None:
+def test_simulated_scan_of_every_preset_is_detected(town: Town, name: str, tmp_path: Path, universal_descriptor) -> None:
     frame = simulate_drive(town, name, frames=1, traffic=False)
     msg = _first_msg(write_rosbag(tmp_path / "bag", frame, name))
     det = detect_from_msgs([msg])
     assert det.preset == name, det
+    _served(universal_descriptor, det, cloud_from_msg(msg))
     # the bare points (no ring, no layout): the elevation histogram alone; the HDL-32E has the
     # nuScenes car's beams, so without its driver's layout it reads as nuscenes
     plain = detect_sensor(Cloud(frame[0].xyz, frame[0].intensity))
@@ -148,3 +170,66 @@ def test_model_fit_rule() -> None:
                          (nu, SensorConfig.os1_32())):
         text = check_model_fits(model, cloud)
         assert text is not None and "\n" not in text and cloud.name in text and model.name in text
+        assert "mptf train" in text and "model_path" in text and "scan_context" in text
+
+
+def test_a_model_serves_the_envelope_of_the_sensors_it_was_trained_on(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Beams and both edges of the field of view within those trained on (1 deg of slack):
+    every trained preset, the PandarXT-32 it never saw, NCLT's HDL-32E and a LiDAR added to
+    the datasheet table alone are served in the model's grid; sensors beyond the envelope
+    are refused in one line that says what to do."""
+    from mptf_ros.sensors.lidar_specs import LIDAR_SPECS, LidarSpec, uniform_beams
+
+    nu = SensorConfig.nuscenes()
+    trained = [beam_geometry(SensorConfig.preset(p)) for p in UNIVERSAL_PRESETS]
+    for name in (*UNIVERSAL_PRESETS, "pandar_xt32", "nclt"):
+        assert check_model_fits(nu, SensorConfig.preset(name), trained, "universal.pt") is None, name
+    # a new datasheet LiDAR: Velodyne VLS-128 (128 beams, +15..-25 deg), no training
+    monkeypatch.setitem(LIDAR_SPECS, "vls128", LidarSpec("vls128", "Velodyne VLS-128", uniform_beams(15.0, -25.0, 128),
+                                                         10.0, 1800, 245.0, 255.0, "velodyne", "datasheet"))
+    assert check_model_fits(nu, SensorConfig.from_spec("vls128"), trained, "universal.pt") is None
+    outside = (SensorConfig(name="mini8", height=8, fov_up=15.0, fov_down=-15.0),  # fewer beams than any trained
+               SensorConfig(name="helios32", height=32, fov_up=15.5, fov_down=-55.5),  # looks further down
+               SensorConfig(name="dome", height=128, fov_up=90.0, fov_down=0.0))  # a hemisphere up
+    for cloud in outside:
+        text = check_model_fits(nu, cloud, trained, "universal.pt")
+        assert text is not None and "\n" not in text and text.startswith("model universal.pt was trained for 16-128 beams")
+        assert cloud.name in text and "mptf train" in text and "model_path" in text and "scan_context" in text
+    # the slack: 1 deg beyond the lowest trained bottom edge is in, 1.5 deg is out
+    lowest = min(t["fov_down"] for t in trained)
+    assert check_model_fits(nu, SensorConfig(name="a", height=64, fov_up=10.0, fov_down=lowest - 0.9), trained) is None
+    assert check_model_fits(nu, SensorConfig(name="b", height=64, fov_up=10.0, fov_down=lowest - 1.5), trained)
+
+
+REAL_FRAMES = [("kitti", "kitti"), ("nuscenes", "nuscenes"), ("nclt", "nclt"), ("os0_32_bag", "os0_32"),
+               ("os2_128_bag", "os2_128")]
+
+
+def _real_frame(source: str) -> tuple[Cloud, np.ndarray | None, CloudLayout | None]:
+    if source.endswith("_bag"):
+        path = SHARED_DATA / "ouster" / source
+        if not path.exists():
+            pytest.skip(f"real Ouster frame {path} not present (../shared/data absent)")
+        msg = _first_msg(path)
+        return cloud_from_msg(msg, "reflectivity"), ring_values(msg, "reflectivity"), CloudLayout.from_msg(msg)
+    return load_scan(real_scan_path(source), source), None, None
+
+
+@pytest.mark.parametrize(("source", "preset"), REAL_FRAMES)
+def test_auto_serves_every_real_scan_with_the_shipped_model(source: str, preset: str, universal_models: Path,
+                                                             universal_descriptor, monkeypatch: pytest.MonkeyPatch) -> None:
+    """sensor: auto on every real scan of ../shared/data: the preset detected, the one shipped
+    model chosen for it and describing it (the tiny universal stand-in; the real shipped file
+    too when it records its trained sensors)."""
+    from mptf_ros.model import shipped as shipped_module
+    from mptf_ros.model.export import read_trained_sensors
+
+    cloud, rings, layout = _real_frame(source)
+    det = detect_sensor(cloud, rings, layout)
+    assert det.preset == preset, det
+    real = shipped_module.shipped_models()
+    if real and read_trained_sensors(real[0]) is not None:
+        assert shipped_module.shipped_model_for(det.sensor) == real[0]
+    monkeypatch.setattr(shipped_module, "_model_folders", lambda: [universal_models])
+    assert shipped_module.shipped_model_for(det.sensor) == universal_models / "mptf_synthetic.pt"
+    _served(universal_descriptor, det, cloud)

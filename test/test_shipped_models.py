@@ -1,6 +1,7 @@
-"""Which shipped model a replay runs: the one whose geometry fits the detected sensor (a tiny
-nuScenes-preset and a tiny KITTI-preset file in a models folder of their own), and the real
-shipped files when they are installed."""
+"""Which shipped model a replay runs: one universal file that serves every preset within the
+envelope of the sensors it was trained on (a tiny stand-in in a models folder of its own),
+files of one geometry each as before (a tiny nuScenes-preset and a tiny KITTI-preset file),
+and the real shipped file when it is installed."""
 
 from __future__ import annotations
 
@@ -37,8 +38,31 @@ def test_the_model_that_fits_the_sensor_is_picked(tiny_models: Path, monkeypatch
         assert shipped_model_for(SensorConfig.preset(preset)).name == name, preset
     from mptf_ros.model.export import ModelFileError
 
-    with pytest.raises(ModelFileError, match="no shipped model fits sensor vlp16"):
+    with pytest.raises(ModelFileError, match="no shipped model fits sensor vlp16") as err:
         shipped_model_for(SensorConfig.preset("vlp16"))
+    assert "mptf train" in str(err.value) and "model_path" in str(err.value) and "scan_context" in str(err.value)
+
+
+def test_the_universal_file_serves_every_preset_and_refuses_the_rest(universal_models: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """One file for every preset (the PandarXT-32 and NCLT it was not trained on too, inside its
+    envelope); a geometry outside is refused in one line naming the sensor, the file and what to
+    do; with one shipped file the node builds its recognizer at start (no sensor needed first)."""
+    from mptf_ros.descriptors import needs_sensor
+    from mptf_ros.model.export import ModelFileError
+    from mptf_ros.model.shipped import shipped_model_for
+    from mptf_ros.sensors.sensor_config import SENSOR_PRESETS
+
+    monkeypatch.setattr(shipped_module, "_model_folders", lambda: [universal_models])
+    for preset in SENSOR_PRESETS:
+        assert shipped_model_for(SensorConfig.preset(preset)).name == "mptf_synthetic.pt", preset
+    dome = SensorConfig(name="dome128", height=128, fov_up=90.0, fov_down=0.0)
+    with pytest.raises(ModelFileError) as err:
+        shipped_model_for(dome)
+    text = str(err.value)
+    assert text.startswith("no shipped model fits sensor dome128: model mptf_synthetic.pt was trained for 16-128 beams")
+    assert "\n" not in text and "mptf train" in text and "model_path" in text and "scan_context" in text
+    assert not needs_sensor(RecognizerConfig())
 
 
 def test_replay_of_a_kitti_preset_bag_without_a_sensor_runs_the_kitti_model(
@@ -55,6 +79,20 @@ def test_replay_of_a_kitti_preset_bag_without_a_sensor_runs_the_kitti_model(
     kitti_file = load_model(tiny_models / "mptf_synthetic_kitti.pt")
     assert summary["sensor"] == "kitti" and summary["projection_geometry"] == "kitti"
     assert summary["model_sha256"] == kitti_file.sha256 and summary["keyframes"] == 3
+
+
+def test_replay_of_a_kitti_preset_bag_runs_the_universal_file_in_its_grid(
+        universal_models: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from mptf_ros.replay import replay
+    from mptf_ros.world import Town, simulate_drive, write_rosbag
+
+    monkeypatch.setattr(shipped_module, "_model_folders", lambda: [universal_models])
+    frames = simulate_drive(Town.generate(11), "kitti", frames=3, stride=5, traffic=False)
+    bag = write_rosbag(tmp_path / "bag", frames, "kitti")
+    summary = replay(bag, RecognizerConfig(verification={"icp": False}, device="cpu"), tmp_path / "out", progress=False).summary
+    assert summary["sensor"] == "kitti" and summary["projection_geometry"] == "nuscenes"
+    assert summary["model_sha256"] == load_model(universal_models / "mptf_synthetic.pt").sha256
+    assert summary["keyframes"] == 3
 
 
 def test_each_shipped_file_serves_its_preset() -> None:

@@ -226,8 +226,9 @@ def test_mptf_train_runs_end_to_end(tiny_root: Path, tmp_path: Path) -> None:
 
 def test_mptf_train_starts_from_a_model_files_weights(tiny_root: Path, tmp_path: Path) -> None:
     """--init-weights: training starts from an exported (whitened) file's plain weights, on
-    data with twice the file's rows (the network does not depend on them);
-    a network other than the one asked for is refused in one line."""
+    data with twice the file's rows: projected into the file's own grid by default, into the
+    data's 64 rows with --geometry (the network does not depend on the rows); a network other
+    than the one asked for is refused in one line."""
     import yaml
     from typer.testing import CliRunner
 
@@ -247,13 +248,14 @@ def test_mptf_train_starts_from_a_model_files_weights(tiny_root: Path, tmp_path:
             (dst / name).symlink_to(tiny_root / f"session_{k}" / name)
         tall = dataclasses.replace(NARROW, name="narrow64", height=64)
         (dst / "sensor.yaml").write_text(yaml.safe_dump({"preset": "kitti", **tall.to_dict()}))
-    for root, rows in ((rows64, 64),):  # the 32-row case is the same path with the file's rows
+    for geometry, rows in (([], 32), (["--geometry", str(rows64 / "session_0")], 64)):
         out = tmp_path / f"run{rows}"
-        args = ["train", "--dataset", "synthetic", "--root", str(root), "--out", str(out), "--cache", str(tmp_path / "cache"),
+        args = ["train", "--dataset", "synthetic", "--root", str(rows64), "--out", str(out), "--cache", str(tmp_path / "cache"),
                 "--init-weights", str(f), "--epochs", "1", "--steps-per-epoch", "1", "--anchors", "2", "--positives", "1",
                 "--extra-negatives", "1", "--lr", "1e-9", "--no-progress", "--threads", "2"]
-        res = CliRunner().invoke(app, args)
+        res = CliRunner().invoke(app, args + geometry)
         assert res.exit_code == 0, res.output
+        assert f"projection grid {'narrow' if rows == 32 else 'narrow64'} ({rows} x 128" in res.output
         assert f"initial weights from {f}" in res.output
         ckpt = load_checkpoint(out / "last.pt")
         assert ckpt["model_config"] == dataclasses.replace(start.config, rows=rows) and ckpt["extra"]["step"] == 1
@@ -266,3 +268,85 @@ def test_mptf_train_starts_from_a_model_files_weights(tiny_root: Path, tmp_path:
     assert res.exit_code == 2 and "holds another network" in said and "clusters 4 vs 8" in said
     res = CliRunner().invoke(app, args[:-2] + ["--init-weights", str(tmp_path / "none.pt")])
     assert res.exit_code != 0 and "does not exist" in res.output
+
+
+# ------------------------------------------------------------------ one grid for every sensor
+@pytest.fixture(scope="module")
+def mixed_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A town whose session 0 is the narrow nuScenes-like sensor and session 1 a KITTI-preset
+    drive (64 beams, intensity 0..1) of the same place, as `mptf simulate --first-session` writes."""
+    from mptf_ros.world import Town, simulate_drive, write_kitti
+
+    root = write_tiny_town(tmp_path_factory.mktemp("mixed"), sessions=1)
+    frs = simulate_drive(Town.generate(3), "kitti", 12, session=0, stride=3, traffic=False)  # the same route
+    write_kitti(root / "session_1", frs, SensorConfig.kitti())
+    return root
+
+
+def test_cache_projects_every_sensor_into_the_models_grid(mixed_root: Path, tmp_path: Path) -> None:
+    """A KITTI-preset sequence cached for a 32-row model: its views are those of the model's
+    grid with KITTI's intensity units (0..1), its own sensor is recorded, the cache key holds
+    the grid, and a pool of sensors of one grid (different intensity units) is one pool."""
+    from mptf_ros.sensors.sensor_config import beam_geometry, projection_sensor
+    from mptf_ros.training import build_pool
+    from mptf_ros.training.trainer import TrainingError, trained_sensors
+
+    narrow, kitti = read_synthetic(mixed_root)
+    assert (narrow.sensor.name, kitti.sensor.name) == ("narrow", "kitti")
+    own = InputCache.open_or_build(kitti, tmp_path, progress=False)
+    gridded = InputCache.open_or_build(kitti, tmp_path, progress=False, grid=NARROW)
+    assert own.folder != gridded.folder and own.riv.shape[2] == 64
+    assert gridded.riv.shape == (len(kitti), 2, NARROW.height, NARROW.width)
+    assert gridded.sensor == projection_sensor(NARROW, kitti.sensor) and gridded.sensor.intensity_max == 1.0
+    assert gridded.input_sensor == kitti.sensor
+    c = kitti[3]
+    riv, bev = input_views(c.xyz, c.intensity, gridded.sensor)
+    np.testing.assert_allclose(gridded.riv[3].astype(np.float32), riv, atol=1e-3)
+    np.testing.assert_allclose(gridded.bev[3].astype(np.float32), bev, atol=1e-3)
+    # the intensity channel reads as the same cloud in 0..255 units under the model's own units
+    riv255, _ = input_views(c.xyz, c.intensity * 255.0, NARROW)
+    assert riv[1].max() > 0.05
+    np.testing.assert_allclose(riv[1], riv255[1], atol=1e-5)
+    assert InputCache.open_or_build(kitti, tmp_path, progress=False, grid=NARROW).folder == gridded.folder
+    base = InputCache.open_or_build(narrow, tmp_path, progress=False, grid=NARROW)
+    pool = build_pool([base, gridded], MiningConfig())
+    assert len(pool) == len(narrow) + len(kitti)
+    assert trained_sensors([base, gridded, gridded]) == [beam_geometry(narrow.sensor), beam_geometry(kitti.sensor)]
+    with pytest.raises(TrainingError, match="different grids"):
+        build_pool([base, own], MiningConfig())
+
+
+def test_mptf_train_whiten_export_on_a_town_of_two_sensors(mixed_root: Path, tmp_path: Path) -> None:
+    """Training on sessions of different LiDARs (positives across sensors) in the narrow grid;
+    the checkpoint, the whitened one and the exported file remember the sensors trained on, and
+    evaluation ranks the KITTI-preset queries against the other sensor's database."""
+    from typer.testing import CliRunner
+
+    from mptf_ros.cli.main import app
+    from mptf_ros.model import load_model
+    from mptf_ros.model.export import read_trained_sensors
+
+    out = tmp_path / "run"
+    cache = str(tmp_path / "cache")
+    common = ["--dataset", "synthetic", "--root", str(mixed_root)]
+    res = CliRunner().invoke(app, ["train", *common, "--out", str(out), "--cache", cache, "--geometry",
+                                   str(mixed_root / "session_0"), "--model-config", "small", "--epochs", "1",
+                                   "--steps-per-epoch", "1", "--anchors", "2", "--positives", "1", "--extra-negatives", "1",
+                                   "--val-root", str(mixed_root), "--no-progress", "--threads", "2"])
+    assert res.exit_code == 0, res.output
+    assert "sensors of the data: kitti, narrow" in res.output
+    names = [t["name"] for t in json.loads(load_checkpoint(out / "last.pt")["extra"]["trained_sensors"])]
+    assert names == ["narrow", "kitti"]
+    res = CliRunner().invoke(app, ["whiten", str(out / "last.pt"), *common, "--cache", cache, "--out",
+                                   str(out / "white.pt"), "--radius", "9", "--min-gap-s", "0", "--no-progress"])
+    assert res.exit_code == 0, res.output
+    res = CliRunner().invoke(app, ["export", str(out / "white.pt"), str(tmp_path / "m.pt"), "--half"])
+    assert res.exit_code == 0 and "serves 2 trained sensors" in res.output, res.output
+    trained = read_trained_sensors(tmp_path / "m.pt")
+    assert [t["name"] for t in trained] == ["narrow", "kitti"] and trained[1]["beams"] == 64
+    model = load_model(tmp_path / "m.pt")
+    assert model.trained_sensors == trained and model.sensor == NARROW
+    res = CliRunner().invoke(app, ["evaluate", *common, "--model", str(tmp_path / "m.pt"), "--out", str(tmp_path / "ev"),
+                                   "--no-plots", "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert json.loads((tmp_path / "ev" / "metrics.json").read_text())["queries"] > 0

@@ -203,6 +203,28 @@ def test_simulate_command_writes_every_session(tmp_path: Path) -> None:
     assert bad.exit_code != 0
 
 
+def test_simulate_first_session_fills_one_town_with_several_sensors(tmp_path: Path) -> None:
+    """--first-session K writes session_K (day K's drive): a second call adds a session of
+    another LiDAR, mount height and speed to the same town, which the synthetic reader takes."""
+    from typer.testing import CliRunner
+
+    from mptf_ros.cli.main import app
+    from mptf_ros.datasets.synthetic import read_synthetic
+
+    out = tmp_path / "town"
+    base = ["simulate", "--town-seed", "5", "--frames", "2", "--format", "kitti", "--out", str(out)]
+    assert CliRunner().invoke(app, base + ["--sensor", "hdl32e"]).exit_code == 0
+    res = CliRunner().invoke(app, base + ["--sensor", "vlp16", "--first-session", "1", "--mount-height", "0.6",
+                                          "--speed", "1.5", "--stride", "10"])
+    assert res.exit_code == 0, res.output
+    assert sorted(p.name for p in out.iterdir()) == ["session_0", "session_1"]
+    seqs = read_synthetic(out)
+    assert [s.sensor.name for s in seqs] == ["hdl32e", "vlp16"]
+    day1, _ = drive(Town.generate(5), "vlp16", frames=2, session=1, speed=1.5, stride=10, mount_height=0.6)
+    np.testing.assert_allclose(seqs[1].poses, day1, atol=1e-6)
+    assert CliRunner().invoke(app, base + ["--sensor", "vlp16", "--first-session", "-1"]).exit_code != 0
+
+
 def test_motion_distortion_fires_each_column_from_its_own_pose(town: Town) -> None:
     from scipy.spatial.transform import Rotation, Slerp
 

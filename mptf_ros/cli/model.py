@@ -18,21 +18,27 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         out: Path = typer.Argument(..., help="TorchScript model file to write (atomic)."),
         half: bool = typer.Option(False, "--half", help="Store fp16 weights (half the size; load_model casts back to fp32)."),
     ) -> None:
-        """Export a checkpoint as a TorchScript model file that carries its sensor and model configs.
+        """Export a checkpoint as a TorchScript model file that carries its sensor and model configs,
+        and the sensors it was trained on (the checkpoint's ``trained_sensors``: the file serves
+        every sensor within their envelope).
 
         Example: mptf export runs/shipped/best.ckpt models/mptf_nuscenes.pt --half
         """
-        from mptf_ros.model import export_torchscript, load_model, model_from_checkpoint
+        from mptf_ros.model import export_torchscript, load_checkpoint, load_model, model_from_checkpoint
+        from mptf_ros.model.export import checkpoint_trained_sensors
 
         try:
             model, sensor = model_from_checkpoint(checkpoint)
-            export_torchscript(model, out, sensor, half=half)
+            trained = checkpoint_trained_sensors(load_checkpoint(checkpoint)["extra"])
+            export_torchscript(model, out, sensor, half=half, trained_sensors=trained)
             loaded = load_model(out, "cpu", sensor=sensor)
         except ValueError as err:
             typer.echo(f"error: {err}", err=True)
             raise typer.Exit(1) from err
         size = out.stat().st_size / 2**20
-        typer.echo(f"wrote {out} ({size:.1f} MB, {'fp16' if half else 'fp32'}, sensor {sensor.name}, sha256 {loaded.sha256[:16]})")
+        serves = f"{len(trained)} trained sensors" if trained else "its own geometry only"
+        typer.echo(f"wrote {out} ({size:.1f} MB, {'fp16' if half else 'fp32'}, grid {sensor.name}, serves {serves}, "
+                   f"sha256 {loaded.sha256[:16]})")
 
     @bench.command("model")
     def bench_model(

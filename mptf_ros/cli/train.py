@@ -110,6 +110,26 @@ def _initial_weights(path: Path, sensor: Any, requested: Any) -> tuple[dict[str,
     return state, cfg
 
 
+def _model_grid(geometry: str | None, init_weights: Path | None, first: Any) -> Any:
+    """``mptf train``'s projection grid: the ``--geometry`` preset, else the ``--init-weights``
+    file's grid, else the first sequence's sensor."""
+    from mptf_ros.model import ModelFileError, network_weights
+    from mptf_ros.sensors.sensor_config import SENSOR_PRESETS, SensorConfig, read_sensor_yaml
+
+    if geometry is not None:
+        try:
+            return SensorConfig.preset(geometry) if geometry in SENSOR_PRESETS else read_sensor_yaml(geometry)
+        except ValueError as err:
+            raise typer.BadParameter(f"--geometry: {err} (give a sensor preset or a sensor.yaml)") from err
+    if init_weights is not None:
+        try:
+            return network_weights(init_weights)[2]
+        except ModelFileError as err:
+            typer.echo(f"error: --init-weights: {err}", err=True)
+            raise typer.Exit(2) from err
+    return first
+
+
 def _evaluate_route_drive(drive_path: Path, out: Path, config: Path | None, model: Path | None, descriptor: str | None,
                           sensor: str | None, device: str, closures: Path | None, threads: int, progress: bool) -> None:
     """``mptf evaluate --route-drive``: run (or read) the closures of one drive and grade them."""
@@ -196,6 +216,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
         device: str = typer.Option("auto", "--device", help="auto, cpu, cuda or cuda:N (torchrun sets one GPU per process)."),
         threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch default)."),
         seed: int = typer.Option(0, "--seed", help="Random seed (weights, batches, augmentation)."),
+        geometry: str | None = typer.Option(None, "--geometry", help="The model's projection grid, a sensor preset (e.g. nuscenes: 32 rows, +10.67..-30.67 deg) or a sensor.yaml: every sequence, whatever its LiDAR, is projected into it with its own intensity units; default the --init-weights file's grid, else the first sequence's sensor."),
         init_weights: Path | None = typer.Option(None, "--init-weights", help="Start from the weights of this model file (mptf export, e.g. a shipped model) or checkpoint instead of random ones: its network (its whitening left out; learn a new one with mptf whiten), with the training data's rows (convolutions and attention do not depend on them); a fresh optimiser and schedule. --resume wins when its checkpoint exists."),
         resume: str | None = typer.Option(None, "--resume", help="Checkpoint to continue from, or 'auto' for OUT/last.pt when it exists."),
         new_schedule: bool = typer.Option(False, "--new-schedule", help="With --resume: apply --lr/--lr-step/--lr-gamma from the resumed epoch on instead of the checkpoint's schedule."),
@@ -249,7 +270,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
         if not seqs:
             typer.echo("error: no training sequences found", err=True)
             raise typer.Exit(2)
-        sensor = seqs[0][0].sensor
+        sensor = _model_grid(geometry, init_weights, seqs[0][0].sensor)
         try:
             cfg = getattr(ModelConfig, model_config or "paper")(rows=sensor.height, width=sensor.width, **_parse_kv(model_arg))
         except (TypeError, ValueError) as err:
@@ -258,12 +279,14 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
         if init_weights is not None:
             init_state, cfg = _initial_weights(init_weights, sensor, cfg if model_config or model_arg else None)
             model_config = model_config or "from --init-weights"
+        typer.echo(f"projection grid {sensor.name} ({sensor.height} x {sensor.width}, {sensor.fov_up:+g}..{sensor.fov_down:+g} "
+                   f"deg); sensors of the data: {', '.join(sorted({s.sensor.name for s, _ in seqs}))}")
         cache_root = cache or (out.parent / "cache")
         # Under torchrun, rank 0 builds the caches and the other ranks wait for them.
         rank = int(os.environ.get("RANK", "0"))
         wait_s = 6 * 3600.0 if rank > 0 else 0.0
-        caches = [InputCache.open_or_build(s, cache_root, bev=cfg.bev, world=w, progress=progress and rank == 0, wait_s=wait_s)
-                  for s, w in seqs]
+        caches = [InputCache.open_or_build(s, cache_root, bev=cfg.bev, world=w, progress=progress and rank == 0, wait_s=wait_s,
+                                           grid=sensor) for s, w in seqs]
         positive_lists = None
         if rule == "overlap":
             lists: list[np.ndarray] = []
@@ -287,7 +310,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
             vseqs = read_synthetic(val_root)
             if len(vseqs) < 2:
                 raise typer.BadParameter(f"--val-root {val_root} needs two sessions")
-            vdb, vq = (InputCache.open_or_build(s, cache_root, bev=cfg.bev, progress=progress, wait_s=wait_s) for s in vseqs[:2])
+            vdb, vq = (InputCache.open_or_build(s, cache_root, bev=cfg.bev, progress=progress, wait_s=wait_s, grid=sensor)
+                       for s in vseqs[:2])
 
             def validate(net: Any) -> float:
                 dev = next(net.parameters()).device
@@ -353,7 +377,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
         import torch
         from tqdm import tqdm
 
-        from mptf_ros.model import ModelFileError, model_from_checkpoint, save_checkpoint
+        from mptf_ros.model import ModelFileError, load_checkpoint, model_from_checkpoint, save_checkpoint
         from mptf_ros.training import InputCache, MiningConfig, build_pool
         from mptf_ros.training.whitening import learn_whitening, whiten_network, whitening_pairs
 
@@ -363,6 +387,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
             torch.set_num_threads(threads)
         try:
             net, sensor = model_from_checkpoint(checkpoint)
+            source_extra = load_checkpoint(checkpoint)["extra"]
         except ModelFileError as err:
             typer.echo(f"error: {err}", err=True)
             raise typer.Exit(2) from err
@@ -374,7 +399,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
             typer.echo("error: no sequences found", err=True)
             raise typer.Exit(2)
         cache_root = cache or (out.parent / "cache")
-        caches = [InputCache.open_or_build(s, cache_root, bev=net.config.bev, world=w, progress=progress) for s, w in seqs]
+        caches = [InputCache.open_or_build(s, cache_root, bev=net.config.bev, world=w, progress=progress, grid=sensor)
+                  for s, w in seqs]
         try:
             pool = build_pool(caches, MiningConfig(pos_radius=radius, neg_radius=max(18.0, 2 * radius), min_gap_s=min_gap_s))
         except ValueError as err:
@@ -404,6 +430,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
             raise typer.Exit(2) from err
         ckpt_extra = {"whitening": json.dumps({"source": str(checkpoint), "frames": int(len(x)), "pairs": int(len(pairs)),
                                                "radius_m": radius, "shrinkage": shrinkage, "dataset": dataset})}
+        if "trained_sensors" in source_extra:  # what the network was trained on, for mptf export
+            ckpt_extra["trained_sensors"] = source_extra["trained_sensors"]
         save_checkpoint(out, whiten_network(net.cpu(), mean, proj), sensor, extra=ckpt_extra)
         typer.echo(f"learned the whitening from {len(x)} frames and {len(pairs)} same-place pairs; wrote {out}")
         typer.echo(f"export with: mptf export {out} model.pt")

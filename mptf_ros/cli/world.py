@@ -15,6 +15,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         sensor: str = typer.Option("nuscenes", "--sensor", help="Sensor preset: nuscenes (HDL-32E, 20 Hz), kitti (HDL-64E, 10 Hz) or a datasheet LiDAR (vlp16, os1_64, pandar64, ...; docs/sensors.md), 10 Hz."),
         frames: int = typer.Option(300, "--frames", help="Frames per session."),
         sessions: int = typer.Option(1, "--sessions", help="Sessions (drives on different days with scene changes)."),
+        first_session: int = typer.Option(0, "--first-session", help="Day of the first session written: session_K .. session_K+sessions-1 (K's route variant and scene changes), so several calls with other sensors, mount heights or speeds fill one town folder."),
         fmt: str = typer.Option("kitti", "--format", help="Output format: kitti (velodyne/*.bin, poses.txt...) or rosbag (rosbag2 MCAP)."),
         route: str = typer.Option("loop", "--route", help="Route: loop (compact, revisits both ways and a lane apart) or tour (random walk)."),
         speed: float = typer.Option(9.5, "--speed", help="Cruise speed in m/s (slower in turns): 9.5 a car in town, 1.5 a walking robot."),
@@ -29,6 +30,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         """Simulate drives through a procedural town and write them as KITTI folders or rosbag2 bags.
 
         Example: mptf simulate --town-seed 7 --sensor nuscenes --frames 400 --sessions 3 --format rosbag --out /tmp/town7
+
+        A town of several sensors: mptf simulate --town-seed 7 --sensor vlp16 --mount-height 0.6 --speed 1.5
+        --stride 10 --first-session 3 --out /tmp/town7 (adds session_3, a walking robot's VLP-16)
         """
         import numpy as np
         from tqdm import tqdm
@@ -42,14 +46,14 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             raise typer.BadParameter(f"--format must be kitti or rosbag, got {fmt!r}")
         if sensor not in WORLD_SENSORS:
             raise typer.BadParameter(f"--sensor must be one of {', '.join(WORLD_SENSORS)}, got {sensor!r}")
-        if sessions < 1 or frames < 1:
-            raise typer.BadParameter("--sessions and --frames must be >= 1")
+        if sessions < 1 or frames < 1 or first_session < 0:
+            raise typer.BadParameter("--sessions and --frames must be >= 1, --first-session >= 0")
         cfg = SensorConfig.preset(sensor)
         drift = OdomDrift(yaw_bias, scale_error)
         try:
             town = Town.generate(town_seed)
             with tqdm(total=frames * sessions, unit="scan", desc="simulate") as bar:
-                for k in range(sessions):
+                for k in range(first_session, first_session + sessions):
                     target = out / f"session_{k}"
                     if target.exists() and any(target.iterdir()):
                         if not overwrite:

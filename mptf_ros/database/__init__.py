@@ -10,7 +10,7 @@ per module:
 * ``fileformat.py``: the versioned, checksummed file and its atomic write.
 """
 
-from mptf_ros.database.descriptor_database import DescriptorDatabase, Match, open_database
+from mptf_ros.database.descriptor_database import DescriptorDatabase, Match, open_database, sensor_note
 from mptf_ros.database.fileformat import FORMAT_VERSION, DatabaseError, read_header, sha256_file
 from mptf_ros.database.indexes import INDEX_TYPES
 
@@ -23,4 +23,5 @@ __all__ = [
     "read_header",
     "sha256_file",
     "open_database",
+    "sensor_note",
 ]

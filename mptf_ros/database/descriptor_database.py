@@ -22,7 +22,7 @@ from mptf_ros.database.fileformat import DatabaseError
 from mptf_ros.database.indexes import INDEX_TYPES, VectorIndex, threads
 from mptf_ros.database.store import EntryStore
 
-__all__ = ["DescriptorDatabase", "Match", "open_database"]
+__all__ = ["DescriptorDatabase", "Match", "open_database", "sensor_note", "clouds_sensor"]
 
 
 @dataclass(frozen=True)
@@ -423,9 +423,32 @@ def _from_file(cls: type[DescriptorDatabase], h: dict[str, Any], payload: bytes,
     return db
 
 
+def clouds_sensor(descriptor: Any) -> str | None:
+    """The preset name of the clouds a descriptor describes: its ``input_sensor`` once told
+    (``mptf``), else its ``sensor`` (``scan_context``); None while an ``mptf`` descriptor waits
+    for the first clouds."""
+    told = getattr(descriptor, "input_sensor", False)
+    if told is False:  # no such attribute: the descriptor's sensor is the clouds' preset
+        return str(descriptor.sensor.name)
+    return None if told is None else str(told.name)
+
+
+def sensor_note(db: DescriptorDatabase, sensor: str | None, path: Any = None) -> str | None:
+    """One line when a loaded map was made with another sensor than ``sensor`` (None when the
+    same, or unknown). Not a refusal: the map and the clouds share the model (its sha256 is
+    checked when the map is loaded), which describes every sensor it serves in one grid."""
+    if not sensor or not db.sensor or db.sensor == sensor:
+        return None
+    where = f"{path}: " if path else ""
+    return (f"{where}the map was made with sensor {db.sensor}, these clouds come from {sensor}: "
+            "the same model describes both, so the map serves them")
+
+
 def open_database(cfg: Any, descriptor: Any, log: Any = None) -> DescriptorDatabase:
     """The database a ``RecognizerConfig`` asks for: loaded from ``database_path`` when that
-    file exists (checked against the descriptor's model, name and dim), else a new one.
+    file exists (checked against the descriptor's model, name and dim, never its sensor: a map
+    made with one LiDAR serves another with the same model, :func:`sensor_note` says so in
+    one line), else a new one that records the clouds' sensor.
 
     The config applies to a loaded map: its exclusion windows replace the file's, and a map
     saved with another ``index`` is rebuilt into the configured one (its next save writes
@@ -433,14 +456,18 @@ def open_database(cfg: Any, descriptor: Any, log: Any = None) -> DescriptorDatab
     """
     say = log or (lambda line: None)
     path = Path(cfg.database_path) if cfg.database_path else None
+    sensor = clouds_sensor(descriptor)
     if path is None or not path.exists():  # a dangling link: a new map, saved to its target
         return DescriptorDatabase(
             descriptor.dim, index=cfg.index, exclude_recent_s=cfg.exclude_recent_s,
             exclude_recent_frames=cfg.exclude_recent_frames, model_sha256=descriptor.model_sha256,
-            descriptor=descriptor.name, sensor=descriptor.sensor.name,
+            descriptor=descriptor.name, sensor=sensor or "",
         )
     db = DescriptorDatabase.load(path, expected_model_sha256=descriptor.model_sha256,
                                  expected_descriptor=descriptor.name, expected_dim=descriptor.dim)
+    note = sensor_note(db, sensor, path)
+    if note:
+        say(note)
     for name in ("exclude_recent_s", "exclude_recent_frames"):
         saved, wanted = getattr(db, name), getattr(cfg, name)
         if saved != wanted:

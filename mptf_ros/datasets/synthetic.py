@@ -4,8 +4,9 @@ Layout: ``ROOT/session_<k>/velodyne/NNNNNN.bin`` (float32 x, y, z, intensity in 
 raw units), ``poses.txt`` (LiDAR poses in the town frame, 12 numbers a line), ``times.txt``,
 ``calib.txt`` (``Tr``) and ``sensor.yaml`` (the preset name and its fields).
 
-The protocol: session 0 is the database, every other session is a query session; a
-top-1 is correct within 9 m; queries with no database frame within 9 m are left out.
+The protocol: session 0 (the lowest session number) is the database, every other session is a
+query session; a top-1 is correct within 9 m; queries with no database frame within 9 m are
+left out. The sessions of a town may come from different sensors and mount heights.
 """
 
 from __future__ import annotations
@@ -130,12 +131,10 @@ def read_session(folder: Path, name: str | None = None) -> Sequence:
 
 
 def read_synthetic(root: Path) -> list[Sequence]:
-    """Every session of a ``mptf simulate --format kitti`` output, session 0 first."""
-    seqs = [read_session(d) for d in session_dirs(root)]
-    sensors = {s.sensor for s in seqs}
-    if len(sensors) > 1:
-        raise DatasetError(f"{root}: sessions use different sensors: {sorted(s.name for s in sensors)}")
-    return seqs
+    """Every session of a ``mptf simulate --format kitti`` output, session 0 first. Sessions
+    may come from different sensors (``mptf simulate --first-session``): each keeps its own
+    ``sensor.yaml``, and a model sees them all through its own grid."""
+    return [read_session(d) for d in session_dirs(root)]
 
 
 def synthetic_splits(root: Path | list[Sequence], positive_radius: float = 9.0) -> list[EvalSplit]:

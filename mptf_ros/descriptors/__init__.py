@@ -31,11 +31,14 @@ def make_descriptor(config: Any) -> Descriptor:
     ``descriptor``, ``sensor``, ``model_path``, ``device``). Raises :class:`DescriptorError` with
     one clear line when it cannot be built.
 
-    ``mptf``: ``model_path`` empty = the shipped model that fits ``sensor`` (the default one
-    for ``auto``); the projections use the model's own geometry, and a ``sensor`` preset
-    whose geometry does not fit it (rows, field of view: ``sensor_detect.check_model_fits``)
-    is refused. ``scan_context``: the preset's range limits (``auto``: the nuScenes preset's,
-    until :func:`~mptf_ros.sensors.resolve.resolve_sensor` has seen the clouds).
+    ``mptf``: ``model_path`` empty = the shipped model that serves ``sensor`` (the default one
+    for ``auto``); the views are projected into the model's own grid with the sensor's
+    intensity units, and a ``sensor`` the model does not serve (outside the envelope of the
+    sensors it was trained on: ``sensors.detect.check_model_fits``) is refused. With ``auto``
+    the sensor is told later (:meth:`MptfDescriptor.use_input_sensor`, once
+    :func:`~mptf_ros.sensors.resolve.resolve_sensor` has seen the clouds). ``scan_context``: the
+    preset's range limits (``auto``: the nuScenes preset's). ``sensor`` may also be a
+    ``SensorConfig``.
     """
     name = config.descriptor
     wanted = None if config.sensor == "auto" else (
@@ -52,11 +55,7 @@ def make_descriptor(config: Any) -> Descriptor:
         descriptor = MptfDescriptor(path, sensor=None, device=getattr(config, "device", "auto"),
                                     cpu_threads=torch_threads(config))
         if wanted is not None:
-            from mptf_ros.sensors.detect import check_model_fits
-
-            misfit = check_model_fits(descriptor.sensor, wanted)
-            if misfit:
-                raise DescriptorError(f"model {path} does not fit sensor {wanted.name}: {misfit}")
+            descriptor.use_input_sensor(wanted)
         return descriptor
     raise DescriptorError(f"unknown descriptor {name!r}; choose mptf or scan_context")
 

@@ -29,6 +29,7 @@ import torch
 from mptf_ros.descriptors.projection_torch import azimuth_signature_torch, input_views_torch
 from mptf_ros.model.export import LoadedModel
 from mptf_ros.sensors.pointcloud import Cloud
+from mptf_ros.sensors.sensor_config import SensorConfig
 
 __all__ = [
     "DeviceError",
@@ -146,16 +147,18 @@ class DevicePipeline:
     """Cloud -> device views -> TorchScript network -> host descriptor, on ``model.device``.
 
     ``model`` is a ``LoadedModel`` already on the device; ``signature_width`` the descriptor's
-    yaw signature width; ``precision`` one of ``PRECISIONS``; ``tolerance`` the largest L2
+    yaw signature width; ``sensor`` the projection grid (default the model's own); ``precision`` one of ``PRECISIONS``; ``tolerance`` the largest L2
     deviation from fp32 a reduced precision may show on the warm-up cloud.
     """
 
     def __init__(self, model: LoadedModel, signature_width: int, precision: str = "fp32",
-                 tolerance: float = PRECISION_TOLERANCE, warmup: int = WARMUP_PASSES) -> None:
+                 tolerance: float = PRECISION_TOLERANCE, warmup: int = WARMUP_PASSES,
+                 sensor: SensorConfig | None = None) -> None:
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
         self.model = model
-        self.sensor = model.sensor
+        #: the projection grid: the model's, with the clouds' intensity units (projection_sensor)
+        self.sensor = sensor or model.sensor
         self.device = torch.device(model.device)
         self.signature_width = int(signature_width)
         self.bev = model.config.bev

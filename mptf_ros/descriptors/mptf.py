@@ -2,8 +2,10 @@
 
 The distance is the L2 distance between unit vectors found by FAISS; the yaw comes from the
 azimuth signatures (:func:`~mptf_ros.descriptors.signature.yaw_from_signatures`). The views
-are projected with the model's own geometry (the sensor it was trained for); on CUDA the
-projection runs on the device too (:mod:`.device`).
+are projected into the model's own grid (rows, field of view, columns, ranges) whatever the
+LiDAR; what comes from the clouds' sensor (the input sensor) is the intensity's units
+(:func:`~mptf_ros.sensors.sensor_config.projection_sensor`). On CUDA the projection runs on the
+device too (:mod:`.device`).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import numpy as np
 
 from mptf_ros.descriptors.base import DescriptorError, squared_l2, stack_pairs
 from mptf_ros.sensors.pointcloud import Cloud
-from mptf_ros.sensors.sensor_config import SensorConfig
+from mptf_ros.sensors.sensor_config import SensorConfig, projection_sensor
 
 __all__ = ["MptfDescriptor", "torch_threads"]
 
@@ -33,10 +35,13 @@ class MptfDescriptor:
 
     def __init__(self, model_path: str | Path, sensor: SensorConfig | None = None, device: str = "auto",
                  signature_width: int = 360, cpu_threads: int = 0, device_pipeline: bool | None = None,
-                 precision: str = "fp32") -> None:
-        """``device_pipeline``: project on the model's device with torch (``model.device``); the
-        default (None) does so on CUDA only, so the CPU keeps the numpy views. ``precision``
-        (fp32 | bf16 | fp16) applies to that pipeline, within ``device.PRECISION_TOLERANCE``."""
+                 precision: str = "fp32", input_sensor: SensorConfig | None = None) -> None:
+        """``sensor``: refuse a file whose projection grid is not this one (``load_model``).
+        ``input_sensor``: the clouds' sensor (:meth:`use_input_sensor`; None until known: the
+        model's intensity units). ``device_pipeline``: project on the model's device with torch
+        (``model.device``); the default (None) does so on CUDA only, so the CPU keeps the numpy
+        views. ``precision`` (fp32 | bf16 | fp16) applies to that pipeline, within
+        ``device.PRECISION_TOLERANCE``."""
         import torch
 
         from mptf_ros.model import load_model
@@ -52,6 +57,9 @@ class MptfDescriptor:
             self.model = load_model(path, dev, sensor=sensor)
         except (ValueError, RuntimeError, OSError) as err:
             raise DescriptorError(f"cannot load model {path}: {err}") from err
+        #: the clouds' sensor preset (None: not known yet)
+        self.input_sensor: SensorConfig | None = None
+        #: the grid the views are projected into: the model's, with the input sensor's intensity units
         self.sensor: SensorConfig = self.model.sensor
         self.model_sha256: str = str(self.model.sha256)
         self.device = dev
@@ -62,14 +70,42 @@ class MptfDescriptor:
         if isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold > 0:
             self.default_distance_threshold = float(threshold)
         self._check_forward(path)
+        if input_sensor is not None:
+            self.use_input_sensor(input_sensor)
         self._device_path: Any = None
         if device_pipeline if device_pipeline is not None else torch.device(dev).type == "cuda":
             from mptf_ros.descriptors.device import DeviceError, DevicePipeline
 
             try:
-                self._device_path = DevicePipeline(self.model, self.signature_width, precision=precision)
+                self._device_path = DevicePipeline(self.model, self.signature_width, precision=precision,
+                                                   sensor=self.sensor)
             except DeviceError as err:
                 self._leave_device(err)
+
+    @property
+    def trained_sensors(self) -> list[dict[str, Any]] | None:
+        """The sensors the model file was trained on (``beam_geometry`` records), or None."""
+        return self.model.trained_sensors
+
+    def misfit(self, sensor: SensorConfig) -> str | None:
+        """None when this model serves clouds of ``sensor``; else the one-line refusal
+        (:func:`~mptf_ros.sensors.detect.check_model_fits`)."""
+        from mptf_ros.sensors.detect import check_model_fits
+
+        return check_model_fits(self.model.sensor, sensor, self.trained_sensors, self.model_path.name)
+
+    def use_input_sensor(self, sensor: SensorConfig) -> None:
+        """The clouds come from ``sensor`` (a preset, detected or configured): refuse it
+        (:class:`DescriptorError`, one line) when the model does not serve it, else project its
+        clouds into the model's grid with its intensity units from now on."""
+        misfit = self.misfit(sensor)
+        if misfit:
+            raise DescriptorError(misfit)
+        self.input_sensor = sensor
+        self.sensor = projection_sensor(self.model.sensor, sensor)
+        device_path = getattr(self, "_device_path", None)
+        if device_path is not None:
+            device_path.sensor = self.sensor
 
     def _check_forward(self, path: Path) -> None:
         """One forward pass on a fixed synthetic input at start: a file whose network gives
@@ -93,7 +129,7 @@ class MptfDescriptor:
 
         logging.getLogger(__name__).error("mptf descriptor on %s: %s; running on the CPU from now on", self.device, err)
         self._device_path = None
-        self.model = load_model(self.model_path, "cpu", sensor=self.sensor)
+        self.model = load_model(self.model_path, "cpu")
         self.device = "cpu"
 
     def project(self, cloud: Cloud) -> Any:

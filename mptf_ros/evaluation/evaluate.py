@@ -68,12 +68,13 @@ class SplitRanker:
         self.key = f"{descriptor.name}-{hashlib.sha1(identity.encode()).hexdigest()[:16]}"
 
     def describe(self, seq: Sequence, idx: np.ndarray, yaw_deg: float = 0.0, progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """``(descriptors, signatures)`` of the frames ``idx`` (rotated by ``yaw_deg`` first)."""
-        if self.descriptor.name == "mptf":
-            s = self.descriptor.sensor
-            if (seq.sensor.height, seq.sensor.width) != (s.height, s.width):
-                raise ValueError(f"{seq.name}: sensor {seq.sensor.name} ({seq.sensor.height}x{seq.sensor.width}) "
-                                 f"does not match the model's {s.name} ({s.height}x{s.width})")
+        """``(descriptors, signatures)`` of the frames ``idx`` (rotated by ``yaw_deg`` first). An
+        ``mptf`` descriptor sees each sequence's clouds as coming from its own sensor (projected
+        into the model's grid with that sensor's intensity units; one the model does not serve
+        is refused with a ``ValueError``), so a database and queries of different LiDARs work."""
+        use = getattr(self.descriptor, "use_input_sensor", None)
+        if use is not None:
+            use(seq.sensor)
         clouds = (_cloud(seq, i, yaw_deg) for i in _frames(seq, idx, progress, f"describe {seq.name}"))
         if self.descriptor.name == "mptf":
             return self.descriptor.describe_many(clouds, batch=self.batch)  # type: ignore[call-arg]

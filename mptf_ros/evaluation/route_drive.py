@@ -268,7 +268,8 @@ def evaluate_route_drive(drive: RouteDrive, cfg: Any, progress: bool = False, ra
     stats = rec.stats.to_dict()
     stats.pop("last_ms", None)
     stats.update(descriptor=rec.descriptor.name, model_sha256=rec.descriptor.model_sha256,
-                 distance_threshold=rec.distance_threshold, sensor=rec.descriptor.sensor.name,
+                 distance_threshold=rec.distance_threshold, sensor=cfg.sensor,
+                 projection_geometry=rec.descriptor.sensor.name,
                  seconds=round(time.perf_counter() - started, 1))
     rec.close()
     return RouteDriveResult(p, s, c, grade_closures(p, s, c, radii, min_gap_s), stats)

@@ -2,7 +2,11 @@
 
 A TorchScript export carries its ``SensorConfig`` and ``ModelConfig`` as the extra file
 ``mptf_meta.json`` (``torch.jit.save(..., _extra_files=...)``), so ``torch.jit.load`` alone
-runs it and ``load_model`` can refuse a file made for another sensor. Both writers are atomic:
+runs it and ``load_model`` can refuse a file made for another sensor. The ``SensorConfig`` is
+the grid the views are projected into; ``trained_sensors`` (when present) lists the geometry of
+every sensor of the training data (``beam_geometry``: name, beams, field of view), the envelope
+``sensors.detect.check_model_fits`` serves. A checkpoint keeps that list in its extra values
+(``trained_sensors``, JSON), from ``mptf train`` through ``mptf whiten`` to ``mptf export``. Both writers are atomic:
 a temporary file in the target folder, then ``os.replace``.
 """
 
@@ -26,7 +30,7 @@ import torch
 
 from mptf_ros.model.config import ModelConfig
 from mptf_ros.model.network import MPTFNet
-from mptf_ros.sensors.sensor_config import SensorConfig
+from mptf_ros.sensors.sensor_config import SensorConfig, beam_geometry
 
 __all__ = [
     "ModelFileError",
@@ -34,6 +38,8 @@ __all__ = [
     "export_torchscript",
     "load_model",
     "read_model_sensor",
+    "read_trained_sensors",
+    "checkpoint_trained_sensors",
     "save_checkpoint",
     "load_checkpoint",
     "model_from_checkpoint",
@@ -104,13 +110,29 @@ def _check_model_sensor(cfg: ModelConfig, sensor: SensorConfig) -> None:
         )
 
 
+def _trained_records(trained: Any) -> list[dict[str, Any]]:
+    """``trained_sensors`` as plain records: SensorConfigs or records, unique, in order."""
+    out: list[dict[str, Any]] = []
+    for t in trained:
+        rec = beam_geometry(t) if isinstance(t, SensorConfig) else {
+            "name": str(t["name"]), "beams": int(t["beams"]), "fov_up": float(t["fov_up"]), "fov_down": float(t["fov_down"])}
+        if rec["beams"] < 1 or not rec["fov_up"] > rec["fov_down"]:
+            raise ValueError(f"trained sensor {rec} has no beams or an empty field of view")
+        if rec not in out:
+            out.append(rec)
+    return out
+
+
 def export_torchscript(
-    model: torch.nn.Module, path: str | Path, sensor: SensorConfig | None = None, half: bool = False
+    model: torch.nn.Module, path: str | Path, sensor: SensorConfig | None = None, half: bool = False,
+    trained_sensors: Any = None,
 ) -> Path:
     """Script ``model`` and write it to ``path`` with its configs; fp32 unless ``half`` (fp16
     weights, cast back to fp32 by ``load_model``). ``sensor`` defaults to ``model.sensor``, else
     to the preset with the model's row count (32: nuScenes, 64: KITTI), as the two-argument
-    call expects."""
+    call expects. ``trained_sensors``: the SensorConfigs (or ``beam_geometry`` records) of its
+    training data, recorded so the file serves every sensor within their envelope; None
+    records nothing (the file serves its own geometry only)."""
     net = _unwrap(model)
     cfg = net.config
     sensor = sensor if sensor is not None else getattr(model, "sensor", None)
@@ -135,6 +157,8 @@ def export_torchscript(
         "sensor": sensor.to_dict(),
         "torch": torch.__version__,
     }
+    if trained_sensors is not None:
+        meta["trained_sensors"] = _trained_records(trained_sensors)
     path = Path(path)
     with _quiet_jit():
         _atomic_write(path, lambda tmp: torch.jit.save(scripted, str(tmp), _extra_files={META_NAME: json.dumps(meta)}))
@@ -150,9 +174,11 @@ class LoadedModel:
 
     def __init__(
         self, module: torch.jit.ScriptModule, sensor: SensorConfig, config: ModelConfig, sha256: str,
-        device: torch.device, path: Path, dtype: str,
+        device: torch.device, path: Path, dtype: str, trained_sensors: list[dict[str, Any]] | None = None,
     ) -> None:
         self.module = module
+        #: every sensor of the training data (beam_geometry records), None for older files
+        self.trained_sensors = trained_sensors
         self.sensor = sensor
         self.config = config
         self.sha256 = sha256
@@ -208,19 +234,57 @@ def _device(device: str | torch.device) -> torch.device:
     return dev
 
 
-def read_model_sensor(path: str | Path) -> SensorConfig:
-    """The ``SensorConfig`` a model file was made for, read from its metadata without torch
-    (a TorchScript file is a zip archive with ``<name>/extra/mptf_meta.json``)."""
+def _read_meta(path: Path) -> dict[str, Any]:
     import zipfile
 
-    path = Path(path)
     try:
         with zipfile.ZipFile(path) as archive:
             name = next(n for n in archive.namelist() if n.endswith("/extra/" + META_NAME))
             meta = json.loads(archive.read(name))
-        return SensorConfig.from_dict(meta["sensor"])
+        if not isinstance(meta, dict):
+            raise TypeError(f"metadata is a {type(meta).__name__}")
+        return meta
     except (OSError, zipfile.BadZipFile, StopIteration, ValueError, KeyError, TypeError) as err:
         raise ModelFileError(f"{path} is not a readable MPTF model file: {err!r}") from err
+
+
+def read_model_sensor(path: str | Path) -> SensorConfig:
+    """The ``SensorConfig`` a model file was made for (its projection grid), read from its
+    metadata without torch (a TorchScript file is a zip archive with
+    ``<name>/extra/mptf_meta.json``)."""
+    path = Path(path)
+    meta = _read_meta(path)
+    try:
+        return SensorConfig.from_dict(meta["sensor"])
+    except (ValueError, KeyError, TypeError) as err:
+        raise ModelFileError(f"{path} is not a readable MPTF model file: {err!r}") from err
+
+
+def _meta_trained(path: Path, meta: dict[str, Any]) -> list[dict[str, Any]] | None:
+    if meta.get("trained_sensors") is None:
+        return None
+    try:
+        return _trained_records(meta["trained_sensors"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise ModelFileError(f"{path} has broken MPTF metadata: trained_sensors: {err!r}") from err
+
+
+def read_trained_sensors(path: str | Path) -> list[dict[str, Any]] | None:
+    """The ``trained_sensors`` of a model file (``beam_geometry`` records), without torch; None
+    for a file that records none (it serves its own geometry only)."""
+    path = Path(path)
+    return _meta_trained(path, _read_meta(path))
+
+
+def checkpoint_trained_sensors(extra: dict[str, Any]) -> list[dict[str, Any]] | None:
+    """The ``trained_sensors`` a checkpoint's extra values carry (None when absent)."""
+    raw = extra.get("trained_sensors")
+    if raw is None:
+        return None
+    try:
+        return _trained_records(json.loads(raw) if isinstance(raw, str) else raw)
+    except (KeyError, TypeError, ValueError) as err:
+        raise ModelFileError(f"broken trained_sensors in the checkpoint: {err!r}") from err
 
 
 def load_model(
@@ -255,6 +319,7 @@ def load_model(
             raise ValueError(f"file version {meta.get('version')} is newer than this code ({VERSION})")
         config = ModelConfig.from_dict(meta["model_config"])
         stored = SensorConfig.from_dict(meta["sensor"])
+        trained = _meta_trained(path, meta)
     except (ValueError, KeyError, TypeError) as err:
         raise ModelFileError(f"{path} has broken MPTF metadata: {err}") from err
     if sensor is not None:
@@ -267,7 +332,7 @@ def load_model(
     if freeze:
         with _quiet_jit():
             module = torch.jit.freeze(module)
-    return LoadedModel(module, stored, config, sha256, dev, path, str(meta.get("dtype", "float32")))
+    return LoadedModel(module, stored, config, sha256, dev, path, str(meta.get("dtype", "float32")), trained)
 
 
 def save_checkpoint(

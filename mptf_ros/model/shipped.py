@@ -2,8 +2,9 @@
 
 Shipped models live in the checkout's ``models/`` (a ``pip install -e``), in
 ``share/mptf_ros/models`` of a colcon install, or in ``sys.prefix/share/mptf_ros/models`` (a
-plain pip install with data files). :func:`shipped_model_for` picks the file whose geometry
-fits a sensor (``model_path`` empty).
+plain pip install with data files). :func:`shipped_model_for` picks the file that serves a
+sensor (``model_path`` empty): the shipped file records the sensors it was trained on,
+and serves every sensor within their envelope (``sensors.detect.check_model_fits``).
 """
 
 from __future__ import annotations
@@ -11,10 +12,11 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from mptf_ros.model.export import ModelFileError, read_model_sensor
+from mptf_ros.model.export import ModelFileError, read_model_sensor, read_trained_sensors
+from mptf_ros.sensors.detect import REFUSAL_ADVICE
 from mptf_ros.sensors.sensor_config import SensorConfig
 
-__all__ = ["SHIPPED_MODEL_NAME", "shipped_model_for", "shipped_model_path", "shipped_model_candidates", "shipped_models"]
+__all__ = ["SHIPPED_MODEL_NAME", "shipped_model_for", "model_misfit", "shipped_model_path", "shipped_model_candidates", "shipped_models"]
 
 SHIPPED_MODEL_NAME = "mptf_synthetic.pt"
 
@@ -62,11 +64,18 @@ def shipped_models() -> list[Path]:
     return []
 
 
-def shipped_model_for(sensor: SensorConfig | None) -> Path:
-    """The shipped model whose geometry fits ``sensor`` (the default model when ``None``);
-    :class:`~mptf_ros.model.export.ModelFileError` with one line when none is installed or fits."""
+def model_misfit(path: Path, sensor: SensorConfig) -> str | None:
+    """None when the model file ``path`` serves clouds of ``sensor`` (within the envelope of
+    its ``trained_sensors``, or of its own geometry for a file without them); else the one-line
+    refusal of :func:`~mptf_ros.sensors.detect.check_model_fits`."""
     from mptf_ros.sensors.detect import check_model_fits
 
+    return check_model_fits(read_model_sensor(path), sensor, read_trained_sensors(path), path.name)
+
+
+def shipped_model_for(sensor: SensorConfig | None) -> Path:
+    """The shipped model that serves ``sensor`` (the default model when ``None``);
+    :class:`~mptf_ros.model.export.ModelFileError` with one line when none is installed or fits."""
     models = shipped_models()
     if not models:
         looked = ", ".join(str(p) for p in shipped_model_candidates())
@@ -74,15 +83,20 @@ def shipped_model_for(sensor: SensorConfig | None) -> Path:
                            "set model_path to a TorchScript model or use descriptor scan_context")
     if sensor is None:
         return models[0]
-    fitting = []
+    fitting, refusals = [], []
     for path in models:
         try:
-            if check_model_fits(read_model_sensor(path), sensor) is None:
-                fitting.append(path)
-        except ModelFileError:
+            misfit = model_misfit(path, sensor)
+        except ModelFileError as err:
+            refusals.append(str(err))
             continue
+        if misfit is None:
+            fitting.append(path)
+        else:
+            refusals.append(misfit)
     if not fitting:
-        names = ", ".join(f"{p.name} ({read_model_sensor(p).name})" for p in models)
-        raise ModelFileError(f"no shipped model fits sensor {sensor.name} (shipped: {names}): train one (mptf train) and "
-                           "set model_path, or use descriptor scan_context")
+        if len(refusals) == 1:
+            raise ModelFileError(f"no shipped model fits sensor {sensor.name}: {refusals[0]}")
+        names = ", ".join(f"{p.name}" for p in models)
+        raise ModelFileError(f"no shipped model fits sensor {sensor.name} (shipped: {names}): {REFUSAL_ADVICE}")
     return fitting[0]

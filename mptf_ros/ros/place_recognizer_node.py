@@ -44,6 +44,7 @@ from mptf_ros.ros import conversions as conv
 from mptf_ros.sensors import detect as sensor_detect
 from mptf_ros.sensors.pointcloud import Cloud, cloud_from_msg
 from mptf_ros.sensors.resolve import SensorError, resolve_sensor
+from mptf_ros.sensors.sensor_config import SensorConfig
 from mptf_ros.verification import VerificationError
 
 __all__ = ["PlaceRecognizerNode", "main", "OUTPUT_QOS"]
@@ -164,6 +165,8 @@ class PlaceRecognizerNode(Node):
             if self.recognizer is None:
                 self.recognizer = self._build(cfg)
                 self._log_ready()
+            elif cfg.sensor != self.cfg.sensor:  # built at start for sensor: auto; now the clouds told it
+                self.recognizer.use_sensor(SensorConfig.preset(cfg.sensor), self.get_logger().info)
         except (SensorError, ValueError, OSError) as err:
             self._fatal = str(err)
             self.get_logger().error(self._fatal)

@@ -16,8 +16,9 @@ intensity range and the driver's field layout; otherwise the first of
 :data:`~mptf_ros.sensors.sensor_config.SENSOR_PRESETS` wins. NCLT's HDL-32E, stored with its own axes,
 has no beam table here: its returns' span (+4..-35 deg) identifies it.
 
-:func:`check_model_fits` refuses a model whose geometry (rows, field of view) does not fit the
-detected sensor. The caller decides what to do with the :class:`Detection` (log it, use it).
+:func:`check_model_fits` refuses a model that does not fit the detected sensor: one outside
+the envelope of the sensors the file was trained on (its ``trained_sensors``), or for older
+files of one geometry, another geometry (rows, field of view). The caller decides what to do with the :class:`Detection` (log it, use it).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from mptf_ros.sensors.pointcloud import POINTFIELD_DTYPES, Cloud
 from mptf_ros.sensors.sensor_config import SENSOR_PRESETS, SensorConfig
 
 __all__ = ["Detection", "CloudLayout", "RING_FIELDS", "ring_values", "detect_sensor", "detect_from_msgs",
-           "check_model_fits", "preload"]
+           "check_model_fits", "trained_envelope", "geometry_fits", "preload", "ENVELOPE_TOL_DEG"]
 
 #: Field names drivers give the beam index (Velodyne, Ouster, Hesai, RoboSense, nuScenes: ring).
 RING_FIELDS = ("ring", "channel", "laser_id")
@@ -305,16 +306,58 @@ def detect_from_msgs(msgs: Sequence[Any], intensity_field: str | None = "intensi
     return detect_sensor(clouds, rings if all(r is not None for r in rings) else None, CloudLayout.from_msg(msgs[0]))
 
 
-def check_model_fits(model_sensor: SensorConfig, detected: SensorConfig) -> str | None:
+#: Slack (degrees) of the field-of-view edges of a model's trained envelope.
+ENVELOPE_TOL_DEG = 1.0
+#: What a refusal tells the user to do.
+REFUSAL_ADVICE = "train a model for it (mptf train, models/README.md) and set model_path, or use descriptor scan_context"
+
+
+def trained_envelope(trained: Sequence[dict[str, Any]]) -> tuple[tuple[int, int], tuple[float, float], tuple[float, float]]:
+    """``((fewest, most beams), (lowest, highest fov_up), (lowest, highest fov_down))`` of a model
+    file's ``trained_sensors`` records (:func:`~mptf_ros.sensors.sensor_config.beam_geometry`)."""
+    if not trained:
+        raise ValueError("an empty list of trained sensors has no envelope")
+    beams = [int(t["beams"]) for t in trained]
+    up = [float(t["fov_up"]) for t in trained]
+    down = [float(t["fov_down"]) for t in trained]
+    return (min(beams), max(beams)), (min(up), max(up)), (min(down), max(down))
+
+
+def check_model_fits(model_sensor: SensorConfig, detected: SensorConfig,
+                     trained: Sequence[dict[str, Any]] | None = None, model_name: str | None = None) -> str | None:
     """None when a model made for ``model_sensor`` may run on clouds of ``detected``; else the
-    one-line refusal. Fits: the same rows, and each edge of the field of view within two of
-    the model's rows (at least 1 deg) of the detected sensor's, so every beam lands within
-    about two rows of where the model saw it in training (the nuScenes model on an HDL-32E, a
-    KITTI model on an HDL-64E driver's clouds)."""
-    tol = max(1.0, 2.0 * (model_sensor.fov_up - model_sensor.fov_down) / model_sensor.height)
-    up, down = detected.fov_up - model_sensor.fov_up, detected.fov_down - model_sensor.fov_down
-    if detected.height == model_sensor.height and abs(up) <= tol and abs(down) <= tol:
+    one-line refusal (naming the sensor, the model ``model_name`` and what to do).
+
+    ``trained``: the model file's ``trained_sensors`` (every sensor of its training data). The
+    views are projected into the model's own grid whatever the LiDAR, so the clouds fit when
+    their sensor lies within the envelope of those: its beams between the fewest and the most
+    trained, and each edge of its field of view within the range of the trained edges,
+    :data:`ENVELOPE_TOL_DEG` of slack; a datasheet LiDAR inside it is served without training.
+
+    Without ``trained`` (files of one geometry): the same rows, and each edge of the field of
+    view within two of the model's rows (at least 1 deg) of the detected sensor's, so every beam
+    lands within about two rows of where the model saw it in training (the nuScenes model on an
+    HDL-32E, a KITTI model on an HDL-64E driver's clouds)."""
+    name = model_name or model_sensor.name
+    cloud = f"{detected.name} ({detected.height} beams, {detected.fov_up:+g}..{detected.fov_down:+g} deg)"
+    if trained:
+        (b0, b1), (u0, u1), (d0, d1) = trained_envelope(trained)
+        tol = ENVELOPE_TOL_DEG
+        if (b0 <= detected.height <= b1 and u0 - tol <= detected.fov_up <= u1 + tol
+                and d0 - tol <= detected.fov_down <= d1 + tol):
+            return None
+        return (f"model {name} was trained for {b0}-{b1} beams with the top of the field of view at {u0:+g}..{u1:+g} "
+                f"deg and the bottom at {d0:+g}..{d1:+g} deg ({len(trained)} sensors); the clouds' sensor {cloud} lies "
+                f"outside: {REFUSAL_ADVICE}")
+    if geometry_fits(model_sensor, detected):
         return None
-    return (f"the model was made for {model_sensor.name} ({model_sensor.height} rows, {model_sensor.fov_up:+g}.."
-            f"{model_sensor.fov_down:+g} deg) and does not fit the clouds' sensor {detected.name} ({detected.height} rows, "
-            f"{detected.fov_up:+g}..{detected.fov_down:+g} deg): use a model for {detected.name} or set sensor explicitly")
+    return (f"model {name} was made for {model_sensor.name} ({model_sensor.height} rows, {model_sensor.fov_up:+g}.."
+            f"{model_sensor.fov_down:+g} deg) and does not fit the clouds' sensor {cloud}: {REFUSAL_ADVICE}")
+
+
+def geometry_fits(expected: SensorConfig, found: SensorConfig) -> bool:
+    """Whether clouds of ``found`` have the geometry of ``expected``: the same rows, and each
+    edge of the field of view within two of ``expected``'s rows (at least 1 deg)."""
+    tol = max(1.0, 2.0 * (expected.fov_up - expected.fov_down) / expected.height)
+    up, down = found.fov_up - expected.fov_up, found.fov_down - expected.fov_down
+    return found.height == expected.height and abs(up) <= tol and abs(down) <= tol

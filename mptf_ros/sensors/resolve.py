@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from mptf_ros.sensors.detect import check_model_fits, detect_from_msgs
+from mptf_ros.sensors.detect import detect_from_msgs, geometry_fits
 from mptf_ros.sensors.sensor_config import SensorConfig
 
 __all__ = ["SensorError", "resolve_sensor"]
@@ -43,7 +43,10 @@ def resolve_sensor(config: Any, msgs: Sequence[Any]) -> tuple[Any, str]:
             return config.replace(sensor="nuscenes"), f"{note}; Scan Context with the nuscenes preset's ranges"
         raise SensorError(f"sensor: auto: {note}")
     if found is not None and config.descriptor == "mptf":
-        misfit = check_model_fits(SensorConfig.preset(config.sensor), found.sensor)
-        if misfit:
-            raise SensorError(f"the clouds do not fit sensor {config.sensor} ({found.reason}): {misfit}")
+        want = SensorConfig.preset(config.sensor)
+        if not geometry_fits(want, found.sensor):
+            got = found.sensor
+            raise SensorError(f"the clouds do not fit sensor {config.sensor} ({want.height} rows, {want.fov_up:+g}.."
+                              f"{want.fov_down:+g} deg): {found.reason} ({got.height} rows, {got.fov_up:+g}.."
+                              f"{got.fov_down:+g} deg); set sensor to {found.preset} or auto")
     return config, note

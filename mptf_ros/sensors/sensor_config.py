@@ -3,11 +3,11 @@ range limits) and its presets, for the datasets and for the LiDARs robots carry.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-__all__ = ["SensorConfig", "SENSOR_PRESETS", "read_sensor_yaml"]
+__all__ = ["SensorConfig", "SENSOR_PRESETS", "read_sensor_yaml", "projection_sensor", "beam_geometry"]
 
 
 @dataclass(frozen=True)
@@ -161,6 +161,23 @@ class SensorConfig:
             raise ValueError(f"unknown SensorConfig fields: {sorted(unknown)}")
         return cls(**data)
 
+
+def projection_sensor(model: SensorConfig, cloud: SensorConfig | None) -> SensorConfig:
+    """The geometry a network's views of a cloud are projected with: the model's own grid (rows,
+    columns, field of view, ranges: every LiDAR is seen through the grid the network was
+    trained on) and the units of the cloud's sensor's intensity (``intensity_max``: KITTI's
+    files 0..1, the drivers 0..255). ``cloud`` None: the model's geometry as it is. The one home
+    of that rule, for the numpy and torch views, the training caches and the evaluation."""
+    if cloud is None or cloud.intensity_max == model.intensity_max:
+        return model
+    return replace(model, intensity_max=cloud.intensity_max)
+
+
+def beam_geometry(sensor: SensorConfig) -> dict[str, Any]:
+    """What a model file records of each sensor it was trained on (``trained_sensors``): the
+    preset's name, its beams (rows) and the edges of its field of view in degrees."""
+    return {"name": sensor.name, "beams": int(sensor.height), "fov_up": float(sensor.fov_up),
+            "fov_down": float(sensor.fov_down)}
 
 
 #: Every sensor preset, the dataset presets first (each is ``SensorConfig.<name>()`` and

@@ -1,10 +1,13 @@
 """On-disk input caches: the range image and BEV of every frame, computed once per dataset.
 
 A cache is a folder with ``riv.npy`` (F, 2, H, W) and ``bev.npy`` (F, 4, H, W), float16, opened
-as numpy memmaps, plus ``poses.npy``, ``stamps.npy`` and ``meta.json`` (sensor, BEV kind, frame
-count, source). An epoch reads these arrays instead of redoing projections. The folder name
-holds a hash of everything that defines the inputs, so a changed sensor or BEV kind builds a
-new cache instead of reading a stale one.
+as numpy memmaps, plus ``poses.npy``, ``stamps.npy`` and ``meta.json`` (the projection grid as
+``sensor``, the sequence's own sensor as ``input_sensor``, BEV kind, frame count, source). An
+epoch reads these arrays instead of redoing projections. ``grid``: the model's geometry, into
+which every sequence is projected whatever its LiDAR (the intensity units stay the
+sequence's: :func:`~mptf_ros.sensors.sensor_config.projection_sensor`); None projects a sequence
+with its own sensor. The folder name holds a hash of everything that defines the inputs, so
+a changed sensor, grid or BEV kind builds a new cache instead of reading a stale one.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import numpy as np
 
 from mptf_ros.datasets.base import Sequence
 from mptf_ros.descriptors.projection import input_views
-from mptf_ros.sensors.sensor_config import SensorConfig
+from mptf_ros.sensors.sensor_config import SensorConfig, projection_sensor
 
 __all__ = ["InputCache", "CacheError", "CACHE_VERSION", "BEV_KINDS"]
 
@@ -31,18 +34,24 @@ class CacheError(RuntimeError):
     """A cache folder is missing, incomplete or does not match what was asked for."""
 
 
-def _key(seq: Sequence, bev: str) -> str:
-    blob = json.dumps(
-        {
-            "v": CACHE_VERSION,
-            "name": seq.name,
-            "source": seq.meta.get("folder", seq.meta.get("root", "")),
-            "frames": len(seq),
-            "sensor": seq.sensor.to_dict(),
-            "bev": bev,
-        },
-        sort_keys=True,
-    )
+def _grid(seq: Sequence, grid: SensorConfig | None) -> SensorConfig:
+    """The projection sensor of ``seq``'s frames: ``grid`` with the sequence's intensity units."""
+    return seq.sensor if grid is None else projection_sensor(grid, seq.sensor)
+
+
+def _key(seq: Sequence, bev: str, grid: SensorConfig | None = None) -> str:
+    proj = _grid(seq, grid)
+    fields = {
+        "v": CACHE_VERSION,
+        "name": seq.name,
+        "source": seq.meta.get("folder", seq.meta.get("root", "")),
+        "frames": len(seq),
+        "sensor": proj.to_dict(),
+        "bev": bev,
+    }
+    if proj != seq.sensor:  # projected into another grid (a sequence in its own keeps its old key)
+        fields["input_sensor"] = seq.sensor.to_dict()
+    blob = json.dumps(fields, sort_keys=True)
     return hashlib.sha1(blob.encode()).hexdigest()[:10]
 
 
@@ -59,7 +68,10 @@ class InputCache:
             raise CacheError(f"{folder}: cache build did not finish; delete it and rebuild")
         self.folder = folder
         self.name: str = self.meta["name"]
+        #: the grid the views were projected into
         self.sensor = SensorConfig.from_dict(self.meta["sensor"])
+        #: the sequence's own sensor (the LiDAR that made the scans)
+        self.input_sensor = SensorConfig.from_dict(self.meta.get("input_sensor", self.meta["sensor"]))
         self.bev_kind: str = self.meta["bev"]
         self.riv = np.load(folder / "riv.npy", mmap_mode="r")
         self.bev = np.load(folder / "bev.npy", mmap_mode="r")
@@ -94,13 +106,14 @@ class InputCache:
         bev: str = "ndt",
         world: str | None = None,
         progress: bool = True,
+        grid: SensorConfig | None = None,
     ) -> InputCache:
-        """Project every frame of ``seq`` into ``folder`` and open the result."""
+        """Project every frame of ``seq`` into ``folder`` (into ``grid`` when given) and open the result."""
         if bev not in BEV_KINDS:
             raise ValueError(f"unknown BEV kind {bev!r}; choose one of {sorted(BEV_KINDS)}")
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
-        s = seq.sensor
+        s = _grid(seq, grid)
         n = len(seq)
         riv = np.lib.format.open_memmap(folder / "riv.npy", mode="w+", dtype=np.float16, shape=(n, 2, s.height, s.width))
         bevs = np.lib.format.open_memmap(folder / "bev.npy", mode="w+", dtype=np.float16, shape=(n, 4, s.height, s.width))
@@ -124,6 +137,7 @@ class InputCache:
             "name": seq.name,
             "world": world or seq.meta.get("world") or seq.meta.get("root") or seq.name,
             "sensor": s.to_dict(),
+            "input_sensor": seq.sensor.to_dict(),
             "bev": bev,
             "frames": n,
             "source": seq.meta.get("folder", seq.meta.get("root", "")),
@@ -141,13 +155,15 @@ class InputCache:
         world: str | None = None,
         progress: bool = True,
         wait_s: float = 0.0,
+        grid: SensorConfig | None = None,
     ) -> InputCache:
-        """The cache of ``seq`` under ``cache_root``, built on first use. ``wait_s`` > 0 waits
-        up to that long for another process (rank 0 of a DDP run) to build it instead."""
+        """The cache of ``seq`` under ``cache_root`` (projected into ``grid`` when given), built
+        on first use. ``wait_s`` > 0 waits up to that long for another process (rank 0 of a DDP
+        run) to build it instead."""
         import time
 
         safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", seq.name).strip("_") or "seq"
-        folder = Path(cache_root) / f"{safe}-{_key(seq, bev)}"
+        folder = Path(cache_root) / f"{safe}-{_key(seq, bev, grid)}"
         deadline = time.monotonic() + wait_s
         while True:
             try:
@@ -158,4 +174,4 @@ class InputCache:
                 time.sleep(2.0)
         if wait_s > 0:
             raise CacheError(f"{folder}: not built by another process within {wait_s:.0f} s")
-        return cls.build(seq, folder, bev=bev, world=world, progress=progress)
+        return cls.build(seq, folder, bev=bev, world=world, progress=progress, grid=grid)

@@ -20,12 +20,12 @@ from typing import Any
 
 import numpy as np
 
-from mptf_ros.sensors.sensor_config import SensorConfig
+from mptf_ros.sensors.sensor_config import SensorConfig, beam_geometry
 from mptf_ros.training.cache import InputCache
 from mptf_ros.training.losses import TripletStats, triplet_margin_loss
 from mptf_ros.training.mining import Batch, FramePool, MiningConfig
 
-__all__ = ["TrainConfig", "Trainer", "build_pool", "TrainingError"]
+__all__ = ["TrainConfig", "Trainer", "build_pool", "TrainingError", "trained_sensors"]
 
 
 class TrainingError(RuntimeError):
@@ -65,13 +65,31 @@ class TrainConfig:
             raise ValueError(f"margin must be positive, got {self.margin}")
 
 
+def _grid_key(s: SensorConfig) -> tuple[Any, ...]:
+    """A projection grid without the intensity units (which stay each LiDAR's own)."""
+    return (s.height, s.width, s.fov_up, s.fov_down, s.max_range, s.min_range)
+
+
+def trained_sensors(caches: list[InputCache]) -> list[dict[str, Any]]:
+    """The ``beam_geometry`` of every distinct sensor of the training caches, in order (what a
+    model file records as ``trained_sensors``)."""
+    out: list[dict[str, Any]] = []
+    for c in caches:
+        rec = beam_geometry(c.input_sensor)
+        if rec not in out:
+            out.append(rec)
+    return out
+
+
 def build_pool(caches: list[InputCache], mining: MiningConfig, positive_lists: list[np.ndarray] | None = None) -> FramePool:
     """One :class:`FramePool` over several caches; caches of the same ``world`` share a frame."""
     if not caches:
         raise TrainingError("no training data: give at least one cache")
-    sensors = {c.sensor for c in caches}
-    if len(sensors) > 1:
-        raise TrainingError(f"training caches use different sensors: {sorted(s.name for s in sensors)}")
+    grids = {_grid_key(c.sensor) for c in caches}
+    if len(grids) > 1:
+        names = sorted({f"{c.sensor.name} {c.sensor.height}x{c.sensor.width}" for c in caches})
+        raise TrainingError(f"training caches are projected into different grids: {names} (project every sequence "
+                            "into the model's geometry: InputCache grid=)")
     world_ids: dict[str, int] = {}
     pos, worlds, seqs, stamps = [], [], [], []
     for k, c in enumerate(caches):
@@ -188,6 +206,8 @@ class Trainer:
         self.step = 0  # optimiser steps taken
         self.best: float = -math.inf
         self.history: list[dict[str, float]] = []
+        #: the sensors a resumed checkpoint was trained on before (beam_geometry records)
+        self.earlier_sensors: list[dict[str, Any]] = []
         self._writer = None
         self._tensorboard = tensorboard and self.dist.main
         self._stop = False
@@ -266,7 +286,14 @@ class Trainer:
             "train_config": json.dumps(asdict(self.cfg)),
             "mining_config": json.dumps(asdict(self.mining)),
             "history": json.dumps(self.history),
+            "trained_sensors": json.dumps(self.trained_sensors()),
         }
+
+    def trained_sensors(self) -> list[dict[str, Any]]:
+        """Every sensor the weights were trained on: those of the caches, and before a resume
+        those the checkpoint recorded (``beam_geometry`` records)."""
+        out = list(self.earlier_sensors)
+        return out + [r for r in trained_sensors(self.caches) if r not in out]
 
     def save(self, path: Path) -> Path:
         """Checkpoint with everything ``resume`` needs (weights, optimiser, schedule, RNGs)."""
@@ -302,6 +329,7 @@ class Trainer:
         if "torch_rng" in extra:
             torch.set_rng_state(extra["torch_rng"])
         self.history = json.loads(extra.get("history", "[]"))
+        self.earlier_sensors = json.loads(extra.get("trained_sensors", "[]"))  # the data before a resume
         if not keep_schedule:
             self.scheduler.step_size = self.cfg.lr_step_epochs
             self.scheduler.gamma = self.cfg.lr_gamma
