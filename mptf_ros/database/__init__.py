@@ -11,7 +11,7 @@ per module:
 * ``lock.py``: one writer per map (an advisory lock beside the file).
 """
 
-from mptf_ros.database.descriptor_database import DescriptorDatabase, Match, open_database
+from mptf_ros.database.descriptor_database import DescriptorDatabase, Match, open_database, sensor_note
 from mptf_ros.database.fileformat import FORMAT_VERSION, DatabaseError, read_header, remove_stale_saves, sha256_file
 from mptf_ros.database.indexes import INDEX_TYPES
 from mptf_ros.database.lock import MapLock, MapLockError
@@ -28,4 +28,5 @@ __all__ = [
     "MapLock",
     "MapLockError",
     "remove_stale_saves",
+    "sensor_note",
 ]
