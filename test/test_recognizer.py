@@ -321,8 +321,8 @@ def test_a_loaded_map_follows_the_config(drive, tmp_path: Path) -> None:  # noqa
 
 
 def test_localised_the_candidates_near_the_last_pose_go_first_and_few(drive, tmp_path: Path) -> None:  # noqa: ANN001
-    """While localised, the matches within TRACK_RADIUS_M of the last verified pose's map
-    keyframe are checked first and at most tracked_candidates in all; lost, every one."""
+    """While localised, every match within TRACK_RADIUS_M of the last verified pose's map
+    keyframe is checked first, farther ones only to fill up to tracked_candidates; lost, every one."""
     from mptf_ros.recognizer import TRACK_KEYFRAMES, TRACK_RADIUS_M
 
     clouds, poses = drive
@@ -337,7 +337,7 @@ def test_localised_the_candidates_near_the_last_pose_go_first_and_few(drive, tmp
                            distance_threshold=1.0, verification={"max_candidates": 8, "tracked_candidates": 2})
     loc = PlaceRecognizer.from_config(cfg)
     try:
-        fix, tracked, widest = None, 0, 0
+        fix, tracked, widest, trimmed = None, 0, 0, 0
         for i in range(lap, len(clouds)):
             shifted = Cloud(clouds[i].xyz, clouds[i].intensity, stamp_ns=clouds[i - lap].stamp_ns)
             kf = loc.describe(shifted, None)
@@ -346,15 +346,18 @@ def test_localised_the_candidates_near_the_last_pose_go_first_and_few(drive, tmp
             out = loc.verify(kf)
             if fix is not None and kf.id - fix[0] <= TRACK_KEYFRAMES:
                 tracked += 1
-                assert len(kf.matches) <= 2 and all(m in raw for m in kf.matches)
-                near = [np.hypot(*(loc.database.pose(int(m.keyframe_id))[:2, 3] - fix[1])) <= TRACK_RADIUS_M
-                        for m, _, _ in kf.matches]
-                assert near == sorted(near, reverse=True), near  # the near ones first
+                def is_near(m) -> bool:  # noqa: ANN001
+                    return bool(np.hypot(*(loc.database.pose(int(m[0].keyframe_id))[:2, 3] - fix[1])) <= TRACK_RADIUS_M)
+
+                near = [m for m in raw if is_near(m)]
+                far = [m for m in raw if not is_near(m)]
+                assert kf.matches == near + far[:max(0, 2 - len(near))]
+                trimmed += len(kf.matches) < len(raw)
             else:
                 assert kf.matches == raw  # lost: every match
             if out and math.isfinite(out[0].x):
                 fix = (kf.id, loc.database.pose(int(out[0].match_id))[:2, 3])
         assert tracked >= lap // 2, "hardly ever localised"
-        assert widest > 2, "too few matches for the budget to matter"
+        assert widest > 2 and trimmed, "too few matches for the budget to matter"
     finally:
         loc.close()
