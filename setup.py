@@ -15,7 +15,7 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", glob("config/*.yaml") + glob("config/*.xml")),
         (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
-        (f"share/{PACKAGE}/models", glob("models/*.pt") + glob("models/*.md")),
+        (f"share/{PACKAGE}/models", glob("models/*.pt") + glob("models/*.validated.json") + glob("models/*.md")),
     ],
     install_requires=["setuptools"],
     zip_safe=True,

@@ -215,6 +215,12 @@ def _real_frame(source: str) -> tuple[Cloud, np.ndarray | None, CloudLayout | No
     return load_scan(real_scan_path(source), source), None, None
 
 
+#: Which shipped file serves a preset today (the rest: mptf_synthetic.pt, through the presets
+#: its validated sidecar lists); None: refused, the field of view outside both files' envelopes.
+SHIPPED_FILE_FOR = {"kitti": "mptf_synthetic_kitti.pt", "hdl64e": "mptf_synthetic_kitti.pt", "nclt": None,
+                    "os2_32": None, "os2_64": None, "os2_128": None}
+
+
 @pytest.mark.parametrize(("source", "preset"), REAL_FRAMES)
 def test_auto_serves_every_real_scan_with_the_shipped_model(source: str, preset: str, universal_models: Path,
                                                              universal_descriptor, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -222,14 +228,19 @@ def test_auto_serves_every_real_scan_with_the_shipped_model(source: str, preset:
     model chosen for it and describing it (the tiny universal stand-in; the real shipped file
     too when it records its trained sensors)."""
     from mptf_ros.model import shipped as shipped_module
-    from mptf_ros.model.export import read_trained_sensors
+    from mptf_ros.model.export import ModelFileError
 
     cloud, rings, layout = _real_frame(source)
     det = detect_sensor(cloud, rings, layout)
     assert det.preset == preset, det
-    real = shipped_module.shipped_models()
-    if real and read_trained_sensors(real[0]) is not None:
-        assert shipped_module.shipped_model_for(det.sensor) == real[0]
+    real = {p.name: p for p in shipped_module.shipped_models()}
+    if set(real) == {"mptf_synthetic.pt", "mptf_synthetic_kitti.pt"}:  # the shipped files as they are today
+        wanted = SHIPPED_FILE_FOR.get(preset, "mptf_synthetic.pt")
+        if wanted is None:
+            with pytest.raises(ModelFileError, match="no shipped model fits"):
+                shipped_module.shipped_model_for(det.sensor)
+        else:
+            assert shipped_module.shipped_model_for(det.sensor) == real[wanted]
     monkeypatch.setattr(shipped_module, "_model_folders", lambda: [universal_models])
     assert shipped_module.shipped_model_for(det.sensor) == universal_models / "mptf_synthetic.pt"
     _served(universal_descriptor, det, cloud)

@@ -109,3 +109,51 @@ def test_each_shipped_file_serves_its_preset() -> None:
         model = load_model(path, sensor=SensorConfig.preset(preset))
         assert model.config.rows == rows and model.config.whitening and model.file_dtype == "float16"
         assert shipped_model_for(SensorConfig.preset(preset)) == path
+
+
+def test_a_validated_sidecar_serves_its_presets_for_that_file_only(tiny_models: Path, tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    """A file of one geometry serves the envelope of the presets its ``.validated.json`` lists,
+    while the file has the sha256 the sidecar names; a broken sidecar is one line."""
+    import hashlib
+    import json
+    import shutil
+
+    from mptf_ros.model.export import VALIDATED_SUFFIX, ModelFileError
+    from mptf_ros.model.shipped import shipped_model_for
+
+    folder = tmp_path / "models"
+    folder.mkdir()
+    model = folder / "mptf_synthetic.pt"
+    shutil.copy(tiny_models / "mptf_synthetic.pt", model)
+    monkeypatch.setattr(shipped_module, "_model_folders", lambda: [folder])
+    vlp16 = SensorConfig.preset("vlp16")
+    with pytest.raises(ModelFileError, match="does not fit"):
+        shipped_model_for(vlp16)
+    side = folder / ("mptf_synthetic.pt" + VALIDATED_SUFFIX)
+    sha = hashlib.sha256(model.read_bytes()).hexdigest()
+    side.write_text(json.dumps({"model_sha256": sha, "sensors": ["nuscenes", "vlp16", "os1_64"]}))
+    assert shipped_model_for(vlp16) == model
+    assert load_model(model).trained_sensors is not None  # the descriptor projects into the model's grid
+    with pytest.raises(ModelFileError, match="trained for 16-64 beams"):
+        shipped_model_for(SensorConfig.preset("os2_64"))  # outside the envelope: refused
+    shutil.copy(tiny_models / "mptf_synthetic_kitti.pt", model)  # another file in its place
+    with pytest.raises(ModelFileError):
+        shipped_model_for(vlp16)
+    side.write_text("{not json")
+    with pytest.raises(ModelFileError, match="not a list of validated sensors"):
+        shipped_model_for(SensorConfig.preset("nuscenes"))
+
+
+def test_the_shipped_sidecar_names_the_shipped_file() -> None:
+    """Replacing the shipped file without validating it again would silently narrow what it serves."""
+    import hashlib
+    import json
+
+    from mptf_ros.model.export import VALIDATED_SUFFIX
+
+    model = Path(__file__).resolve().parents[1] / "models" / "mptf_synthetic.pt"
+    side = model.with_name(model.name + VALIDATED_SUFFIX)
+    if not model.is_file():
+        pytest.skip("the shipped model is not in this checkout")
+    assert json.loads(side.read_text())["model_sha256"] == hashlib.sha256(model.read_bytes()).hexdigest()

@@ -39,6 +39,8 @@ __all__ = [
     "load_model",
     "read_model_sensor",
     "read_trained_sensors",
+    "read_validated_sensors",
+    "VALIDATED_SUFFIX",
     "checkpoint_trained_sensors",
     "save_checkpoint",
     "load_checkpoint",
@@ -260,9 +262,34 @@ def read_model_sensor(path: str | Path) -> SensorConfig:
         raise ModelFileError(f"{path} is not a readable MPTF model file: {err!r}") from err
 
 
-def _meta_trained(path: Path, meta: dict[str, Any]) -> list[dict[str, Any]] | None:
-    if meta.get("trained_sensors") is None:
+#: The sidecar of a model file trained on one geometry that lists the presets it was validated
+#: on beside it (``<model>.validated.json``: ``{"model_sha256": ..., "sensors": [preset names]}``):
+#: it serves their envelope as a file with ``trained_sensors`` does, and only while the file
+#: has that sha256 (a file trained again in its place does not inherit it).
+VALIDATED_SUFFIX = ".validated.json"
+
+
+def read_validated_sensors(path: str | Path, sha256: str | None = None) -> list[dict[str, Any]] | None:
+    """The presets the sidecar of model file ``path`` lists (``beam_geometry`` records); None
+    without a sidecar or when it names another file's sha256."""
+    path = Path(path)
+    side = path.with_name(path.name + VALIDATED_SUFFIX)
+    if not side.is_file():
         return None
+    try:
+        data = json.loads(side.read_text())
+        wanted, names = str(data["model_sha256"]), [str(n) for n in data["sensors"]]
+        records = _trained_records([SensorConfig.preset(n) for n in names])
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ModelFileError(f"{side} is not a list of validated sensors: {err}") from err
+    if sha256 is None:
+        sha256 = hashlib.sha256(path.read_bytes()).hexdigest()
+    return records if sha256 == wanted else None
+
+
+def _meta_trained(path: Path, meta: dict[str, Any], sha256: str | None = None) -> list[dict[str, Any]] | None:
+    if meta.get("trained_sensors") is None:
+        return read_validated_sensors(path, sha256)
     try:
         return _trained_records(meta["trained_sensors"])
     except (KeyError, TypeError, ValueError) as err:
@@ -270,8 +297,9 @@ def _meta_trained(path: Path, meta: dict[str, Any]) -> list[dict[str, Any]] | No
 
 
 def read_trained_sensors(path: str | Path) -> list[dict[str, Any]] | None:
-    """The ``trained_sensors`` of a model file (``beam_geometry`` records), without torch; None
-    for a file that records none (it serves its own geometry only)."""
+    """The ``trained_sensors`` of a model file (``beam_geometry`` records), without torch, or
+    those its :data:`VALIDATED_SUFFIX` sidecar lists; None for a file with neither (it serves
+    its own geometry only)."""
     path = Path(path)
     return _meta_trained(path, _read_meta(path))
 
@@ -319,7 +347,7 @@ def load_model(
             raise ValueError(f"file version {meta.get('version')} is newer than this code ({VERSION})")
         config = ModelConfig.from_dict(meta["model_config"])
         stored = SensorConfig.from_dict(meta["sensor"])
-        trained = _meta_trained(path, meta)
+        trained = _meta_trained(path, meta, sha256)
     except (ValueError, KeyError, TypeError) as err:
         raise ModelFileError(f"{path} has broken MPTF metadata: {err}") from err
     if sensor is not None:
