@@ -436,3 +436,23 @@ def test_a_map_of_one_sensor_localises_another_with_the_same_model(universal_mod
                        trained_sensors=[SensorConfig.hdl32e(), SensorConfig.os1_64()])
     with pytest.raises(DatabaseError, match="made by another model"):
         PlaceRecognizer.from_config(loc_cfg.replace(model_path=str(other)))
+
+
+def test_a_scan_context_map_of_another_sensor_is_said_in_one_line(drive, tmp_path: Path) -> None:  # noqa: ANN001
+    """A Scan Context map made with --sensor kitti and loaded for nuScenes clouds used to be
+    accepted without a word: now one line names both sensors (the same sensor: nothing)."""
+    clouds, _ = drive
+    path = tmp_path / "map.mptfdb"
+    rec = sc_recognizer(sensor="kitti")
+    for cloud in clouds[:20]:
+        rec.process(cloud)
+    rec.save_database(path)
+    said: list[str] = []
+    cfg = RecognizerConfig(descriptor="scan_context", sensor="nuscenes", mode="localization", database_path=str(path),
+                           exclude_recent_s=20.0, exclude_recent_frames=10, verification={"icp": False})
+    PlaceRecognizer.from_config(cfg, log=said.append)
+    assert said == [f"{path}: the map was made with sensor kitti, these clouds come from nuscenes: scan_context "
+                    "describes both, so the map serves them"]
+    same: list[str] = []
+    PlaceRecognizer.from_config(cfg.replace(sensor="kitti"), log=same.append)
+    assert same == []

@@ -460,8 +460,9 @@ def sensor_note(db: DescriptorDatabase, sensor: str | None, path: Any = None) ->
     if not sensor or not db.sensor or db.sensor == sensor:
         return None
     where = f"{path}: " if path else ""
+    same = "the same model" if db.descriptor_name == "mptf" else f"{db.descriptor_name}"
     return (f"{where}the map was made with sensor {db.sensor}, these clouds come from {sensor}: "
-            "the same model describes both, so the map serves them")
+            f"{same} describes both, so the map serves them")
 
 
 def open_database(cfg: Any, descriptor: Any, log: Any = None) -> DescriptorDatabase:
