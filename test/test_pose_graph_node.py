@@ -160,7 +160,17 @@ def test_pose_graph_node_optimises_a_drifting_drive(ros_env: dict[str, str], tmp
         assert ate * 5.0 <= ate_odometry, (ate, ate_odometry)
         # Markers: one line per loop; the wrong candidates are those the consistency gate kept out
         # (/diagnostics: inconsistent) and those the graph overruled (red).
-        spin_until(node, lambda: bool(markers) and bool(diagnostics), 10, "loop markers and diagnostics")
+        # Settled: the newest diagnostics have counted every candidate sent and the newest
+        # markers draw every loop they count (under load either may lag the path).
+        total = sum(len(v) for v in by_query.values())
+
+        def settled() -> bool:
+            if not markers or not diagnostics:
+                return False
+            now = {kv.key: int(float(kv.value)) for kv in diagnostics[-1].status[0].values}
+            return now["candidates"] == total and len(markers[-1].markers[0].colors) // 2 == now["loops"]
+
+        spin_until(node, settled, 20, "loop markers and diagnostics of every candidate")
         lines = markers[-1].markers[0]
         colors = [(round(c.r), round(c.g)) for c in lines.colors[::2]]
         assert len(lines.points) == 2 * len(colors) and len(colors) > 10
