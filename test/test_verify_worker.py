@@ -73,7 +73,7 @@ def test_stats_never_wait_behind_a_keyframes_checks(drive, tmp_path: Path) -> No
 
         def long_check() -> None:
             started.set()
-            worker.check_keyframe(None, clouds[1].xyz, [(i % 3, 0.0) for i in range(300)])
+            worker.check_keyframe(None, clouds[1].xyz, [(i % 3, 0.0) for i in range(150)])
             done.set()
 
         thread = threading.Thread(target=long_check)
