@@ -5,11 +5,13 @@ test runs the suite in its own network namespace)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
 import subprocess
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -27,13 +29,25 @@ def drive():  # noqa: ANN201
     return drive_clouds(laps=2, side=30.0)
 
 
-def start_in_own_group(env: dict[str, str], wrap: list[str] | None = None, **params: object) -> subprocess.Popen:
-    """The node as a terminal starts it: in a process group of its own (with its worker)."""
+@contextlib.contextmanager
+def node_in_own_group(env: dict[str, str], wrap: list[str] | None = None,
+                      **params: object) -> Iterator[tuple[subprocess.Popen, Peer]]:
+    """The node as a terminal starts it: in a process group of its own (with its worker), and
+    a peer that has seen it subscribe. Whatever the test leaves running is killed on the way out."""
     args = [str(EXE), "--ros-args"]
     for k, v in params.items():
         args += ["-p", f"{k}:={('true' if v else 'false') if isinstance(v, bool) else v}"]
-    return subprocess.Popen((wrap or []) + args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    proc = subprocess.Popen((wrap or []) + args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             cwd=REPO, start_new_session=True)
+    peer = Peer()
+    try:
+        wait_for(lambda: peer.clouds.get_subscription_count() > 0 and peer.diag_value("clouds") == 0, 60, "the node", proc)
+        yield proc, peer
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+        peer.close()
 
 
 def map_is_whole(path: Path) -> int:
@@ -72,10 +86,7 @@ def test_ctrl_c_storms_a_dead_worker_and_a_second_writer(ros_env: dict[str, str]
     path = tmp_path / "map.mptfdb"
     params = dict(descriptor="scan_context", database_path=str(path), save_every_n_keyframes=10,
                   exclude_recent_s=20.0, exclude_recent_frames=10, diagnostics_period_s=0.2)
-    proc = start_in_own_group(ros_env, **params)
-    peer = Peer()
-    try:
-        wait_for(lambda: peer.clouds.get_subscription_count() > 0 and peer.diag_value("clouds") == 0, 60, "the node", proc)
+    with node_in_own_group(ros_env, **params) as (proc, peer):
         done = feed(peer, clouds[:25], proc)
         os.kill(worker_pid(proc.pid), signal.SIGKILL)
         done = feed(peer, clouds[25:30], proc, done)
@@ -93,11 +104,6 @@ def test_ctrl_c_storms_a_dead_worker_and_a_second_writer(ros_env: dict[str, str]
             os.killpg(proc.pid, signal.SIGINT)
             time.sleep(0.1)
         out, _ = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
-        peer.close()
     assert proc.returncode == 0, out
     assert "saved 40 keyframes" in out, out
     assert map_is_whole(path) == 40
@@ -106,19 +112,11 @@ def test_ctrl_c_storms_a_dead_worker_and_a_second_writer(ros_env: dict[str, str]
 def test_systemd_stop_sigterm_to_the_group_saves_everything(ros_env: dict[str, str], tmp_path: Path, drive) -> None:  # noqa: ANN001
     clouds, _ = drive
     path = tmp_path / "map.mptfdb"
-    proc = start_in_own_group(ros_env, descriptor="scan_context", database_path=str(path), save_every_n_keyframes=0,
-                              diagnostics_period_s=0.2, descriptr="mptf")
-    peer = Peer()
-    try:
-        wait_for(lambda: peer.clouds.get_subscription_count() > 0 and peer.diag_value("clouds") == 0, 60, "the node", proc)
+    with node_in_own_group(ros_env, descriptor="scan_context", database_path=str(path), save_every_n_keyframes=0,
+                           diagnostics_period_s=0.2, descriptr="mptf") as (proc, peer):
         feed(peer, clouds[:12], proc)
         os.killpg(proc.pid, signal.SIGTERM)
         out, _ = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
-        peer.close()
     assert proc.returncode == 0 and "saved 12 keyframes" in out, out
     assert map_is_whole(path) == 12
     assert "ignoring unknown parameters descriptr" in out  # a misspelt parameter is named at start
@@ -137,11 +135,8 @@ def test_a_full_disk_keeps_the_last_whole_map(ros_env: dict[str, str], tmp_path:
     path = disk / "map.mptfdb"
     wrap = ["unshare", "-m", "sh", "-c", f'mount -t tmpfs -o size=1m tmpfs {disk} && exec "$0" "$@"']
     env = {**ros_env, "MPTF_CACHE_DIR": str(tmp_path / "cache")}
-    proc = start_in_own_group(env, wrap, descriptor="scan_context", database_path=str(path), save_every_n_keyframes=4,
-                              diagnostics_period_s=0.2)
-    peer = Peer()
-    try:
-        wait_for(lambda: peer.clouds.get_subscription_count() > 0 and peer.diag_value("clouds") == 0, 60, "the node", proc)
+    with node_in_own_group(env, wrap, descriptor="scan_context", database_path=str(path), save_every_n_keyframes=4,
+                           diagnostics_period_s=0.2) as (proc, peer):
         for n, cloud in enumerate(clouds, start=1):
             peer.publish(cloud)
             wait_handled(peer, n, proc)
@@ -156,11 +151,6 @@ def test_a_full_disk_keeps_the_last_whole_map(ros_env: dict[str, str], tmp_path:
         wait_for(lambda: peer.got["diag"][-1].status[0].level == DiagnosticStatus.WARN, 10, "WARN", proc)
         os.killpg(proc.pid, signal.SIGINT)
         out, _ = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
-        peer.close()
     assert proc.returncode == 1 and "failed" in out and "No space left" in out, out
     assert saved >= 1
 
