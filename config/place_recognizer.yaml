@@ -102,8 +102,8 @@
       prepared_cache_mb: 256.0
       # only the best this many candidates of a keyframe are registered (and can be published); localization stops at the first that passes
       # max_candidates: 2  (by mode: mapping 2, localization 10; uncomment to fix it for every mode)
-      # localization while localised (a verified pose in the last 10 keyframes): every candidate within 20 m of that pose's map keyframe is checked first, farther ones only to fill up to this many; lost, max_candidates
-      tracked_candidates: 2
+      # localization while localised (a verified pose in the last 10 keyframes): at most this many are checked, the map keyframe nearest the predicted pose first (added when the descriptor did not propose it), then the candidates within 20 m of it, nearest first, each from the predicted pose; lost, max_candidates
+      tracked_candidates: 3
       # keyframes waiting for verification at most (live node, replay --rate); beyond, the oldest waiting keyframe is handled by on_overflow
       queue_size: 10
       # drop: the oldest waiting keyframe's candidates are dropped | publish_unverified: published without a pose (NaN); counted either way

@@ -123,9 +123,10 @@ class VerificationConfig:
     max_candidates: int = _f(2, "only the best this many candidates of a keyframe are registered (and can be published); "
                              "localization stops at the first that passes", low=1, high=100,
                              mode_defaults={"localization": 10})
-    tracked_candidates: int = _f(2, "localization while localised (a verified pose in the last 10 keyframes): every "
-                                 "candidate within 20 m of that pose's map keyframe is checked first, farther ones only "
-                                 "to fill up to this many; lost, max_candidates", low=1, high=100)
+    tracked_candidates: int = _f(3, "localization while localised (a verified pose in the last 10 keyframes): at most "
+                                 "this many are checked, the map keyframe nearest the predicted pose first (added when "
+                                 "the descriptor did not propose it), then the candidates within 20 m of it, nearest "
+                                 "first, each from the predicted pose; lost, max_candidates", low=1, high=100)
     queue_size: int = _f(10, "keyframes waiting for verification at most (live node, replay --rate); beyond, the "
                          "oldest waiting keyframe is handled by on_overflow", low=1, high=100_000)
     on_overflow: str = _f("drop", "drop: the oldest waiting keyframe's candidates are dropped | publish_unverified: "

@@ -31,12 +31,13 @@ import numpy as np
 from mptf_ros.descriptors.base import Descriptor
 from mptf_ros.gate import DEGENERATE, SPARSE, CloudGate, GateResult
 from mptf_ros.loop_candidates import LoopCandidate
-from mptf_ros.poses import pose_from_xyzrpy, quat_from_matrix, relative_in_base
+from mptf_ros.poses import invert, pose_from_xyzrpy, quat_from_matrix, relative_in_base, yaw_matrix, yaw_of
 from mptf_ros.sensors.pointcloud import Cloud
 from mptf_ros.sensors.sensor_config import SensorConfig
 from mptf_ros.verification.verifier import VerificationError, VerificationResult
 
-__all__ = ["PlaceRecognizer", "RecognizerStats", "RecognizerError", "Keyframe", "KeyframePolicy"]
+__all__ = ["PlaceRecognizer", "RecognizerStats", "RecognizerError", "Keyframe", "KeyframePolicy", "LocalisationFix",
+           "predicted_lidar_pose"]
 
 NAN = math.nan
 #: In localization the descriptor's default threshold is widened by this much (mptf: 0.8 ->
@@ -44,9 +45,22 @@ NAN = math.nan
 #: (docs/node.md): every match is verified, and the first that passes gives the pose.
 LOCALIZATION_THRESHOLD_SCALE = 1.25
 #: Localization tracking (``_tracked_order``): keyframes a verified pose stays the prior, and
-#: the radius around its map keyframe whose matches are checked first.
+#: the radius around the predicted pose whose matches are checked first (from the prediction).
 TRACK_KEYFRAMES = 10
 TRACK_RADIUS_M = 20.0
+#: Localised, the map keyframe nearest the predicted pose within this radius is verified too.
+TRACK_NEAREST_M = 9.0
+
+
+@dataclass(frozen=True)
+class LocalisationFix:
+    """A verified localisation: the query keyframe, its stamp, its LiDAR pose in the map and
+    its odometry pose (None without odometry)."""
+
+    keyframe_id: int
+    stamp_s: float
+    lidar: np.ndarray
+    odom: np.ndarray | None
 
 
 class RecognizerError(ValueError):
@@ -69,6 +83,8 @@ class RecognizerStats:
     rejected_by_verification: int = 0
     rejected_degenerate_registration: int = 0
     unverified: int = 0
+    #: localization: matches added because they lay nearest the predicted pose
+    tracked_matches: int = 0
     last_ms: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
@@ -175,8 +191,8 @@ class PlaceRecognizer:
         self.distance_threshold = default if distance_threshold is None else float(distance_threshold)
         self.max_verified = int(max_verified)
         self.tracked_verified = int(tracked_verified)
-        #: localization: (query keyframe id, map x, y) of the last verified pose, None before one
-        self._last_fix: tuple[int, float, float] | None = None
+        #: localization: the last two verified poses, oldest first
+        self._fixes: list[LocalisationFix] = []
         self.keyframes = keyframes or KeyframePolicy()
         self.gate = gate or CloudGate(min_range=descriptor.sensor.min_range, max_range=descriptor.sensor.max_range)
         self.lidar_to_base = np.eye(4) if lidar_to_base is None else np.asarray(lidar_to_base, dtype=np.float64)
@@ -330,6 +346,8 @@ class PlaceRecognizer:
         limit = self.top_k if self.verifier is None else min(self.top_k, self.max_verified)
         accepted = [r for r in ranked if r[1] < self.distance_threshold][:limit]
         self.stats.rejected_by_threshold += min(len(ranked), limit) - len(accepted)
+        if self.mode == "localization" and self.verifier is not None:
+            accepted = self._with_tracked_match(accepted, vector, signature, stamp, pose)
         t3 = time.perf_counter()
         ms["query"] = (t3 - t2) * 1e3
         if self.mode == "mapping":
@@ -349,12 +367,14 @@ class PlaceRecognizer:
         out: list[LoopCandidate] = []
         results: list[Any] = [None] * len(keyframe.matches)
         if self.verifier is not None:
+            priors: dict[int, np.ndarray] = {}
             if self.mode == "localization":
-                keyframe.matches = self._tracked_order(keyframe)
+                keyframe.matches, priors = self._tracked_order(keyframe)
             pairs = [(int(match.keyframe_id), float(yaw)) for match, _, yaw in keyframe.matches]
             try:  # localisation needs one verified pose: the best match that passes
                 results = self.verifier.check_keyframe(keyframe.id if keyframe.inserted else None,
-                                                       keyframe.cloud.xyz, pairs, first_accepted=self.mode == "localization")
+                                                       keyframe.cloud.xyz, pairs, first_accepted=self.mode == "localization",
+                                                       priors=priors)
             except VerificationError as err:  # the verification worker is gone: nothing checked
                 self.verification_failure = str(err)
         for (match, distance, yaw), result in zip(keyframe.matches, results):
@@ -373,28 +393,51 @@ class PlaceRecognizer:
                     continue
             out.append(self._candidate(keyframe, match, distance, yaw, T, fitness))
             if T is not None and self.mode == "localization":
-                fix = self.database.pose(int(match.keyframe_id))
-                self._last_fix = None if fix is None else (keyframe.id, float(fix[0, 3]), float(fix[1, 3]))
+                at = self.database.pose(int(match.keyframe_id))
+                if at is not None:
+                    fix = LocalisationFix(keyframe.id, keyframe.stamp_s, np.asarray(at, dtype=np.float64) @ T, keyframe.pose)
+                    self._fixes = [*self._fixes[-1:], fix]
         keyframe.ms["verify"] = (time.perf_counter() - t0) * 1e3
         self._count(out)
         return out
 
-    def _tracked_order(self, keyframe: Keyframe) -> list[Any]:
-        """Localization: the matches to check, in order. While localised (a verified pose in
-        the last ``TRACK_KEYFRAMES`` keyframes) the robot is near that pose's map keyframe: every
-        match within ``TRACK_RADIUS_M`` of it first, farther ones only to fill up to
-        ``tracked_verified`` (each failed check costs a GICP; lost, all ``max_verified`` are
-        tried). On validation drives 5161/5162 this cut the worker's load at 10 Hz by a fifth to
-        a quarter, recall 0.973/0.920 against 0.959/0.916 without it."""
-        fix = self._last_fix
-        if fix is None or keyframe.id - fix[0] > TRACK_KEYFRAMES:
-            return keyframe.matches
-        near, far = [], []
+    def _with_tracked_match(self, accepted: list[Any], vector: np.ndarray, signature: np.ndarray, stamp: float,
+                            pose: np.ndarray | None) -> list[Any]:
+        """Localised, the map keyframe nearest the predicted pose (within ``TRACK_NEAREST_M``)
+        joins the matches to verify when the descriptor did not propose it, whatever its
+        descriptor distance: the robot is there unless the prediction is wrong, and GICP from
+        the prediction decides as for any match."""
+        predicted = predicted_lidar_pose(self._fixes, self._local_id, stamp, pose)
+        if predicted is None:
+            return accepted
+        found = self.database.match_near(vector, predicted[:2, 3], TRACK_NEAREST_M)
+        if found is None or any(int(m.keyframe_id) == found.keyframe_id for m, _, _ in accepted):
+            return accepted
+        tracked = self.descriptor.rerank(vector, signature, [found])
+        self.stats.tracked_matches += len(tracked)
+        return tracked + accepted
+
+    def _tracked_order(self, keyframe: Keyframe) -> tuple[list[Any], dict[int, np.ndarray]]:
+        """Localization: the matches to check, in order, and the predicted ``T_match_query`` of
+        each near one. While localised (a verified pose in the last ``TRACK_KEYFRAMES``
+        keyframes) the robot is near its predicted pose (:func:`predicted_lidar_pose`): every match
+        within ``TRACK_RADIUS_M`` of it first, nearest first, each with the prediction as its
+        GICP start, farther ones only to fill up to ``tracked_verified`` (each failed check
+        costs a GICP); lost, all ``max_verified`` are tried in the descriptor's order."""
+        predicted = predicted_lidar_pose(self._fixes, keyframe.id, keyframe.stamp_s, keyframe.pose)
+        if predicted is None:
+            return keyframe.matches, {}
+        near, far, priors = [], [], {}
         for m in keyframe.matches:
             pose = self.database.pose(int(m[0].keyframe_id))
-            close = pose is not None and math.hypot(pose[0, 3] - fix[1], pose[1, 3] - fix[2]) <= TRACK_RADIUS_M
-            (near if close else far).append(m)
-        return near + far[:max(0, self.tracked_verified - len(near))]
+            d = math.inf if pose is None else math.hypot(pose[0, 3] - predicted[0, 3], pose[1, 3] - predicted[1, 3])
+            if d <= TRACK_RADIUS_M:
+                near.append((d, m))
+                priors[int(m[0].keyframe_id)] = invert(np.asarray(pose, dtype=np.float64)) @ predicted
+            else:
+                far.append(m)
+        near.sort(key=lambda dm: dm[0])
+        return ([m for _, m in near] + far)[:self.tracked_verified], priors
 
     def unverified(self, keyframe: Keyframe) -> list[LoopCandidate]:
         """The keyframe's matches as candidates without a check (NaN pose and fitness); its
@@ -458,6 +501,43 @@ class PlaceRecognizer:
         finally:
             if self.map_lock is not None:
                 self.map_lock.release()
+
+
+def predicted_lidar_pose(fixes: list[LocalisationFix], keyframe_id: int, stamp_s: float,
+                         odom: np.ndarray | None) -> np.ndarray | None:
+    """The LiDAR's pose in the map at keyframe ``keyframe_id`` (``stamp_s``, odometry pose
+    ``odom`` or None), carried forward from the last verified one of ``fixes`` (oldest
+    first): by the odometry when both have an odometry pose, else at the velocity between
+    the last two fixes (yaw and horizontal translation, in the LiDAR's frame), else where the
+    last one was. None without a fix in the last ``TRACK_KEYFRAMES`` keyframes."""
+    if not fixes or keyframe_id - fixes[-1].keyframe_id > TRACK_KEYFRAMES:
+        return None
+    last = fixes[-1]
+    if last.odom is not None and odom is not None:
+        return last.lidar @ invert(last.odom) @ np.asarray(odom, dtype=np.float64)
+    if len(fixes) >= 2:
+        first = fixes[-2]
+        dt = last.stamp_s - first.stamp_s
+        if dt > 0 and last.keyframe_id - first.keyframe_id <= TRACK_KEYFRAMES:
+            return last.lidar @ _planar_power(invert(first.lidar) @ last.lidar, (stamp_s - last.stamp_s) / dt)
+    return last.lidar
+
+
+def _planar_power(step: np.ndarray, n: float) -> np.ndarray:
+    """``step`` (its yaw and horizontal translation) taken ``n`` times: the same turn rate and
+    speed along the arc, for any real ``n`` (the SE(2) exponential of ``n`` times its log)."""
+    theta = yaw_of(step)
+    t = np.asarray(step[:2, 3], dtype=np.float64)
+
+    def v(phi: float) -> np.ndarray:  # SE(2)'s left Jacobian: translation of exp((rho, phi)) = v(phi) @ rho
+        if abs(phi) < 1e-9:
+            return np.eye(2)
+        s, c = math.sin(phi), math.cos(phi)
+        return np.array([[s, c - 1.0], [1.0 - c, s]]) / phi
+
+    out = yaw_matrix(n * theta)
+    out[:2, 3] = v(n * theta) @ (n * np.linalg.solve(v(theta), t))
+    return out
 
 
 def _unverifiable(cfg: Any) -> str:

@@ -4,6 +4,7 @@ test_database_exact.py, test_database_indexes.py, test_database_fileformat.py.""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -156,3 +157,29 @@ def test_the_descriptor_name_is_kept_and_checked(rng: np.random.Generator, tmp_p
     with pytest.raises(DatabaseError, match="expected 'mptf'"):
         DescriptorDatabase.load(path, expected_descriptor="mptf")
     assert db.query(x[1], 0.0, k=1, exclude=False)[0].row == 1
+
+
+def test_match_near_is_the_nearest_posed_entry_by_a_plain_loop(rng: np.random.Generator) -> None:
+    db = DescriptorDatabase(8, model_sha256="a" * 64, sensor="kitti")
+    assert db.match_near(np.ones(8, np.float32), np.zeros(2), 50.0) is None  # empty
+    vectors = rng.normal(size=(40, 8)).astype(np.float32)
+    xy = rng.uniform(-30, 30, (40, 2))
+    for i in range(40):
+        pose = np.eye(4)
+        pose[:2, 3] = xy[i]
+        db.add(vectors[i], 100.0 + i, pose=pose if i % 4 else None)  # every fourth without a pose
+    q = rng.normal(size=8).astype(np.float32)
+    for at in rng.uniform(-35, 35, (30, 2)):
+        best, best_d = None, math.inf
+        for i in range(40):
+            d = math.hypot(*(xy[i] - at))
+            if i % 4 and d < best_d:
+                best, best_d = i, d
+        for radius in (3.0, 100.0):
+            found = db.match_near(q, at, radius)
+            if best_d > radius:
+                assert found is None
+                continue
+            assert found.keyframe_id == best and found.row == best
+            assert found.distance == pytest.approx(float(np.linalg.norm(vectors[best] - q)), rel=1e-5)
+            np.testing.assert_allclose(found.pose[:2, 3], xy[best])

@@ -320,10 +320,34 @@ def test_a_loaded_map_follows_the_config(drive, tmp_path: Path) -> None:  # noqa
     assert read_header(path)["index"] == "hnsw"
 
 
-def test_localised_the_candidates_near_the_last_pose_go_first_and_few(drive, tmp_path: Path) -> None:  # noqa: ANN001
-    """While localised, every match within TRACK_RADIUS_M of the last verified pose's map
-    keyframe is checked first, farther ones only to fill up to tracked_candidates; lost, every one."""
-    from mptf_ros.recognizer import TRACK_KEYFRAMES, TRACK_RADIUS_M
+def test_the_pose_is_carried_forward_by_odometry_or_at_the_last_velocity() -> None:
+    from mptf_ros.poses import invert, pose_from_xyzrpy
+    from mptf_ros.recognizer import TRACK_KEYFRAMES, LocalisationFix, predicted_lidar_pose
+
+    map_from_odom = pose_from_xyzrpy([12.0, -5.0, 0.3, 0.0, 0.0, 2.1])
+    odom = [pose_from_xyzrpy([2.0 * k, 0.4 * k * k, 0.0, 0.0, 0.0, 0.15 * k]) for k in range(4)]
+    fix = LocalisationFix(10, 100.0, map_from_odom @ odom[0], odom[0])
+    np.testing.assert_allclose(predicted_lidar_pose([fix], 13, 101.5, odom[3]), map_from_odom @ odom[3], atol=1e-9)
+    # Without odometry: a constant turn and speed are carried on exactly, whatever the map frame.
+    step = pose_from_xyzrpy([1.5, 0.2, 0.0, 0.0, 0.0, 0.1])
+    a = map_from_odom
+    b = a @ step
+    fixes = [LocalisationFix(10, 100.0, a, None), LocalisationFix(11, 100.5, b, None)]
+    np.testing.assert_allclose(predicted_lidar_pose(fixes, 12, 101.0, None), b @ step, atol=1e-9)
+    np.testing.assert_allclose(predicted_lidar_pose(fixes, 13, 101.5, odom[1]), b @ step @ step, atol=1e-9)
+    half = predicted_lidar_pose(fixes, 12, 100.75, None)  # half a step: on the same arc
+    np.testing.assert_allclose(half @ invert(b) @ half, b @ step, atol=1e-9)
+    np.testing.assert_allclose(predicted_lidar_pose(fixes[1:], 12, 101.0, None), b)  # one fix: where it was
+    assert predicted_lidar_pose(fixes, 11 + TRACK_KEYFRAMES + 1, 110.0, None) is None  # too long ago: lost
+    assert predicted_lidar_pose([], 0, 0.0, None) is None
+
+
+def test_localised_the_map_keyframe_at_the_predicted_pose_is_checked_first_and_few(drive, tmp_path: Path) -> None:  # noqa: ANN001
+    """With odometry, a localised robot's next pose is predicted: the map keyframe nearest to it
+    is checked first (added when the descriptor did not propose it), with the prediction as
+    its GICP start, and at most tracked_candidates matches are checked; lost, every one. The
+    fixes are right and come even under a descriptor threshold that lets few matches through."""
+    from mptf_ros.recognizer import TRACK_KEYFRAMES, TRACK_NEAREST_M
 
     clouds, poses = drive
     lap = len(clouds) // 2
@@ -334,31 +358,37 @@ def test_localised_the_candidates_near_the_last_pose_go_first_and_few(drive, tmp
     path = mapper.save_database(tmp_path / "map.mptfdb")
     mapper.close()
     cfg = RecognizerConfig(descriptor="scan_context", mode="localization", database_path=str(path), top_k=8,
-                           distance_threshold=1.0, verification={"max_candidates": 8, "tracked_candidates": 2})
+                           distance_threshold=0.03, verification={"max_candidates": 8, "tracked_candidates": 2})
     loc = PlaceRecognizer.from_config(cfg)
+    ids = [int(k) for k in loc.database.keyframe_ids]
+    map_xy = np.array([loc.database.pose(k)[:2, 3] for k in ids])
     try:
-        fix, tracked, widest, trimmed = None, 0, 0, 0
+        last_fix, tracked, lost, fixes = None, 0, 0, 0
         for i in range(lap, len(clouds)):
             shifted = Cloud(clouds[i].xyz, clouds[i].intensity, stamp_ns=clouds[i - lap].stamp_ns)
-            kf = loc.describe(shifted, None)
-            raw = list(kf.matches)
-            widest = max(widest, len(raw))
+            kf = loc.describe(shifted, poses[i])
+            described = list(kf.matches)
             out = loc.verify(kf)
-            if fix is not None and kf.id - fix[0] <= TRACK_KEYFRAMES:
+            if last_fix is not None and kf.id - last_fix <= TRACK_KEYFRAMES:
                 tracked += 1
-                def is_near(m) -> bool:  # noqa: ANN001
-                    return bool(np.hypot(*(loc.database.pose(int(m[0].keyframe_id))[:2, 3] - fix[1])) <= TRACK_RADIUS_M)
-
-                near = [m for m in raw if is_near(m)]
-                far = [m for m in raw if not is_near(m)]
-                assert kf.matches == near + far[:max(0, 2 - len(near))]
-                trimmed += len(kf.matches) < len(raw)
+                d = np.hypot(*(map_xy - poses[i][:2, 3]).T)
+                nearest = int(np.argmin(d))
+                assert len(kf.matches) <= 2
+                if d[nearest] <= TRACK_NEAREST_M - 0.5 and np.partition(d, 1)[1] > d[nearest] + 0.5:
+                    assert int(kf.matches[0][0].keyframe_id) == ids[nearest], (i, d[nearest])
             else:
-                assert kf.matches == raw  # lost: every match
+                lost += 1
+                assert kf.matches == described  # lost: every match, in the descriptor's order
             if out and math.isfinite(out[0].x):
-                fix = (kf.id, loc.database.pose(int(out[0].match_id))[:2, 3])
-        assert tracked >= lap // 2, "hardly ever localised"
-        assert widest > 2 and trimmed, "too few matches for the budget to matter"
+                fixes += 1
+                last_fix = kf.id
+                at = loc.database.pose(out[0].match_id)
+                true = np.linalg.inv(at) @ poses[i]
+                assert np.linalg.norm(at[:2, 3] - poses[i][:2, 3]) < 9.0
+                assert np.linalg.norm(out[0].transform()[:3, 3] - true[:3, 3]) < 0.3
+        assert tracked >= lap * 3 // 4, (tracked, lost)
+        assert loc.stats.tracked_matches > 0, "the descriptor proposed every nearest keyframe: the threshold is too loose"
+        assert fixes >= lap * 3 // 4, fixes
     finally:
         loc.close()
 

@@ -362,6 +362,57 @@ def test_start_hypotheses_register_the_other_lane_driving_the_other_way() -> Non
             assert not result.accepted  # out of reach from zero translation and the wrong yaw
 
 
+def test_a_prior_registers_what_the_signature_yaw_cannot_and_a_wrong_one_changes_nothing() -> None:
+    """A localised robot's predicted pose, 0.8 m and 4 degrees off, registers the other lane
+    driven the other way with no start search; a prediction 40 m off leaves the check as it
+    is without one."""
+    query, match, T_gt = _box_world_pair(5, [3.0, 6.5], half_turn=True)
+    yaw_off = math.atan2(T_gt[1, 0], T_gt[0, 0]) + math.pi  # a signature yaw off by half a turn
+    near = T_gt @ yaw_matrix(math.radians(4.0))
+    near[:2, 3] += [0.8, -0.3]
+    wrong = T_gt.copy()
+    wrong[0, 3] += 40.0
+    for hypotheses in (False, True):
+        verifier = Verifier(start_hypotheses=hypotheses)
+        verifier.add_cloud(0, match)
+        prepared = verifier.prepare(verifier.downsample(query))
+        plain = verifier.check(prepared, 0, yaw_off)
+        assert plain.accepted == hypotheses, plain  # out of reach without a start search
+        guided = verifier.check(prepared, 0, yaw_off, prior=near)
+        assert guided.accepted, guided
+        assert np.linalg.norm(guided.T[:3, 3] - T_gt[:3, 3]) < 0.3 and _rotation_error_deg(guided.T, T_gt) < 1.0
+        astray = verifier.check(prepared, 0, yaw_off, prior=wrong)
+        assert (astray.accepted, astray.reason) == (plain.accepted, plain.reason)
+        np.testing.assert_allclose(astray.T, plain.T, atol=1e-9)
+        via_keyframe = verifier.check_keyframe(None, query, [(0, yaw_off)], priors={0: near})
+        assert via_keyframe[0].accepted
+    with pytest.raises(ValueError, match="prior"):
+        verifier.check(prepared, 0, yaw_off, prior=np.full((4, 4), np.nan))
+
+
+def test_the_map_is_prepared_ahead_until_the_cache_is_full(tmp_path: Path, rng: np.random.Generator) -> None:
+    """prepare_ahead prepares the loaded map's keyframes one a call, never evicting one."""
+    clouds = {k: rng.uniform(-30, 30, (3000, 3)).astype(np.float32) for k in range(4)}
+    saver = Verifier(cache_root=tmp_path / "a")
+    for k, xyz in clouds.items():
+        saver.store_cloud(k, xyz)
+    binding = saver.save_map(tmp_path / "map.mptfdb", "m1", list(clouds))
+    one = saver.prepare(saver.cloud(0)).nbytes
+    saver.close()
+    for room, expect in ((10.0, 4), (2.5, 2)):
+        v = Verifier(cache_root=tmp_path / f"b{room}", prepared_cache_mb=room * one / 1e6)
+        assert not v.prepare_ahead()  # no map loaded: nothing to do
+        v.open_archive(tmp_path / "map.mptfdb", "m1", binding)
+        done = 0
+        while v.prepare_ahead():
+            done += 1
+        assert done == expect and len(v._prepared) == expect and not v.prepare_ahead()
+        misses = v.prepared_misses
+        v.prepared(0)
+        assert v.prepared_misses == misses  # already prepared
+        v.close()
+
+
 def test_a_registration_beyond_max_translation_is_not_the_same_place() -> None:
     query, match, _ = _box_world_pair(6, [6.0, 0.0])
     for limit, accepted in ((0.0, True), (9.0, True), (4.0, False)):

@@ -45,9 +45,11 @@ def test_the_worker_checks_like_the_verifier(drive, tmp_path: Path) -> None:  # 
             there.store_cloud(i, clouds[i].xyz)
         # The first lap's keyframes 0..5 seen again, one far off, one never stored.
         matches = [(0, 0.0), (3, 0.2), (5, -0.1), (42, 0.0)]
+        prior = np.eye(4)
+        prior[:2, 3] = [0.5, -0.5]  # a localised robot's predicted pose, for one of them
         for query in (lap, lap + 3):
-            a = here.check_keyframe(query, clouds[query].xyz, matches)
-            b = there.check_keyframe(query, clouds[query].xyz, matches)
+            a = here.check_keyframe(query, clouds[query].xyz, matches, priors={3: prior})
+            b = there.check_keyframe(query, clouds[query].xyz, matches, priors={3: prior})
             assert _results(a) == _results(b)
             assert a[-1] is None and any(isinstance(r, VerificationResult) and r.accepted for r in a)
         assert there.stats() == here.stats()

@@ -268,6 +268,24 @@ class DescriptorDatabase:
             raise IndexError(f"row {row} out of range for {len(self)} entries")
         return self._index.vector(row)
 
+    def match_near(self, descriptor: np.ndarray, xy: np.ndarray, radius: float) -> Match | None:
+        """The entry whose pose lies nearest the horizontal position ``xy`` within ``radius``
+        metres, as a :class:`Match` at its L2 distance from ``descriptor``; None when no entry
+        with a pose is that close."""
+        poses = self._store.poses
+        if poses is None or len(self) == 0:
+            return None
+        q = _checked_query(self.dim, descriptor, 0.0, 1)
+        pos = poses.data[: len(self), [3, 7]]
+        d = np.hypot(pos[:, 0] - float(xy[0]), pos[:, 1] - float(xy[1]))
+        d[~np.isfinite(d)] = np.inf
+        r = int(np.argmin(d))
+        if not d[r] <= radius:
+            return None
+        dist = float(np.linalg.norm(self.descriptor_at(r).astype(np.float64) - q.astype(np.float64)))
+        store = self._store
+        return Match(int(store.ids.data[r]), float(store.stamps.data[r]), dist, store.pose_at(r), store.signature_at(r), r)
+
     def descriptors(self) -> np.ndarray:
         """All descriptors in row order, (N, dim) float32 (a copy)."""
         return self._index.vectors()

@@ -203,9 +203,12 @@ class Registrar:
         return result.T, result.fitness
 
     def _align(self, source: PreparedCloud, target: PreparedCloud, yaw0: float, reject: bool = True,
-               yaw_search: bool | None = None) -> VerificationResult:
+               yaw_search: bool | None = None, prior: np.ndarray | None = None) -> VerificationResult:
         """Coarse, then fine GICP from ``Rz(yaw0)``; fitness and constraint. ``reject=False``:
-        the whole registration whatever the coarse fitness; ``yaw_search`` None: as configured."""
+        the whole registration whatever the coarse fitness; ``yaw_search`` None: as configured.
+        ``prior``: a predicted ``T_match_query`` (a localised robot's pose carried forward)
+        tried first; when its coarse fitness reaches ``coarse_min_fitness`` the fine GICP
+        starts there, with no start search, else the check goes on as without it."""
         yaw_search = self.yaw_search if yaw_search is None else yaw_search
         if not math.isfinite(yaw0):
             raise ValueError(f"yaw0 must be finite, got {yaw0}")
@@ -215,6 +218,13 @@ class Registrar:
             return VerificationResult(init, 0.0, False, "too_few_points")
         iterations = 0
         coarse = len(source.coarse) >= self.num_neighbors and len(target.coarse) >= self.num_neighbors
+        if prior is not None and coarse and self.coarse_iterations > 0:
+            prior = np.asarray(prior, dtype=np.float64)
+            if prior.shape != (4, 4) or not np.all(np.isfinite(prior)):
+                raise ValueError(f"prior must be a finite 4x4 pose, got shape {prior.shape}")
+            T, fitness, iterations = self._coarse(source, target, prior)
+            if fitness >= self.coarse_min_fitness:
+                return self._fine(source, target, T, iterations)
         if coarse and self.search_radius > 0:
             init = self._search_start(source.coarse, target.coarse, init)
         if coarse and self.start_hypotheses:
@@ -232,6 +242,10 @@ class Registrar:
                 return VerificationResult(T, fitness, False, "early_reject", iterations)
             if fitness >= 0.0:
                 init = T
+        return self._fine(source, target, init, iterations)
+
+    def _fine(self, source: PreparedCloud, target: PreparedCloud, init: np.ndarray, iterations: int) -> VerificationResult:
+        """The fine GICP from ``init`` and the acceptance rules (``iterations``: spent so far)."""
         result = self._gicp(source.fine, target.fine, init, 1.0, self.fine_iterations)
         iterations += int(result.iterations)
         T = np.asarray(result.T_target_source, dtype=np.float64)

@@ -125,6 +125,7 @@ class Verifier(Registrar):
         self._prepared_bytes = 0
         #: clouds prepared again because they had left the prepared cache
         self.prepared_misses = 0
+        self._ahead: Any = iter(())  # prepare_ahead's walk over the loaded map's keyframes
 
     @classmethod
     def from_config(cls, cfg: VerificationConfigT, sensor: SensorConfig) -> Verifier:
@@ -205,6 +206,26 @@ class Verifier(Registrar):
         self._cache(key, prepared)
         return prepared
 
+    def prepare_ahead(self) -> bool:
+        """Prepare one keyframe of the map loaded by :meth:`open_archive` that is not prepared yet,
+        while the prepared cache has room (never evicting): what a worker does while it waits,
+        so a localisation's first checks against each map keyframe do not pay for it (a
+        sixth of the verification time along a 300-keyframe map). False when there is nothing
+        left to prepare or no room."""
+        for key in self._ahead:
+            if key in self._prepared:
+                continue
+            try:
+                prepared = self.prepare(self.cloud(key))
+            except VerificationError:
+                continue  # an unreadable cloud: its own check will say so
+            if self._prepared_bytes + prepared.nbytes > self.prepared_cache_bytes:
+                self._ahead = iter(())
+                return False
+            self._cache(key, prepared)
+            return True
+        return False
+
     def _cache(self, key: int, prepared: PreparedCloud) -> None:
         old = self._prepared.pop(key, None)
         if old is not None:
@@ -236,6 +257,7 @@ class Verifier(Registrar):
         from mptf_ros.verification.cloud_store import MapClouds
 
         self.store.archive = MapClouds.open(map_path, map_id, binding)
+        self._ahead = iter(sorted(self.store.archive.entries))
         return len(self.store.archive)
 
     def save_map(self, map_path: str | Path, map_id: str, keys: list[int]) -> dict[str, Any]:
@@ -247,13 +269,16 @@ class Verifier(Registrar):
 
     def check_keyframe(
         self, keyframe_id: int | None, xyz: np.ndarray, matches: list[tuple[int, float]], first_accepted: bool = False,
+        priors: dict[int, np.ndarray] | None = None,
     ) -> list[VerificationResult | VerificationError | None]:
         """A keyframe's whole verification: store and prepare its cloud (``keyframe_id`` None:
         a query that is not stored, prepared only when it has matches), then check it against
         each ``(match_id, yaw0)``. Per match: the result, ``None`` when no cloud of the match
         is stored, or the ``VerificationError`` when its cloud cannot be read.
         ``first_accepted``: stop after the first accepted match (localisation needs one pose,
-        and the checks of the others cost the most); the list ends there."""
+        and the checks of the others cost the most); the list ends there. ``priors``: match id
+        -> predicted ``T_match_query``, tried first (see :meth:`Registrar._align`)."""
+        priors = priors or {}
         if keyframe_id is not None:
             query = self.add_cloud(keyframe_id, xyz)
         elif matches:
@@ -265,7 +290,8 @@ class Verifier(Registrar):
                 continue
             try:
                 out.append(self.check(query, match_id, yaw0 if math.isfinite(yaw0) else 0.0,
-                                      yaw_search=self.yaw_search and rank < YAW_SEARCH_CANDIDATES))
+                                      yaw_search=self.yaw_search and rank < YAW_SEARCH_CANDIDATES,
+                                      prior=priors.get(match_id)))
             except VerificationError as err:
                 out.append(err)
             if first_accepted and isinstance(out[-1], VerificationResult) and out[-1].accepted:
@@ -273,10 +299,10 @@ class Verifier(Registrar):
         return out
 
     def check(self, query: PreparedCloud, match_id: int, yaw0: float = 0.0,
-              yaw_search: bool | None = None) -> VerificationResult:
+              yaw_search: bool | None = None, prior: np.ndarray | None = None) -> VerificationResult:
         """Register a prepared query onto stored keyframe ``match_id`` from ``Rz(yaw0)``
-        (``yaw_search``: None, as configured)."""
-        return self._align(query, self.prepared(match_id), yaw0, yaw_search=yaw_search)
+        (``yaw_search``: None, as configured; ``prior``: a predicted pose tried first)."""
+        return self._align(query, self.prepared(match_id), yaw0, yaw_search=yaw_search, prior=prior)
 
 
 def refine(

@@ -65,6 +65,8 @@ def _serve(conn: Any, kwargs: dict[str, Any]) -> None:
     try:
         while True:
             try:
+                while not conn.poll(0) and verifier.prepare_ahead():
+                    pass  # idle: the map's keyframes prepared before their first check
                 method, args = conn.recv()
             except (EOFError, OSError):  # the parent is gone
                 return
@@ -189,9 +191,10 @@ class VerifierProcess:
 
     def check_keyframe(
         self, keyframe_id: int | None, xyz: np.ndarray, matches: list[tuple[int, float]], first_accepted: bool = False,
+        priors: dict[int, np.ndarray] | None = None,
     ) -> list[VerificationResult | VerificationError | None]:
         return self._call("check_keyframe", keyframe_id, np.ascontiguousarray(xyz, dtype=np.float32), matches,
-                          first_accepted)
+                          first_accepted, priors)
 
     def store_cloud(self, keyframe_id: int, xyz: np.ndarray) -> None:
         self._call("store_cloud", keyframe_id, np.ascontiguousarray(xyz, dtype=np.float32))
