@@ -47,6 +47,10 @@ LOCALIZATION_THRESHOLD_SCALE = 1.25
 #: Localization tracking (``_tracked_order``): keyframes a verified pose stays the prior, and
 #: the radius around the predicted pose whose matches are checked first (from the prediction).
 TRACK_KEYFRAMES = 10
+#: The same with odometry, which carries the pose much further (its drift, a few metres over
+#: hundreds, stays within the coarse GICP's reach); a drive that leaves the map and comes back
+#: is found again from the prediction.
+TRACK_ODOM_KEYFRAMES = 60
 TRACK_RADIUS_M = 20.0
 #: Localised, the map keyframe nearest the predicted pose within this radius is verified too.
 TRACK_NEAREST_M = 9.0
@@ -220,6 +224,7 @@ class PlaceRecognizer:
         (:class:`~mptf_ros.verification.worker.VerifierProcess`), as the live node needs it, so
         verification never holds the describe thread's GIL."""
         from mptf_ros.database import MapLock, open_database, remove_stale_saves
+        from mptf_ros.database.descriptor_database import clouds_sensor
         from mptf_ros.descriptors import make_descriptor
         from mptf_ros.verification.cloud_store import MapClouds, MapError
 
@@ -281,7 +286,15 @@ class PlaceRecognizer:
             map_lock=lock,
         )
         rec.database_path = str(cfg.database_path or "")
+        rec._fit_verification_to(clouds_sensor(descriptor))
         return rec
+
+    def _fit_verification_to(self, sensor: str | None) -> None:
+        """A map whose clouds are another sensor's than ``sensor`` (the queries') is verified
+        with the fitness measured both ways (``Registrar.set_fitness_both_ways``)."""
+        if self.verifier is not None and sensor and self.database.sensor and self.database.sensor != sensor \
+                and len(self.database):
+            self.verifier.set_fitness_both_ways(True)
 
     def use_sensor(self, sensor: SensorConfig, log: Any = None) -> None:
         """The clouds come from ``sensor`` (told by the first clouds, when the recognizer was
@@ -300,6 +313,7 @@ class PlaceRecognizer:
         note = sensor_note(self.database, sensor.name, self.database_path or None)
         if note and log is not None:
             log(note)
+        self._fit_verification_to(sensor.name)
 
     # ------------------------------------------------------------------------------------
 
@@ -510,11 +524,15 @@ def predicted_lidar_pose(fixes: list[LocalisationFix], keyframe_id: int, stamp_s
     first): by the odometry when both have an odometry pose, else at the velocity between
     the last two fixes (yaw and horizontal translation, in the LiDAR's frame), else where the
     last one was. None without a fix in the last ``TRACK_KEYFRAMES`` keyframes."""
-    if not fixes or keyframe_id - fixes[-1].keyframe_id > TRACK_KEYFRAMES:
+    if not fixes:
         return None
     last = fixes[-1]
     if last.odom is not None and odom is not None:
+        if keyframe_id - last.keyframe_id > TRACK_ODOM_KEYFRAMES:
+            return None
         return last.lidar @ invert(last.odom) @ np.asarray(odom, dtype=np.float64)
+    if keyframe_id - last.keyframe_id > TRACK_KEYFRAMES:
+        return None
     if len(fixes) >= 2:
         first = fixes[-2]
         dt = last.stamp_s - first.stamp_s

@@ -322,7 +322,7 @@ def test_a_loaded_map_follows_the_config(drive, tmp_path: Path) -> None:  # noqa
 
 def test_the_pose_is_carried_forward_by_odometry_or_at_the_last_velocity() -> None:
     from mptf_ros.poses import invert, pose_from_xyzrpy
-    from mptf_ros.recognizer import TRACK_KEYFRAMES, LocalisationFix, predicted_lidar_pose
+    from mptf_ros.recognizer import TRACK_KEYFRAMES, TRACK_ODOM_KEYFRAMES, LocalisationFix, predicted_lidar_pose
 
     map_from_odom = pose_from_xyzrpy([12.0, -5.0, 0.3, 0.0, 0.0, 2.1])
     odom = [pose_from_xyzrpy([2.0 * k, 0.4 * k * k, 0.0, 0.0, 0.0, 0.15 * k]) for k in range(4)]
@@ -339,6 +339,9 @@ def test_the_pose_is_carried_forward_by_odometry_or_at_the_last_velocity() -> No
     np.testing.assert_allclose(half @ invert(b) @ half, b @ step, atol=1e-9)
     np.testing.assert_allclose(predicted_lidar_pose(fixes[1:], 12, 101.0, None), b)  # one fix: where it was
     assert predicted_lidar_pose(fixes, 11 + TRACK_KEYFRAMES + 1, 110.0, None) is None  # too long ago: lost
+    # Odometry carries the pose on much further than a velocity guess.
+    assert predicted_lidar_pose([fix], 10 + TRACK_ODOM_KEYFRAMES, 130.0, odom[3]) is not None
+    assert predicted_lidar_pose([fix], 10 + TRACK_ODOM_KEYFRAMES + 1, 130.0, odom[3]) is None
     assert predicted_lidar_pose([], 0, 0.0, None) is None
 
 
@@ -486,3 +489,21 @@ def test_a_scan_context_map_of_another_sensor_is_said_in_one_line(drive, tmp_pat
     same: list[str] = []
     PlaceRecognizer.from_config(cfg.replace(sensor="kitti"), log=same.append)
     assert same == []
+
+
+def test_a_map_of_another_sensor_is_verified_with_the_fitness_both_ways(drive, tmp_path: Path) -> None:  # noqa: ANN001
+    clouds, _ = drive
+    path = tmp_path / "map.mptfdb"
+    mapper = PlaceRecognizer.from_config(RecognizerConfig(descriptor="scan_context", sensor="kitti", database_path=str(path),
+                                                          exclude_recent_s=20.0, exclude_recent_frames=10))
+    for cloud in clouds[:12]:
+        mapper.process(cloud)
+    mapper.save_database(path)
+    mapper.close()
+    cfg = RecognizerConfig(descriptor="scan_context", sensor="nuscenes", mode="localization", database_path=str(path))
+    for sensor, both in (("nuscenes", True), ("kitti", False)):
+        loc = PlaceRecognizer.from_config(cfg.replace(sensor=sensor))
+        try:
+            assert loc.verifier.fitness_both_ways is both, sensor
+        finally:
+            loc.close()

@@ -390,6 +390,35 @@ def test_a_prior_registers_what_the_signature_yaw_cannot_and_a_wrong_one_changes
         verifier.check(prepared, 0, yaw_off, prior=np.full((4, 4), np.nan))
 
 
+def _thin_rings(xyz: np.ndarray, every_deg: float = 3.0, keep_deg: float = 1.0) -> np.ndarray:
+    """The points of a scan (sensor at the origin) within ``keep_deg`` of every ``every_deg``
+    of elevation: the same place as a sensor with fewer, wider-spaced beams sees it."""
+    elevation = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
+    return xyz[np.mod(elevation, every_deg) < keep_deg]
+
+
+def test_a_scan_onto_a_sparser_sensors_scan_is_accepted_with_the_fitness_both_ways() -> None:
+    """The right registration of a dense scan onto a sparse sensor's scan of the same place
+    has a low fitness one way (the dense points between the sparse rings) and a high one the
+    other; a wrong one overlaps neither way. The worker measures the same once told."""
+    query, match, T_gt = _box_world_pair(6, [2.0, 1.0])
+    sparse = _thin_rings(match)
+    results = {}
+    for both in (False, True):
+        verifier = Verifier(fitness_both_ways=both, min_fitness=0.5)
+        verifier.add_cloud(0, sparse)
+        verifier.add_cloud(1, sparse + np.array([45.0, 0.0, 0.0], np.float32))  # nowhere near
+        results[both] = verify(verifier, query, 0, 0.0)
+        assert np.linalg.norm(results[both].T[:3, 3] - T_gt[:3, 3]) < 0.1  # registered right either way
+        assert not verify(verifier, query, 1, 0.0).accepted
+    assert (results[False].accepted, results[False].reason) == (False, "low_fitness")
+    assert results[True].accepted and results[True].fitness > results[False].fitness + 0.3
+    told = Verifier(min_fitness=0.5)
+    told.set_fitness_both_ways(True)
+    told.add_cloud(0, sparse)
+    assert verify(told, query, 0, 0.0).fitness == pytest.approx(results[True].fitness)
+
+
 def test_the_map_is_prepared_ahead_until_the_cache_is_full(tmp_path: Path, rng: np.random.Generator) -> None:
     """prepare_ahead prepares the loaded map's keyframes one a call, never evicting one."""
     clouds = {k: rng.uniform(-30, 30, (3000, 3)).astype(np.float32) for k in range(4)}

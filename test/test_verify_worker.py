@@ -54,6 +54,13 @@ def test_the_worker_checks_like_the_verifier(drive, tmp_path: Path) -> None:  # 
             assert a[-1] is None and any(isinstance(r, VerificationResult) and r.accepted for r in a)
         assert there.stats() == here.stats()
         assert len(there) == 8
+        here.set_fitness_both_ways(True)
+        there.set_fitness_both_ways(True)
+        a = here.check_keyframe(None, clouds[lap + 1].xyz, matches)
+        assert _results(a) == _results(there.check_keyframe(None, clouds[lap + 1].xyz, matches))
+        there._process.kill()  # a restarted worker keeps the setting
+        there._process.join(10)
+        assert _results(a) == _results(there.check_keyframe(None, clouds[lap + 1].xyz, matches))
     finally:
         here.close()
         there.close()

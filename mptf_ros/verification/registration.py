@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from mptf_ros.config import VerificationConfig as _DEFAULTS
-from mptf_ros.poses import yaw_matrix, yaw_of
+from mptf_ros.poses import invert, yaw_matrix, yaw_of
 
 __all__ = [
     "Registrar",
@@ -145,6 +145,7 @@ class Registrar:
         start_hypotheses: bool = _DEFAULTS.start_hypotheses,
         yaw_search: bool = _DEFAULTS.yaw_search,
         max_translation: float = _DEFAULTS.max_translation,
+        fitness_both_ways: bool = False,
     ) -> None:
         finite = (inlier_distance, voxel_size, max_correspondence_distance, coarse_min_fitness, min_constraint,
                   max_translation)
@@ -175,6 +176,10 @@ class Registrar:
         self.start_hypotheses = bool(start_hypotheses)
         self.yaw_search = bool(yaw_search)
         self.max_translation = float(max_translation)
+        #: the fitness is the better of the two directions (query onto match, match onto query):
+        #: for clouds of two sensors, where the denser one's points between the other's rings
+        #: find no neighbour however right the registration (see :meth:`_overlap`)
+        self.fitness_both_ways = bool(fitness_both_ways)
 
     def prepare(self, points: np.ndarray) -> PreparedCloud:
         """Both resolutions of already downsampled ``points``, with covariances and KD-trees
@@ -251,7 +256,7 @@ class Registrar:
         T = np.asarray(result.T_target_source, dtype=np.float64)
         if not np.all(np.isfinite(T)):
             return VerificationResult(init, 0.0, False, "low_fitness", iterations)
-        fitness = self._fitness(source.fine, target.fine, T, 1.0)
+        fitness = self._overlap(source.fine, target.fine, T, 1.0)
         if fitness < self.min_fitness:
             return VerificationResult(T, fitness, False, "low_fitness", iterations)
         constraint = translation_constraint(np.asarray(result.H), int(result.num_inliers))
@@ -270,7 +275,7 @@ class Registrar:
         T = np.asarray(result.T_target_source, dtype=np.float64)
         if not np.all(np.isfinite(T)):
             return init, -1.0, int(result.iterations)
-        return T, self._fitness(source.coarse, target.coarse, T, COARSE_SCALE), int(result.iterations)
+        return T, self._overlap(source.coarse, target.coarse, T, COARSE_SCALE), int(result.iterations)
 
     def _gicp(self, source: _Level, target: _Level, init: np.ndarray, scale: float, iterations: int) -> Any:
         """GICP for at most ``iterations``, run in short calls from where the last one stopped:
@@ -300,6 +305,22 @@ class Registrar:
             T = np.asarray(result.T_target_source, dtype=np.float64)
             if result.converged or done >= iterations or not np.all(np.isfinite(T)):
                 return _Registration(T, done, np.asarray(result.H), int(result.num_inliers), float(result.error))
+
+    def set_fitness_both_ways(self, on: bool) -> None:
+        """Measure the fitness both ways from now on (``fitness_both_ways``): the map's clouds
+        come from another sensor than the queries."""
+        self.fitness_both_ways = bool(on)
+
+    def _overlap(self, source: _Level, target: _Level, T: np.ndarray, scale: float) -> float:
+        """The fitness of a registration: :meth:`_fitness` of ``source`` onto ``target``, or
+        with ``fitness_both_ways`` the better of that and of ``target`` onto ``source``. A
+        64-beam scan registered right onto a 32-beam one has many of its ground points between
+        the other's rings, and fails ``min_fitness``; the 32-beam points find their neighbours
+        among the 64-beam ones. A wrong registration overlaps neither way."""
+        fitness = self._fitness(source, target, T, scale)
+        if self.fitness_both_ways:
+            fitness = max(fitness, self._fitness(target, source, invert(T), scale))
+        return fitness
 
     def _fitness(self, source: _Level, target: _Level, T: np.ndarray, scale: float,
                  sample: int | None = None) -> float:

@@ -199,6 +199,11 @@ class VerifierProcess:
     def store_cloud(self, keyframe_id: int, xyz: np.ndarray) -> None:
         self._call("store_cloud", keyframe_id, np.ascontiguousarray(xyz, dtype=np.float32))
 
+    def set_fitness_both_ways(self, on: bool) -> None:
+        """As :meth:`Verifier.set_fitness_both_ways`; a restarted worker keeps it."""
+        self._kwargs["fitness_both_ways"] = bool(on)
+        self._call("set_fitness_both_ways", bool(on))
+
     def open_archive(self, map_path: str | Path, map_id: str, binding: dict[str, Any] | None) -> int:
         """As :meth:`Verifier.open_archive`; checked here first (``MapError``), then in the worker."""
         archive = MapClouds.open(map_path, map_id, binding)
