@@ -4,10 +4,12 @@
   ros__parameters:
     # sensor_msgs/PointCloud2 input (sensor-data QoS) (node only)
     cloud_topic: /points
-    # nav_msgs/Odometry matched to clouds by stamp (poses for distance keyframes, markers); empty: none (node only)
+    # nav_msgs/Odometry matched to clouds by stamp (poses for distance keyframes, markers, localization tracking); empty: none (node only)
     odom_topic: ""
     # seconds; the largest stamp gap between a cloud and its odometry pose
     odom_tolerance_s: 0.1
+    # geometry_msgs/PoseWithCovarianceStamped input in localization (frame map_frame): where the robot is, e.g. /initialpose from RViz's 2D Pose Estimate; tracking starts from it; empty: none (node only)
+    initial_pose_topic: ""
     # x, y, z (m), roll, pitch, yaw (rad) of the LiDAR in the odometry's child (base) frame; LiDAR pose = odometry pose * this; candidate poses are given in the base frame
     lidar_to_base: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     # PointCloud2 field read as intensity (Ouster: reflectivity); empty: geometry only

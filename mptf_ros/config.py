@@ -141,11 +141,16 @@ class RecognizerConfig:
     cloud_topic: str = _f("/points", "sensor_msgs/PointCloud2 input (sensor-data QoS)", node_only=True, check="topic")
     odom_topic: str = _f(
         "",
-        "nav_msgs/Odometry matched to clouds by stamp (poses for distance keyframes, markers); empty: none",
+        "nav_msgs/Odometry matched to clouds by stamp (poses for distance keyframes, markers, localization tracking); "
+        "empty: none",
         node_only=True, check="topic_or_empty",
     )
     odom_tolerance_s: float = _f(ODOM_TOLERANCE_S, "seconds; the largest stamp gap between a cloud and its odometry pose",
                                  low=0.0, high=10.0)
+    initial_pose_topic: str = _f(
+        "", "geometry_msgs/PoseWithCovarianceStamped input in localization (frame map_frame): where the robot is, "
+        "e.g. /initialpose from RViz's 2D Pose Estimate; tracking starts from it; empty: none",
+        node_only=True, check="topic_or_empty")
     lidar_to_base: list[float] = _f(
         [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
         "x, y, z (m), roll, pitch, yaw (rad) of the LiDAR in the odometry's child (base) frame; "

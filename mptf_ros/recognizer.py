@@ -89,6 +89,8 @@ class RecognizerStats:
     unverified: int = 0
     #: localization: matches added because they lay nearest the predicted pose
     tracked_matches: int = 0
+    #: localization: initial poses told (``seed_pose``)
+    initial_poses: int = 0
     last_ms: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
@@ -414,6 +416,21 @@ class PlaceRecognizer:
         keyframe.ms["verify"] = (time.perf_counter() - t0) * 1e3
         self._count(out)
         return out
+
+    def seed_pose(self, base_in_map: np.ndarray, stamp_s: float, odom: np.ndarray | None = None) -> None:
+        """Localization: the robot's base is at ``base_in_map`` (4x4, in the map's frame) at
+        ``stamp_s``, as an operator (RViz's 2D Pose Estimate on ``/initialpose``) or another
+        localiser says. Tracking starts from it as from a verified pose: the next keyframes
+        check the map keyframe nearest it first, whatever the descriptor finds, and GICP
+        decides as ever. ``odom``: the LiDAR's odometry pose at that stamp, when known."""
+        if self.mode != "localization":
+            raise RecognizerError("an initial pose is for localization mode")
+        T = np.asarray(base_in_map, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not math.isfinite(stamp_s):
+            raise RecognizerError(f"an initial pose must be a finite 4x4 pose with a finite stamp, got shape {T.shape}")
+        odom = None if odom is None else np.asarray(odom, dtype=np.float64)
+        self._fixes = [LocalisationFix(self._local_id - 1, float(stamp_s), T @ self.lidar_to_base, odom)]
+        self.stats.initial_poses += 1
 
     def _with_tracked_match(self, accepted: list[Any], vector: np.ndarray, signature: np.ndarray, stamp: float,
                             pose: np.ndarray | None) -> list[Any]:

@@ -31,7 +31,7 @@ from mptf_ros.config import CANDIDATES_TOPIC, RecognizerConfig
 from mptf_ros.config_files import render_yaml
 from mptf_ros.datasets.base import DatasetError
 from mptf_ros.datasets.rosbag import BagClouds
-from mptf_ros.evaluation.loops import evaluate, evaluate_localization, plot_trajectory
+from mptf_ros.evaluation.loops import evaluate, evaluate_localization, map_frame_in_truth, plot_trajectory
 from mptf_ros.loop_candidates import FIELDS, LoopCandidate
 from mptf_ros.map_pose import MapPose, best_map_pose
 from mptf_ros.poses import invert
@@ -108,6 +108,7 @@ def replay(
     rate: float | None = None,
     log: Callable[[str], Any] | None = None,
     map_bag: str | Path | None = None,
+    initial_pose: str | None = None,
 ) -> ReplayResult:
     """Replay ``bag`` through a recognizer built from ``cfg`` and write the results folder
     (when ``out_dir`` is given). Odometry poses feed the keyframe policy; ground truth (or the
@@ -120,7 +121,11 @@ def replay(
     node would see live. A cloud that cannot be processed is skipped and counted
     (``failed_clouds``); in mapping mode with ``database_path`` set the map is saved
     atomically at the end. ``map_bag``: in localization mode, the bag the map was made from;
-    its ground truth grades the matches (precision, recall, pose errors).
+    its ground truth grades the matches (precision, recall, pose errors). ``initial_pose``: in
+    localization mode, where the robot starts in the map, as the node's ``initial_pose_topic``
+    hears it: ``"x,y,z,roll,pitch,yaw"`` (m, rad; the base frame in the map) or ``"truth"``
+    (with ``map_bag``: the first cloud's ground truth laid into the map frame by the map
+    keyframes, as the grading does; what an operator's click gives, to within its error).
     """
     if rate is not None and not (math.isfinite(rate) and rate > 0):
         raise ReplayError(f"--rate must be a positive number, got {rate}")
@@ -143,6 +148,8 @@ def replay(
     try:
         collect = _Collector(source.lidar_to_base, localization=rec.mode == "localization")
         iterator: Any = source
+        if initial_pose is not None:
+            iterator = _seeded(source, rec, _initial_pose(initial_pose, rec, map_bag, gt_topic, source.lidar_to_base))
         if progress:
             from tqdm import tqdm
 
@@ -171,6 +178,7 @@ def replay(
             "model_sha256": rec.descriptor.model_sha256,
             "distance_threshold": rec.distance_threshold,
             "rate": rate,
+            "initial_pose": initial_pose,
             "clouds_in_bag": len(source),
             "malformed_clouds": source.bad,
             "failed_clouds": failed,
@@ -216,6 +224,44 @@ def replay(
         if recognizer is None:
             rec.close()
     return result
+
+
+def _initial_pose(spec: str, rec: PlaceRecognizer, map_bag: str | Path | None, gt_topic: str | None,
+                  lidar_to_base: np.ndarray) -> Any:
+    """``initial_pose``'s base pose in the map: a function of the first cloud's ground truth."""
+    from mptf_ros.poses import pose_from_xyzrpy
+
+    if rec.mode != "localization":
+        raise ReplayError("--initial-pose is for a config with mode: localization")
+    if spec.strip() != "truth":
+        try:
+            values = [float(v) for v in spec.replace(",", " ").split()]
+            pose = pose_from_xyzrpy(values)
+        except ValueError as err:
+            raise ReplayError(f"--initial-pose must be 'truth' or six numbers x,y,z,roll,pitch,yaw, got {spec!r}") from err
+        return lambda gt: pose
+    if map_bag is None:
+        raise ReplayError("--initial-pose truth needs --map-bag (the ground truth of the map's bag)")
+    align = map_frame_in_truth(rec.database, BagClouds(map_bag, gt_topic=gt_topic))
+    if align is None:
+        raise ReplayError("--initial-pose truth: the map keyframes have no poses to lay onto the ground truth")
+
+    def from_truth(gt: np.ndarray | None) -> np.ndarray:
+        if gt is None:
+            raise ReplayError("--initial-pose truth: the first cloud has no ground-truth pose")
+        return invert(align) @ gt @ invert(lidar_to_base)
+
+    return from_truth
+
+
+def _seeded(clouds: Any, rec: PlaceRecognizer, pose_of: Any) -> Any:
+    """The clouds, the recognizer told where the robot is (``seed_pose``) before the first."""
+    first = True
+    for cloud, odom, gt in clouds:
+        if first:
+            rec.seed_pose(pose_of(gt), cloud.stamp_s, odom)
+            first = False
+        yield cloud, odom, gt
 
 
 def _replay_in_turn(rec: PlaceRecognizer, clouds: Any, collect: _Collector, failures: list[str]) -> int:

@@ -95,7 +95,8 @@ def test_slam_saves_a_map_the_node_localises_in(ros_env: dict[str, str], tmp_pat
     import subprocess
 
     proc = subprocess.Popen([str(EXE), "--ros-args", "-p", "mode:=localization", "-p", f"database_path:={path}",
-                             "-p", "descriptor:=scan_context", "-p", "distance_threshold:=0.3"],
+                             "-p", "descriptor:=scan_context", "-p", "distance_threshold:=0.3",
+                             "-p", "initial_pose_topic:=/initialpose"],
                             env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
     peer = Peer()
     got: list = []
@@ -107,16 +108,32 @@ def test_slam_saves_a_map_the_node_localises_in(ros_env: dict[str, str], tmp_pat
                  60, "the node", proc)
         from mptf_ros.ros.conversions import cloud_to_msg
 
+        # Where the robot starts, as RViz's 2D Pose Estimate says it (the map frame is session 0's
+        # odometry frame), and one in another frame, refused.
+        initial = peer.node.create_publisher(PoseWithCovarianceStamped, "/initialpose", OUTPUT_QOS)
+        wait_for(lambda: initial.get_subscription_count() > 0, 30, "the initial pose subscription", proc)
+        start = np.linalg.inv(align) @ queries[0][1]
+        for frame in ("odom", "map"):
+            msg = PoseWithCovarianceStamped()
+            msg.header.frame_id = frame
+            msg.pose.pose.position.x, msg.pose.pose.position.y = float(start[0, 3]), float(start[1, 3])
+            msg.pose.pose.orientation.z = math.sin(yaw_of(start) / 2)
+            msg.pose.pose.orientation.w = math.cos(yaw_of(start) / 2)
+            initial.publish(msg)
+        time.sleep(0.5)
+
         for n, (cloud, _) in enumerate(queries, start=1):
             peer.clouds.publish(cloud_to_msg(cloud.xyz, cloud.intensity, cloud.stamp_ns))
             wait_for(lambda n=n: peer.diag_value("clouds") >= n, 60, f"cloud {n}", proc)
         wait_for(lambda: peer.diag_value("verification_queue") == 0, 60, "the last checks", proc)
         time.sleep(1.0)
+        assert peer.diag_value("initial_poses") == 1 and peer.diag_value("initial_pose_refused") == 1  # map_frame only
     finally:
         proc.send_signal(2)
         out, _ = proc.communicate(timeout=60)
         peer.close()
     assert proc.returncode == 0, out
+    assert "refusing an initial pose: it is in frame 'odom'" in out and "tracking starts from it" in out, out
     truth = {round(c.stamp_s, 3): gt for c, gt in queries}
     errors, yaw_errors = [], []
     for m in got:

@@ -12,6 +12,7 @@ from mptf_ros.config import RecognizerConfig, config_from_dict, flatten, load_co
 from mptf_ros.descriptors import make_descriptor
 from mptf_ros.descriptors.base import DescriptorError
 from mptf_ros.descriptors.scan_context import ScanContextDescriptor
+from mptf_ros.poses import pose_from_xyzrpy
 from mptf_ros.recognizer import PlaceRecognizer, RecognizerError
 from mptf_ros.sensors.pointcloud import Cloud
 
@@ -321,7 +322,7 @@ def test_a_loaded_map_follows_the_config(drive, tmp_path: Path) -> None:  # noqa
 
 
 def test_the_pose_is_carried_forward_by_odometry_or_at_the_last_velocity() -> None:
-    from mptf_ros.poses import invert, pose_from_xyzrpy
+    from mptf_ros.poses import invert
     from mptf_ros.recognizer import TRACK_KEYFRAMES, TRACK_ODOM_KEYFRAMES, LocalisationFix, predicted_lidar_pose
 
     map_from_odom = pose_from_xyzrpy([12.0, -5.0, 0.3, 0.0, 0.0, 2.1])
@@ -489,6 +490,48 @@ def test_a_scan_context_map_of_another_sensor_is_said_in_one_line(drive, tmp_pat
     same: list[str] = []
     PlaceRecognizer.from_config(cfg.replace(sensor="kitti"), log=same.append)
     assert same == []
+
+
+def test_an_initial_pose_starts_the_tracking_where_the_descriptor_finds_nothing(drive, tmp_path: Path) -> None:  # noqa: ANN001
+    """A descriptor threshold no match passes: lost, nothing is ever published; told where the
+    robot starts (seed_pose, as from /initialpose) and given odometry, it tracks the second lap
+    with every pose right."""
+    clouds, poses = drive
+    lap = len(clouds) // 2
+    mapper = PlaceRecognizer.from_config(RecognizerConfig(descriptor="scan_context", exclude_recent_s=20.0,
+                                                          exclude_recent_frames=10))
+    for cloud, pose in zip(clouds[:lap], poses[:lap]):
+        mapper.process(cloud, pose)
+    path = mapper.save_database(tmp_path / "map.mptfdb")
+    mapper.close()
+    cfg = RecognizerConfig(descriptor="scan_context", mode="localization", database_path=str(path),
+                           distance_threshold=1e-6)
+    odom_from_map = pose_from_xyzrpy([30.0, -12.0, 0.0, 0.0, 0.0, 1.2])  # the odometry has a frame of its own
+    for seeded in (False, True):
+        loc = PlaceRecognizer.from_config(cfg)
+        try:
+            if seeded:
+                loc.seed_pose(poses[lap], clouds[0].stamp_s - 0.5, odom_from_map @ poses[lap])
+            fixes = 0
+            for i in range(lap, len(clouds)):
+                shifted = Cloud(clouds[i].xyz, clouds[i].intensity, stamp_ns=clouds[i - lap].stamp_ns)
+                for c in loc.process(shifted, odom_from_map @ poses[i]):
+                    at = loc.database.pose(c.match_id)
+                    assert np.linalg.norm(c.transform()[:3, 3] - (np.linalg.inv(at) @ poses[i])[:3, 3]) < 0.3
+                    fixes += 1
+            if seeded:
+                assert fixes >= lap * 9 // 10 and loc.stats.initial_poses == 1, fixes
+            else:
+                assert fixes == 0
+        finally:
+            loc.close()
+    mapping = PlaceRecognizer.from_config(RecognizerConfig(descriptor="scan_context", verification={"icp": False}))
+    with pytest.raises(RecognizerError, match="localization"):
+        mapping.seed_pose(np.eye(4), 0.0)
+    loc = PlaceRecognizer.from_config(cfg)
+    with pytest.raises(RecognizerError, match="finite"):
+        loc.seed_pose(np.full((4, 4), np.nan), 0.0)
+    loc.close()
 
 
 def test_a_map_of_another_sensor_is_verified_with_the_fitness_both_ways(drive, tmp_path: Path) -> None:  # noqa: ANN001

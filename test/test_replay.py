@@ -378,3 +378,29 @@ def test_localisation_in_a_saved_map_is_verified_and_graded(drive, tmp_path: Pat
     loud = replay(day2_victims, cfg.replace(mode="localization", publish_unverified=True), progress=False, map_bag=day1)
     hit = [c for c in loud.candidates if int(c.match_id) == victim]
     assert hit and not any(c.has_pose for c in hit) and loud.summary["unverified"] >= len(hit)
+
+
+def test_an_initial_pose_starts_the_localisation_where_the_descriptor_finds_nothing(drive, tmp_path: Path) -> None:  # noqa: ANN001
+    """Under a descriptor threshold no match passes, day 2 is never localised; told where it
+    starts (--initial-pose truth, as the node's initial_pose_topic) and with odometry, it is
+    tracked through the map at precision 1. Bad initial poses are refused in one line."""
+    clouds, poses = drive
+    lap = len(clouds) // 2
+    day1 = write_bag(tmp_path / "day1", clouds[:lap], poses[:lap])
+    cfg = CFG.replace(database_path=str(tmp_path / "town.mptfdb"), verification={"icp": True})
+    replay(day1, cfg, progress=False, odom_topic="/ground_truth")  # the map's keyframes need poses
+    later = [Cloud(c.xyz, c.intensity, stamp_ns=c.stamp_ns + 86_400_000_000_000) for c in clouds[lap:]]
+    day2 = write_bag(tmp_path / "day2", later, poses[lap:])
+    tight = cfg.replace(mode="localization", distance_threshold=1e-6)
+    lost = replay(day2, tight, progress=False, map_bag=day1, odom_topic="/ground_truth")
+    assert lost.summary["evaluation"]["true_positives"] == 0
+    told = replay(day2, tight, progress=False, map_bag=day1, odom_topic="/ground_truth", initial_pose="truth")
+    ev = told.summary["evaluation"]
+    assert ev["precision"] == 1.0 and ev["recall"] >= 0.9, ev
+    assert told.summary["initial_pose"] == "truth" and told.summary["initial_poses"] == 1
+    with pytest.raises(ReplayError, match="needs --map-bag"):
+        replay(day2, tight, progress=False, initial_pose="truth")
+    with pytest.raises(ReplayError, match="six numbers"):
+        replay(day2, tight, progress=False, initial_pose="1,2")
+    with pytest.raises(ReplayError, match="mode: localization"):
+        replay(day1, cfg, progress=False, initial_pose="0,0,0,0,0,0")

@@ -52,6 +52,9 @@ def replay_cmd(
                                            "its ground truth grades the matches (precision, recall, pose error)"),
     rate: float | None = typer.Option(None, "--rate", help="hand the clouds over at this multiple of the bag's pace "
                                          "through the node's live pipeline (drops, latency); default: every cloud in turn"),
+    initial_pose: str | None = typer.Option(None, "--initial-pose", help="localization: where the robot starts in the "
+                                             "map, x,y,z,roll,pitch,yaw (as the node's initial_pose_topic), or 'truth' "
+                                             "(with --map-bag: the first cloud's ground truth in the map frame)"),
     verbose: bool = typer.Option(False, "--verbose", help="on an error, the traceback too (else one line)"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
 ) -> None:
@@ -72,7 +75,7 @@ def replay_cmd(
     try:
         cfg = _config(config, descriptor, model, sensor)
         result = replay(bag, cfg, out, topic, odom_topic, gt_topic, output_bag, radius, progress, rate=rate,
-                        log=typer.echo, map_bag=map_bag)
+                        log=typer.echo, map_bag=map_bag, initial_pose=initial_pose)
     except (DescriptorError, ReplayError, ValueError, OSError) as err:
         if verbose:
             raise

@@ -134,6 +134,22 @@ def evaluate_localization(query_gt: dict[int, np.ndarray], keyframes: list[tuple
     }
 
 
+def map_frame_in_truth(database: Any, map_source: Any) -> np.ndarray | None:
+    """The rigid transform that lays the map frame onto the ground truth's: fitted to the map
+    keyframes' positions against the ground truth of the bag the map was made from
+    (``map_source``, a ``BagClouds``); None with fewer than 3 posed keyframes."""
+    from mptf_ros.evaluation.trajectory_error import rigid_alignment
+
+    rows = []
+    for k in database.keyframe_ids:
+        pose, gt = database.pose(int(k)), map_source.gt.lookup(database.stamp(int(k)))
+        if pose is not None and gt is not None:
+            rows.append((pose, gt))
+    if len(rows) < 3:
+        return None
+    return rigid_alignment(np.stack([m[:3, 3] for m, _ in rows]), np.stack([g[:3, 3] for _, g in rows]))
+
+
 def _grade_map_poses(map_poses: list[Any], database: Any, map_gt: dict[int, np.ndarray],
                      query_gt: dict[int, np.ndarray], lidar_to_base: np.ndarray | None) -> dict[str, Any]:
     """Translation and yaw errors of the map poses against the queries' ground truth, in the

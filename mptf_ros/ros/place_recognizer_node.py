@@ -81,7 +81,7 @@ class PlaceRecognizerNode(Node):
             self.recognizer = self._build(self.cfg)
         sensor_detect.preload()  # the first cloud's sensor check must not wait for imports
         self.lidar_to_base = pose_from_xyzrpy(self.cfg.lidar_to_base)
-        self.counters = {"odom_refused": 0, "no_pose": 0, "published": 0, "map_poses": 0, "saves": 0, "save_failures": 0}
+        self.counters = {"odom_refused": 0, "initial_pose_refused": 0, "no_pose": 0, "published": 0, "map_poses": 0, "saves": 0, "save_failures": 0}
         self._odom_lock = threading.Lock()
         self._db_lock = threading.Lock()
         self._poses = PoseBuffer(self.cfg.odom_tolerance_s)
@@ -119,6 +119,12 @@ class PlaceRecognizerNode(Node):
         self.create_subscription(PointCloud2, self.cfg.cloud_topic, self._on_cloud, qos_profile_sensor_data)
         if self.cfg.odom_topic:
             self.create_subscription(Odometry, self.cfg.odom_topic, self._on_odom, ODOM_QOS)
+        self._initial_pose: tuple[np.ndarray, float] | None = None  # told before the recognizer was built
+        if self.cfg.initial_pose_topic and self.cfg.mode == "localization":
+            from geometry_msgs.msg import PoseWithCovarianceStamped
+
+            self.create_subscription(PoseWithCovarianceStamped, self.cfg.initial_pose_topic, self._on_initial_pose,
+                                     OUTPUT_QOS)
         self.create_service(Trigger, "~/save_database", self._on_save)
         self.add_on_set_parameters_callback(self._refuse_changes)
         if self.recognizer is None:
@@ -199,6 +205,8 @@ class PlaceRecognizerNode(Node):
             rclpy.try_shutdown()  # spin returns; main exits with status 1
             return
         self.cfg = cfg
+        if self._initial_pose is not None:
+            self._seed(*self._initial_pose)
         v = cfg.verification
         self.pipeline = LivePipeline(self.recognizer, self._load, self._on_keyframe, queue_size=v.queue_size,
                                      on_overflow=v.on_overflow, warn=self._warn, lock=self._db_lock).start()
@@ -224,6 +232,37 @@ class PlaceRecognizerNode(Node):
         self._odom_frame = msg.header.frame_id or self._odom_frame
         with self._odom_lock:
             self._poses.add(stamp_ns(msg.header) * 1e-9, pose)
+
+    def _on_initial_pose(self, msg: Any) -> None:
+        """Where the robot is in the map (``initial_pose_topic``): tracking starts from it."""
+        frame = msg.header.frame_id
+        try:
+            pose = pose_of_msg(msg)
+            why = "it contains NaN or inf" if not np.all(np.isfinite(pose)) else None
+        except ValueError as err:  # a quaternion without a direction
+            why = str(err)
+        if why is None and frame and frame != self.cfg.map_frame:
+            why = f"it is in frame {frame!r}, not map_frame {self.cfg.map_frame!r}"
+        if why is not None:
+            self.counters["initial_pose_refused"] += 1
+            self._warn(f"refusing an initial pose: {why}")
+            return
+        stamp = stamp_ns(msg.header) * 1e-9
+        if self.recognizer is None or self.pipeline is None:
+            self._initial_pose = (pose, stamp)  # used once the first cloud has built the recognizer
+            return
+        self._seed(pose, stamp)
+
+    def _seed(self, pose: np.ndarray, stamp: float) -> None:
+        odom = None
+        if self.cfg.odom_topic:
+            with self._odom_lock:  # a pose stamped 0 (some tools): the newest odometry
+                at = stamp if stamp > 0 else self._poses.newest_stamp
+                odom = None if at is None else self._poses.lookup(at)
+        self.recognizer.seed_pose(pose, stamp, odom)
+        x, y = pose[0, 3], pose[1, 3]
+        self.get_logger().info(f"initial pose x {x:.2f} y {y:.2f} m in {self.cfg.map_frame}: tracking starts from it"
+                               + ("" if odom is not None or not self.cfg.odom_topic else " (no odometry at its stamp)"))
 
     def _pose_for(self, stamp: float) -> np.ndarray | None:
         """The odometry pose at ``stamp``, waiting briefly for odometry that lags the cloud."""
@@ -370,8 +409,8 @@ class PlaceRecognizerNode(Node):
         if failure is not None:  # sticky: no check can run any more
             return f"verification unavailable, candidates go out unverified: {failure}"
         now = time.monotonic()
-        for key in ("malformed", "failed", "skipped_sparse", "skipped_degenerate", "odom_refused", "no_pose",
-                    "dropped", "verification_dropped", "published_unverified", "verification_restarts"):
+        for key in ("malformed", "failed", "skipped_sparse", "skipped_degenerate", "odom_refused", "initial_pose_refused",
+                    "no_pose", "dropped", "verification_dropped", "published_unverified", "verification_restarts"):
             if int(values[key]) > self._problems.get(key, 0):  # type: ignore[call-overload]
                 self._problems[key] = int(values[key])  # type: ignore[call-overload]
                 self._problem_seen[key] = now
