@@ -383,8 +383,8 @@ def test_a_fifo_as_database_path_is_refused_at_start(ros_env: dict[str, str], tm
 
 
 def test_live_node_keeps_up_with_the_shipped_model(ros_env: dict[str, str], tmp_path: Path) -> None:
-    """The shipped model with verification on, fed a short synthetic drive at 10 Hz over DDS
-    (every cloud a keyframe): the node keeps up (the README's figure is the long drive of
+    """The shipped model with verification on, fed a short synthetic drive and its odometry at
+    10 Hz over DDS (every cloud a keyframe): the node keeps up (the README's figure is the long drive of
     `mptf bench live`), and finds what an offline replay of the same bag finds."""
     from mptf_ros.bench.live import run_live_bench
     from mptf_ros.cli.replay import demo_frames
@@ -398,12 +398,14 @@ def test_live_node_keeps_up_with_the_shipped_model(ros_env: dict[str, str], tmp_
         pytest.skip("the shipped model is not in this checkout")
     bag = tmp_path / "drive"
     write_rosbag(bag, demo_frames(160), SensorConfig.nuscenes())  # 0.5 s apart: rate 5 is 10 Hz; revisits from ~110
-    cfg = RecognizerConfig()  # the defaults a user runs (one torch thread beside the GICP worker here)
+    # The defaults a user runs (one torch thread beside the GICP worker here), with odometry:
+    # the bench plays the bag's /odom beside the clouds, and every cloud finds its pose.
+    cfg = RecognizerConfig(odom_topic="/odom")
     offline = replay(bag, cfg, progress=False).summary["evaluation"]
     live = run_live_bench(bag, cfg, rate=5.0, echo=lambda line: None)
     ev = live["evaluation"]
     assert offline["recall"] > 0.3 and offline["precision"] == 1.0
-    assert live["dropped_share"] < 0.05, live
+    assert live["dropped_share"] < 0.05 and live["no_pose"] == 0, live
     assert ev["precision"] == 1.0 and ev["recall"] >= offline["recall"] - 0.1, (live, offline)
 
 

@@ -64,14 +64,18 @@ def run_live_bench(bag: str | Path, cfg: RecognizerConfig, rate: float = 1.0, ra
     from std_msgs.msg import Float64MultiArray
 
     from mptf_ros.loop_candidates import decode
-    from mptf_ros.ros.conversions import cloud_to_msg
+    from mptf_ros.poses import invert, pose_from_xyzrpy
+    from mptf_ros.ros.conversions import cloud_to_msg, odometry_msg
     from mptf_ros.ros.place_recognizer_node import OUTPUT_QOS
 
-    cfg = cfg.replace(diagnostics_period_s=0.5, odom_topic="")
+    cfg = cfg.replace(diagnostics_period_s=0.5)
     if map_bag is not None and (cfg.mode != "localization" or not cfg.database_path or not Path(cfg.database_path).is_file()):
         raise ValueError("--map-bag needs a config with mode: localization and the map's database_path")
-    source = BagClouds(bag, intensity_field=cfg.intensity_field or None)
-    clouds = [(c, gt) for c, _, gt in source]
+    # With the config's odom_topic the bag's odometry is played too, each pose just before its cloud.
+    source = BagClouds(bag, odom_topic=cfg.odom_topic or None, intensity_field=cfg.intensity_field or None,
+                       lidar_to_base=cfg.lidar_to_base)
+    rows = list(source)
+    clouds = [(c, gt) for c, _, gt in rows]
     if not clouds or any(gt is None for _, gt in clouds):
         raise ValueError(f"{bag} needs a ground-truth topic (/ground_truth) for every cloud to be graded")
     proc = subprocess.Popen(_node_args(cfg), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -91,6 +95,12 @@ def run_live_bench(bag: str | Path, cfg: RecognizerConfig, rate: float = 1.0, ra
                                  OUTPUT_QOS)
     node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: got["diag"].append(m), OUTPUT_QOS)
     pub = node.create_publisher(PointCloud2, cfg.cloud_topic, qos_profile_sensor_data)
+    pub_odom = None
+    if cfg.odom_topic:
+        from nav_msgs.msg import Odometry
+
+        pub_odom = node.create_publisher(Odometry, cfg.odom_topic, OUTPUT_QOS)
+        base_from_lidar = invert(pose_from_xyzrpy(cfg.lidar_to_base))
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     spinner = threading.Thread(target=executor.spin, daemon=True)
@@ -112,20 +122,28 @@ def run_live_bench(bag: str | Path, cfg: RecognizerConfig, rate: float = 1.0, ra
     try:
         wait(lambda: pub.get_subscription_count() > 0 and bool(diag()), "the node", 120.0)
         msgs = [cloud_to_msg(c.xyz, c.intensity, c.stamp_ns) for c, _ in clouds]
+        odom_msgs = [None if pub_odom is None or odom is None else odometry_msg(odom @ base_from_lidar, c.stamp_ns)
+                     for c, odom, _ in rows]
+
+        def play(i: int) -> None:
+            if odom_msgs[i] is not None:
+                pub_odom.publish(odom_msgs[i])
+            pub.publish(msgs[i])
+
         # The first cloud settles the sensor (and with several shipped models, builds the
         # recognizer): send it until the node is ready, then play the drive from its start.
         settle = time.monotonic() + 120.0
         while diag().get("ready") == "0" and time.monotonic() < settle and proc.poll() is None:
-            pub.publish(msgs[0])
+            play(0)
             time.sleep(0.5)
         wait(lambda: diag().get("ready") != "0", "the node to settle the sensor", 5.0)
         echo(f"playing {len(msgs)} clouds of {bag} at {rate:g}x ({(clouds[-1][0].stamp_s - clouds[0][0].stamp_s) / rate:.0f} s)")
         t0, s0 = time.monotonic(), clouds[0][0].stamp_s
-        for (cloud, _), msg in zip(clouds, msgs):
+        for i, (cloud, _) in enumerate(clouds):
             delay = t0 + (cloud.stamp_s - s0) / rate - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-            pub.publish(msg)
+            play(i)
         wait(lambda: int(diag().get("clouds", -1)) + int(diag().get("malformed", 0)) + int(diag().get("dropped", 0))
              >= int(diag().get("received", 1 << 30)) and diag().get("verification_queue") == "0", "the node to finish", timeout_s)
         time.sleep(1.0)  # the last candidates and diagnostics on their way
@@ -151,7 +169,6 @@ def run_live_bench(bag: str | Path, cfg: RecognizerConfig, rate: float = 1.0, ra
     else:  # queries are this bag's clouds, matches the map's keyframe ids
         from mptf_ros.database import DescriptorDatabase
         from mptf_ros.evaluation.loops import evaluate_localization
-        from mptf_ros.poses import pose_from_xyzrpy
 
         graded = [LoopCandidate(**{**vars(c), "query_id": index[round(c.query_stamp, 6)]})
                   for c in candidates if round(c.query_stamp, 6) in index]
@@ -174,6 +191,7 @@ def run_live_bench(bag: str | Path, cfg: RecognizerConfig, rate: float = 1.0, ra
         "keyframes": int(state["keyframes"]), "candidates": len(candidates),
         "verification_dropped": int(state["verification_dropped"]), "published_unverified": int(state["published_unverified"]),
         "verification_queue_peak": int(state["verification_queue_peak"]),
+        "odom_topic": cfg.odom_topic, "no_pose": int(state.get("no_pose", 0)),
         "latency_ms_median": float(state["latency_ms_median"]), "latency_ms_p95": float(state["latency_ms_p95"]),
         "evaluation": evaluation,
     }

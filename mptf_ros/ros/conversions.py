@@ -9,6 +9,7 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PoseWithCovarianceStamped
+from nav_msgs.msg import Odometry
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Float64MultiArray, Header, MultiArrayDimension
 from visualization_msgs.msg import Marker, MarkerArray
@@ -23,6 +24,7 @@ __all__ = [
     "markers_msg",
     "diagnostics_msg",
     "map_pose_msg",
+    "odometry_msg",
 ]
 
 
@@ -99,4 +101,17 @@ def map_pose_msg(pose: np.ndarray, covariance: np.ndarray, frame_id: str, stamp_
     p.position.x, p.position.y, p.position.z = (float(v) for v in pose[:3, 3])
     p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = quat_from_matrix(pose[:3, :3])
     msg.pose.covariance = [float(v) for v in np.asarray(covariance, dtype=np.float64).reshape(36)]
+    return msg
+
+
+def odometry_msg(pose: np.ndarray, stamp_ns: int, frame_id: str = "odom", child_frame_id: str = "base_link") -> Odometry:
+    """A ``nav_msgs/Odometry`` of a base pose (4x4) in the odometry frame."""
+    from mptf_ros.poses import quat_from_matrix
+
+    msg = Odometry()
+    msg.header = Header(stamp=time_msg(stamp_ns), frame_id=frame_id)
+    msg.child_frame_id = child_frame_id
+    p = msg.pose.pose
+    p.position.x, p.position.y, p.position.z = (float(v) for v in pose[:3, 3])
+    p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = quat_from_matrix(pose[:3, :3])
     return msg
