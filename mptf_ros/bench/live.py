@@ -3,7 +3,8 @@
 What a replay reports is not what the node does live: the node drops the clouds that arrive
 while it is busy. This benchmark starts the installed ``place_recognizer`` executable, plays
 the bag's clouds to it over real DDS at ``rate`` times the bag's pace (our own player: the
-clouds re-sent as x, y, z, intensity PointCloud2), records ``/mptf/loop_candidates`` and
+clouds re-sent as x, y, z, intensity PointCloud2; with ``odom_topic`` set, the bag's odometry
+as nav_msgs/Odometry just before each cloud), records ``/mptf/loop_candidates`` and
 ``/diagnostics``, stops the node and grades the candidates against the bag's ground truth with
 :func:`mptf_ros.replay.evaluate`, over every cloud of the bag (a dropped cloud is a revisit
 the node did not find). The same config can be replayed with ``mptf replay --config`` for the
@@ -53,7 +54,8 @@ def _node_args(cfg: RecognizerConfig) -> list[str]:
 def run_live_bench(bag: str | Path, cfg: RecognizerConfig, rate: float = 1.0, radius: float = 9.0,
                    out: Path | None = None, echo: Callable[[str], Any] = print, timeout_s: float = 600.0,
                    map_bag: str | Path | None = None) -> dict[str, Any]:
-    """Play ``bag`` to a fresh node built from ``cfg``; return (and write to ``out``) the summary.
+    """Play ``bag`` to a fresh node built from ``cfg`` (with ``cfg.odom_topic``, the bag's
+    odometry too, each pose just before its cloud); return (and write to ``out``) the summary.
     ``map_bag``: ``cfg`` localises in its ``database_path``, a map made from that bag; graded
     with :func:`~mptf_ros.evaluation.loops.evaluate_localization` as ``mptf replay --map-bag``."""
     import rclpy

@@ -202,7 +202,8 @@ def bench_live_cmd(
     map_bag: Path | None = typer.Option(None, "--map-bag", help="localisation: the bag the config's database_path "
                                            "was mapped from (mode: localization), graded against both ground truths"),
 ) -> None:
-    """Start the place_recognizer node, play the bag's clouds to it at --rate over DDS, and
+    """Start the place_recognizer node, play the bag's clouds (and its odometry, when the config
+    sets odom_topic) to it at --rate over DDS, and
     grade what it publishes against the bag's ground truth (dropped clouds count as misses);
     with --map-bag, a localisation in the config's map, graded like `mptf replay --map-bag`.
     Needs the ROS 2 wheels (make install); run it where DDS may talk (here: inside
