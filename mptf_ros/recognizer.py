@@ -450,11 +450,11 @@ class PlaceRecognizer:
 
     def _tracked_order(self, keyframe: Keyframe) -> tuple[list[Any], dict[int, np.ndarray]]:
         """Localization: the matches to check, in order, and the predicted ``T_match_query`` of
-        each near one. While localised (a verified pose in the last ``TRACK_KEYFRAMES``
-        keyframes) the robot is near its predicted pose (:func:`predicted_lidar_pose`): every match
-        within ``TRACK_RADIUS_M`` of it first, nearest first, each with the prediction as its
-        GICP start, farther ones only to fill up to ``tracked_verified`` (each failed check
-        costs a GICP); lost, all ``max_verified`` are tried in the descriptor's order."""
+        each near one. While localised (:func:`predicted_lidar_pose` gives a pose) the robot is
+        near its prediction: the matches within ``TRACK_RADIUS_M`` of it first, nearest first,
+        each with the prediction as its GICP start, then the farther ones, at most
+        ``tracked_verified`` in all (each failed check costs a GICP); lost, all ``max_verified``
+        are tried in the descriptor's order."""
         predicted = predicted_lidar_pose(self._fixes, keyframe.id, keyframe.stamp_s, keyframe.pose)
         if predicted is None:
             return keyframe.matches, {}

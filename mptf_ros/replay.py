@@ -31,7 +31,13 @@ from mptf_ros.config import CANDIDATES_TOPIC, RecognizerConfig
 from mptf_ros.config_files import render_yaml
 from mptf_ros.datasets.base import DatasetError
 from mptf_ros.datasets.rosbag import BagClouds
-from mptf_ros.evaluation.loops import evaluate, evaluate_localization, map_frame_in_truth, plot_trajectory
+from mptf_ros.evaluation.loops import (
+    evaluate,
+    evaluate_localization,
+    map_frame_in_truth,
+    map_keyframe_truth,
+    plot_trajectory,
+)
 from mptf_ros.loop_candidates import FIELDS, LoopCandidate
 from mptf_ros.map_pose import MapPose, best_map_pose
 from mptf_ros.poses import invert
@@ -242,7 +248,7 @@ def _initial_pose(spec: str, rec: PlaceRecognizer, map_bag: str | Path | None, g
         return lambda gt: pose
     if map_bag is None:
         raise ReplayError("--initial-pose truth needs --map-bag (the ground truth of the map's bag)")
-    align = map_frame_in_truth(rec.database, BagClouds(map_bag, gt_topic=gt_topic))
+    align = map_frame_in_truth(rec.database, map_keyframe_truth(rec.database, BagClouds(map_bag, gt_topic=gt_topic)))
     if align is None:
         raise ReplayError("--initial-pose truth: the map keyframes have no poses to lay onto the ground truth")
 

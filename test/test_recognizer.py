@@ -321,6 +321,17 @@ def test_a_loaded_map_follows_the_config(drive, tmp_path: Path) -> None:  # noqa
     assert read_header(path)["index"] == "hnsw"
 
 
+def _map_of_first_lap(clouds: list[Cloud], poses: list[np.ndarray], tmp_path: Path) -> Path:
+    """A Scan Context map (keyframe poses and clouds) of ``clouds``, saved under ``tmp_path``."""
+    mapper = PlaceRecognizer.from_config(RecognizerConfig(descriptor="scan_context", exclude_recent_s=20.0,
+                                                          exclude_recent_frames=10))
+    for cloud, pose in zip(clouds, poses):
+        mapper.process(cloud, pose)
+    path = mapper.save_database(tmp_path / "map.mptfdb")
+    mapper.close()
+    return path
+
+
 def test_the_pose_is_carried_forward_by_odometry_or_at_the_last_velocity() -> None:
     from mptf_ros.poses import invert
     from mptf_ros.recognizer import TRACK_KEYFRAMES, TRACK_ODOM_KEYFRAMES, LocalisationFix, predicted_lidar_pose
@@ -355,12 +366,7 @@ def test_localised_the_map_keyframe_at_the_predicted_pose_is_checked_first_and_f
 
     clouds, poses = drive
     lap = len(clouds) // 2
-    mapper = PlaceRecognizer.from_config(RecognizerConfig(descriptor="scan_context", exclude_recent_s=20.0,
-                                                          exclude_recent_frames=10))
-    for cloud, pose in zip(clouds[:lap], poses[:lap]):
-        mapper.process(cloud, pose)
-    path = mapper.save_database(tmp_path / "map.mptfdb")
-    mapper.close()
+    path = _map_of_first_lap(clouds[:lap], poses[:lap], tmp_path)
     cfg = RecognizerConfig(descriptor="scan_context", mode="localization", database_path=str(path), top_k=8,
                            distance_threshold=0.03, verification={"max_candidates": 8, "tracked_candidates": 2})
     loc = PlaceRecognizer.from_config(cfg)
@@ -498,12 +504,7 @@ def test_an_initial_pose_starts_the_tracking_where_the_descriptor_finds_nothing(
     with every pose right."""
     clouds, poses = drive
     lap = len(clouds) // 2
-    mapper = PlaceRecognizer.from_config(RecognizerConfig(descriptor="scan_context", exclude_recent_s=20.0,
-                                                          exclude_recent_frames=10))
-    for cloud, pose in zip(clouds[:lap], poses[:lap]):
-        mapper.process(cloud, pose)
-    path = mapper.save_database(tmp_path / "map.mptfdb")
-    mapper.close()
+    path = _map_of_first_lap(clouds[:lap], poses[:lap], tmp_path)
     cfg = RecognizerConfig(descriptor="scan_context", mode="localization", database_path=str(path),
                            distance_threshold=1e-6)
     odom_from_map = pose_from_xyzrpy([30.0, -12.0, 0.0, 0.0, 0.0, 1.2])  # the odometry has a frame of its own

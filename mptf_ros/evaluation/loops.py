@@ -92,9 +92,7 @@ def evaluate_localization(query_gt: dict[int, np.ndarray], keyframes: list[tuple
     rigid fit: the map frame of ``mptf slam`` starts at the first keyframe)."""
     if map_source.gt_topic is None:
         return None
-    map_ids = [int(k) for k in database.keyframe_ids]
-    map_gt = {k: map_source.gt.lookup(float(database.stamp(k))) for k in map_ids}
-    map_gt = {k: p for k, p in map_gt.items() if p is not None}
+    map_gt = map_keyframe_truth(database, map_source)
     if not map_gt:
         return None
     map_xyz = np.stack([p[:3, 3] for p in map_gt.values()])
@@ -134,17 +132,20 @@ def evaluate_localization(query_gt: dict[int, np.ndarray], keyframes: list[tuple
     }
 
 
-def map_frame_in_truth(database: Any, map_source: Any) -> np.ndarray | None:
-    """The rigid transform that lays the map frame onto the ground truth's: fitted to the map
-    keyframes' positions against the ground truth of the bag the map was made from
-    (``map_source``, a ``BagClouds``); None with fewer than 3 posed keyframes."""
+def map_keyframe_truth(database: Any, map_source: Any) -> dict[int, np.ndarray]:
+    """The ground-truth pose of each map keyframe, by its stamp in the bag the map was made
+    from (``map_source``, a ``BagClouds``); keyframes without one are left out."""
+    truth = {int(k): map_source.gt.lookup(float(database.stamp(int(k)))) for k in database.keyframe_ids}
+    return {k: p for k, p in truth.items() if p is not None}
+
+
+def map_frame_in_truth(database: Any, map_gt: dict[int, np.ndarray]) -> np.ndarray | None:
+    """The rigid transform that lays the map frame onto the ground truth's, fitted to the map
+    keyframes' positions against their ground truth ``map_gt`` (:func:`map_keyframe_truth`);
+    None with fewer than 3 posed keyframes."""
     from mptf_ros.evaluation.trajectory_error import rigid_alignment
 
-    rows = []
-    for k in database.keyframe_ids:
-        pose, gt = database.pose(int(k)), map_source.gt.lookup(database.stamp(int(k)))
-        if pose is not None and gt is not None:
-            rows.append((pose, gt))
+    rows = [(database.pose(k), map_gt[k]) for k in map_gt if database.pose(k) is not None]
     if len(rows) < 3:
         return None
     return rigid_alignment(np.stack([m[:3, 3] for m, _ in rows]), np.stack([g[:3, 3] for _, g in rows]))
@@ -154,7 +155,6 @@ def _grade_map_poses(map_poses: list[Any], database: Any, map_gt: dict[int, np.n
                      query_gt: dict[int, np.ndarray], lidar_to_base: np.ndarray | None) -> dict[str, Any]:
     """Translation and yaw errors of the map poses against the queries' ground truth, in the
     ground truth's frame, and whether every covariance is finite and positive definite."""
-    from mptf_ros.evaluation.trajectory_error import rigid_alignment
     from mptf_ros.poses import invert, wrap_angle, yaw_of
 
     if not map_poses:
@@ -165,9 +165,9 @@ def _grade_map_poses(map_poses: list[Any], database: Any, map_gt: dict[int, np.n
     covs = [np.asarray(mp.covariance) for mp in map_poses]
     out["map_pose_covariances_positive_definite"] = bool(all(
         c.shape == (6, 6) and np.all(np.isfinite(c)) and np.linalg.eigvalsh(0.5 * (c + c.T))[0] > 0 for c in covs))
-    if len(rows) < 3:
+    align = map_frame_in_truth(database, map_gt)
+    if align is None:
         return out
-    align = rigid_alignment(np.stack([m[:3, 3] for m, _ in rows]), np.stack([g[:3, 3] for _, g in rows]))
     residual = [float(np.linalg.norm((align @ m)[:3, 3] - g[:3, 3])) for m, g in rows]
     t_err, yaw_err = [], []
     for mp in map_poses:

@@ -52,7 +52,7 @@ from mptf_ros.loop_candidates import decode
 from mptf_ros.mapping.loop_closure_graph import SKIP_REASONS, LoopClosureGraph
 from mptf_ros.mapping.pose_graph import PoseGraph
 from mptf_ros.poses import pose_from_xyzquat, quat_from_matrix, stamp_ns
-from mptf_ros.ros.conversions import cloud_to_msg, diagnostics_msg
+from mptf_ros.ros.conversions import cloud_to_msg, diagnostics_msg, odometry_msg
 
 #: A problem counter that grew within this many seconds turns /diagnostics to WARN.
 WARN_WINDOW_S = 10.0
@@ -209,13 +209,7 @@ class PoseGraphNode(Node):
         self.map_to_odom_pub.publish(tf)
         if self.tf_broadcaster is not None:
             self.tf_broadcaster.sendTransform(tf)
-        corrected = Odometry()
-        corrected.header.stamp = msg.header.stamp
-        corrected.header.frame_id, corrected.child_frame_id = self.map_frame, msg.child_frame_id
-        T = correction @ pose
-        p, q = corrected.pose.pose.position, corrected.pose.pose.orientation
-        p.x, p.y, p.z = (float(v) for v in T[:3, 3])
-        q.x, q.y, q.z, q.w = quat_from_matrix(T[:3, :3])
+        corrected = odometry_msg(correction @ pose, stamp_ns(msg.header), self.map_frame, msg.child_frame_id)
         corrected.pose.covariance = msg.pose.covariance
         corrected.twist = msg.twist  # in the child frame: a map correction leaves it as it is
         self.corrected_pub.publish(corrected)
