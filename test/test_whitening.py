@@ -132,6 +132,13 @@ def test_mptf_whiten_end_to_end(tmp_path: Path) -> None:
     white, sensor = model_from_checkpoint(out)
     assert white.config.whitening and sensor == NARROW
     assert not torch.allclose(white.whiten_proj, torch.eye(white.config.descriptor_dim))
-    # A whitened checkpoint is refused as input: the whitening is learned once, on the plain one.
-    res = CliRunner().invoke(app, ["whiten", str(out), "--root", str(root), "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "x.pt")])
-    assert res.exit_code == 2 and "already ends with a whitening" in res.output
+    # A whitened checkpoint or an exported (whitened) file is whitened anew from its plain
+    # network: the same data give the same whitening, not one on top of the other.
+    exported = export_torchscript(white, tmp_path / "white_model.pt", sensor=NARROW)
+    for source in (out, exported):
+        again = tmp_path / f"again_{source.stem}.pt"
+        res = CliRunner().invoke(app, ["whiten", str(source), *args[2:6], "--out", str(again), *args[8:]])
+        assert res.exit_code == 0, res.output
+        redone, _ = model_from_checkpoint(again)
+        torch.testing.assert_close(redone.whiten_proj, white.whiten_proj, atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(redone.whiten_mean, white.whiten_mean, atol=1e-5, rtol=1e-5)

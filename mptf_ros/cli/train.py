@@ -346,7 +346,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
 
     @app.command()
     def whiten(
-        checkpoint: Path = typer.Argument(..., help="Training checkpoint (mptf train's last.pt or best.pt)."),
+        checkpoint: Path = typer.Argument(..., help="Training checkpoint (mptf train's last.pt or best.pt) or an exported model file: its network, whatever whitening it ends with replaced."),
         out: Path = typer.Option(..., "--out", help="Checkpoint to write: the same network ending with the learned whitening."),
         dataset: str = typer.Option("synthetic", "--dataset", help=f"Data to learn it from (the training data): {', '.join(DATASET_NAMES)}."),
         root: list[Path] = typer.Option(..., "--root", help="Dataset root; repeat for several (as for mptf train)."),
@@ -372,12 +372,15 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
           mptf whiten runs/synth/last.pt --root /tmp/towns --cache runs/cache --out runs/synth/whitened.pt
 
           mptf export runs/synth/whitened.pt models/mptf_synthetic.pt --half
+
+          mptf whiten models/mptf_synthetic.pt --root /tmp/mixed_towns --out runs/xsensor.pt   (a shipped file whitened anew)
         """
         import numpy as np
         import torch
         from tqdm import tqdm
 
-        from mptf_ros.model import ModelFileError, load_checkpoint, model_from_checkpoint, save_checkpoint
+        from mptf_ros.model import MPTFNet, ModelFileError, network_weights, save_checkpoint
+        from mptf_ros.model.export import recorded_trained_sensors
         from mptf_ros.training import InputCache, MiningConfig, build_pool
         from mptf_ros.training.whitening import learn_whitening, whiten_network, whitening_pairs
 
@@ -386,14 +389,15 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
         if threads > 0:
             torch.set_num_threads(threads)
         try:
-            net, sensor = model_from_checkpoint(checkpoint)
-            source_extra = load_checkpoint(checkpoint)["extra"]
+            # The plain network (network_weights leaves a whitening out), so a whitened
+            # checkpoint or a shipped file is whitened anew, not twice.
+            state, config, sensor = network_weights(checkpoint)
+            trained = recorded_trained_sensors(checkpoint)
         except ModelFileError as err:
             typer.echo(f"error: {err}", err=True)
             raise typer.Exit(2) from err
-        if net.config.whitening:
-            typer.echo(f"error: {checkpoint} already ends with a whitening; give the checkpoint it was made from", err=True)
-            raise typer.Exit(2)
+        net = MPTFNet(config)
+        net.load_state_dict(state)
         seqs = _training_sequences(dataset, list(root), _parse_kv(dataset_arg))
         if not seqs:
             typer.echo("error: no sequences found", err=True)
@@ -430,8 +434,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
             raise typer.Exit(2) from err
         ckpt_extra = {"whitening": json.dumps({"source": str(checkpoint), "frames": int(len(x)), "pairs": int(len(pairs)),
                                                "radius_m": radius, "shrinkage": shrinkage, "dataset": dataset})}
-        if "trained_sensors" in source_extra:  # what the network was trained on, for mptf export
-            ckpt_extra["trained_sensors"] = source_extra["trained_sensors"]
+        if trained is not None:  # what the network was trained on, for mptf export
+            ckpt_extra["trained_sensors"] = json.dumps(trained)
         save_checkpoint(out, whiten_network(net.cpu(), mean, proj), sensor, extra=ckpt_extra)
         typer.echo(f"learned the whitening from {len(x)} frames and {len(pairs)} same-place pairs; wrote {out}")
         typer.echo(f"export with: mptf export {out} model.pt")

@@ -304,6 +304,22 @@ def read_trained_sensors(path: str | Path) -> list[dict[str, Any]] | None:
     return _meta_trained(path, _read_meta(path))
 
 
+def recorded_trained_sensors(path: str | Path) -> list[dict[str, Any]] | None:
+    """The ``trained_sensors`` that a model file's metadata or a checkpoint's extra values
+    record (what its network was trained on); None when absent. Unlike
+    :func:`read_trained_sensors`, a model file's validated sidecar does not count: it vouches
+    for that file only, not for a network made from its weights."""
+    path = Path(path)
+    try:
+        raw = _read_meta(path).get("trained_sensors")
+    except ModelFileError:
+        return checkpoint_trained_sensors(load_checkpoint(path)["extra"])
+    try:
+        return None if raw is None else _trained_records(raw)
+    except (KeyError, TypeError, ValueError) as err:
+        raise ModelFileError(f"{path} has broken MPTF metadata: trained_sensors: {err!r}") from err
+
+
 def checkpoint_trained_sensors(extra: dict[str, Any]) -> list[dict[str, Any]] | None:
     """The ``trained_sensors`` a checkpoint's extra values carry (None when absent)."""
     raw = extra.get("trained_sensors")
