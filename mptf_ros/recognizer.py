@@ -44,6 +44,11 @@ NAN = math.nan
 #: 1.0), chosen with the other localization defaults on validation towns 5161 and 5162
 #: (docs/node.md): every match is verified, and the first that passes gives the pose.
 LOCALIZATION_THRESHOLD_SCALE = 1.25
+#: ... and by this much (mptf: 0.8 -> 1.4) when the map was made with another sensor than the
+#: clouds': descriptors of one place seen by two LiDARs lie further apart (the right map
+#: keyframe still ranks first), and verification measures the fitness both ways. Chosen on
+#: validation town 7170 (an HDL-32E map, OS1-64 and VLP-16 drives; docs/sensors.md).
+CROSS_SENSOR_THRESHOLD_SCALE = 1.75
 #: Localization tracking (``_tracked_order``): keyframes a verified pose stays the prior, and
 #: the radius around the predicted pose whose matches are checked first (from the prediction).
 TRACK_KEYFRAMES = 10
@@ -195,6 +200,7 @@ class PlaceRecognizer:
         if mode == "localization":  # the map is queried only: let verification decide on more matches
             default *= LOCALIZATION_THRESHOLD_SCALE
         self.distance_threshold = default if distance_threshold is None else float(distance_threshold)
+        self._threshold_is_default = distance_threshold is None
         self.max_verified = int(max_verified)
         self.tracked_verified = int(tracked_verified)
         #: localization: the last two verified poses, oldest first
@@ -288,15 +294,21 @@ class PlaceRecognizer:
             map_lock=lock,
         )
         rec.database_path = str(cfg.database_path or "")
-        rec._fit_verification_to(clouds_sensor(descriptor))
+        rec._fit_to_map_sensor(clouds_sensor(descriptor))
         return rec
 
-    def _fit_verification_to(self, sensor: str | None) -> None:
+    def _fit_to_map_sensor(self, sensor: str | None) -> None:
         """A map whose clouds are another sensor's than ``sensor`` (the queries') is verified
-        with the fitness measured both ways (``Registrar.set_fitness_both_ways``)."""
-        if self.verifier is not None and sensor and self.database.sensor and self.database.sensor != sensor \
-                and len(self.database):
-            self.verifier.set_fitness_both_ways(True)
+        with the fitness measured both ways (``Registrar.set_fitness_both_ways``) and, in
+        localization with the default threshold, matched under the wider
+        :data:`CROSS_SENSOR_THRESHOLD_SCALE` (verification decides; without it nothing changes)."""
+        if not (sensor and self.database.sensor and self.database.sensor != sensor and len(self.database)):
+            return
+        if self.verifier is None:  # nothing checks a wider match: keep the threshold
+            return
+        self.verifier.set_fitness_both_ways(True)
+        if self.mode == "localization" and self._threshold_is_default:
+            self.distance_threshold = float(self.descriptor.default_distance_threshold) * CROSS_SENSOR_THRESHOLD_SCALE
 
     def use_sensor(self, sensor: SensorConfig, log: Any = None) -> None:
         """The clouds come from ``sensor`` (told by the first clouds, when the recognizer was
@@ -315,7 +327,7 @@ class PlaceRecognizer:
         note = sensor_note(self.database, sensor.name, self.database_path or None)
         if note and log is not None:
             log(note)
-        self._fit_verification_to(sensor.name)
+        self._fit_to_map_sensor(sensor.name)
 
     # ------------------------------------------------------------------------------------
 

@@ -536,6 +536,10 @@ def test_an_initial_pose_starts_the_tracking_where_the_descriptor_finds_nothing(
 
 
 def test_a_map_of_another_sensor_is_verified_with_the_fitness_both_ways(drive, tmp_path: Path) -> None:  # noqa: ANN001
+    """... and matched under the wider cross-sensor threshold when the config leaves it at
+    the default and a verifier checks every match."""
+    from mptf_ros.recognizer import CROSS_SENSOR_THRESHOLD_SCALE, LOCALIZATION_THRESHOLD_SCALE
+
     clouds, _ = drive
     path = tmp_path / "map.mptfdb"
     mapper = PlaceRecognizer.from_config(RecognizerConfig(descriptor="scan_context", sensor="kitti", database_path=str(path),
@@ -545,9 +549,17 @@ def test_a_map_of_another_sensor_is_verified_with_the_fitness_both_ways(drive, t
     mapper.save_database(path)
     mapper.close()
     cfg = RecognizerConfig(descriptor="scan_context", sensor="nuscenes", mode="localization", database_path=str(path))
-    for sensor, both in (("nuscenes", True), ("kitti", False)):
+    default = 0.2  # Scan Context's
+    for sensor, both, scale in (("nuscenes", True, CROSS_SENSOR_THRESHOLD_SCALE), ("kitti", False, LOCALIZATION_THRESHOLD_SCALE)):
         loc = PlaceRecognizer.from_config(cfg.replace(sensor=sensor))
         try:
             assert loc.verifier.fitness_both_ways is both, sensor
+            assert loc.distance_threshold == pytest.approx(default * scale), sensor
+        finally:
+            loc.close()
+    for other in (cfg.replace(distance_threshold=0.15), cfg.replace(verification={"icp": False})):
+        loc = PlaceRecognizer.from_config(other)
+        try:  # a threshold the user set, or matches nothing verifies, stay as they are
+            assert loc.distance_threshold == pytest.approx(0.15 if other.distance_threshold > 0 else default * LOCALIZATION_THRESHOLD_SCALE)
         finally:
             loc.close()
