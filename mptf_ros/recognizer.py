@@ -302,9 +302,9 @@ class PlaceRecognizer:
         with the fitness measured both ways (``Registrar.set_fitness_both_ways``) and, in
         localization with the default threshold, matched under the wider
         :data:`CROSS_SENSOR_THRESHOLD_SCALE` (verification decides; without it nothing changes)."""
-        if not (sensor and self.database.sensor and self.database.sensor != sensor and len(self.database)):
-            return
-        if self.verifier is None:  # nothing checks a wider match: keep the threshold
+        # without a verifier nothing would check a wider match: then nothing changes
+        if self.verifier is None or not (sensor and self.database.sensor and self.database.sensor != sensor
+                                         and len(self.database)):
             return
         self.verifier.set_fitness_both_ways(True)
         if self.mode == "localization" and self._threshold_is_default:

@@ -557,9 +557,11 @@ def test_a_map_of_another_sensor_is_verified_with_the_fitness_both_ways(drive, t
             assert loc.distance_threshold == pytest.approx(default * scale), sensor
         finally:
             loc.close()
-    for other in (cfg.replace(distance_threshold=0.15), cfg.replace(verification={"icp": False})):
+    # a threshold the user set, or matches nothing verifies, stay as they are
+    for other, expected in ((cfg.replace(distance_threshold=0.15), 0.15),
+                            (cfg.replace(verification={"icp": False}), default * LOCALIZATION_THRESHOLD_SCALE)):
         loc = PlaceRecognizer.from_config(other)
-        try:  # a threshold the user set, or matches nothing verifies, stay as they are
-            assert loc.distance_threshold == pytest.approx(0.15 if other.distance_threshold > 0 else default * LOCALIZATION_THRESHOLD_SCALE)
+        try:
+            assert loc.distance_threshold == pytest.approx(expected)
         finally:
             loc.close()

@@ -287,13 +287,19 @@ def read_validated_sensors(path: str | Path, sha256: str | None = None) -> list[
     return records if sha256 == wanted else None
 
 
-def _meta_trained(path: Path, meta: dict[str, Any], sha256: str | None = None) -> list[dict[str, Any]] | None:
+def _meta_trained_records(path: Path, meta: dict[str, Any]) -> list[dict[str, Any]] | None:
+    """The ``trained_sensors`` a model file's metadata records; None when absent."""
     if meta.get("trained_sensors") is None:
-        return read_validated_sensors(path, sha256)
+        return None
     try:
         return _trained_records(meta["trained_sensors"])
     except (KeyError, TypeError, ValueError) as err:
         raise ModelFileError(f"{path} has broken MPTF metadata: trained_sensors: {err!r}") from err
+
+
+def _meta_trained(path: Path, meta: dict[str, Any], sha256: str | None = None) -> list[dict[str, Any]] | None:
+    recorded = _meta_trained_records(path, meta)
+    return read_validated_sensors(path, sha256) if recorded is None else recorded
 
 
 def read_trained_sensors(path: str | Path) -> list[dict[str, Any]] | None:
@@ -311,13 +317,10 @@ def recorded_trained_sensors(path: str | Path) -> list[dict[str, Any]] | None:
     for that file only, not for a network made from its weights."""
     path = Path(path)
     try:
-        raw = _read_meta(path).get("trained_sensors")
+        meta = _read_meta(path)
     except ModelFileError:
         return checkpoint_trained_sensors(load_checkpoint(path)["extra"])
-    try:
-        return None if raw is None else _trained_records(raw)
-    except (KeyError, TypeError, ValueError) as err:
-        raise ModelFileError(f"{path} has broken MPTF metadata: trained_sensors: {err!r}") from err
+    return _meta_trained_records(path, meta)
 
 
 def checkpoint_trained_sensors(extra: dict[str, Any]) -> list[dict[str, Any]] | None:
