@@ -174,6 +174,28 @@ def test_mptf_export_command(model: MPTFNet, tmp_path: Path) -> None:
     assert bad.exit_code == 1 and "does not exist" in bad.output
 
 
+def test_a_file_carries_its_match_threshold(model: MPTFNet, exported: Path, tmp_path: Path) -> None:
+    """``mptf export --distance-threshold``: the file's descriptors have their own scale, so
+    the back end's default threshold (and localization's widening of it) is the file's; a
+    file without one keeps 0.8; a threshold that is not a positive number is refused."""
+    from mptf_ros.cli.model import register
+    from mptf_ros.descriptors.mptf import MptfDescriptor
+
+    app, bench = typer.Typer(), typer.Typer()
+    app.add_typer(bench, name="bench")
+    register(app, bench)
+    ckpt = save_checkpoint(tmp_path / "ckpt.pt", model, SensorConfig.nuscenes())
+    out = tmp_path / "mptf.pt"
+    result = CliRunner().invoke(app, ["export", str(ckpt), str(out), "--distance-threshold", "0.6"])
+    assert result.exit_code == 0, result.output
+    assert load_model(out).distance_threshold == 0.6 and load_model(exported).distance_threshold is None
+    assert MptfDescriptor(out, device="cpu").default_distance_threshold == 0.6
+    assert MptfDescriptor(exported, device="cpu").default_distance_threshold == 0.8
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="positive"):
+            export_torchscript(model, tmp_path / "bad.pt", SensorConfig.nuscenes(), distance_threshold=bad)
+
+
 def test_two_argument_export_assumes_the_preset_of_the_row_count(tmp_path):
     """The contract calls export_torchscript(model, path): a 32-row model is a nuScenes-preset model,
     a 64-row one a KITTI-preset model; other row counts need the sensor."""

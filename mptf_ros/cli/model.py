@@ -17,6 +17,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         checkpoint: Path = typer.Argument(..., help="Training checkpoint (written by save_checkpoint / mptf train)."),
         out: Path = typer.Argument(..., help="TorchScript model file to write (atomic)."),
         half: bool = typer.Option(False, "--half", help="Store fp16 weights (half the size; load_model casts back to fp32)."),
+        distance_threshold: float | None = typer.Option(None, "--distance-threshold", help="Descriptor distance under which a match is accepted with this file (the node's default distance_threshold in place of 0.8; choose it on validation drives)."),
     ) -> None:
         """Export a checkpoint as a TorchScript model file that carries its sensor and model configs,
         and the sensors it was trained on (the checkpoint's ``trained_sensors``: the file serves
@@ -30,7 +31,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         try:
             model, sensor = model_from_checkpoint(checkpoint)
             trained = checkpoint_trained_sensors(load_checkpoint(checkpoint)["extra"])
-            export_torchscript(model, out, sensor, half=half, trained_sensors=trained)
+            export_torchscript(model, out, sensor, half=half, trained_sensors=trained, distance_threshold=distance_threshold)
             loaded = load_model(out, "cpu", sensor=sensor)
         except ValueError as err:
             typer.echo(f"error: {err}", err=True)

@@ -127,14 +127,19 @@ def _trained_records(trained: Any) -> list[dict[str, Any]]:
 
 def export_torchscript(
     model: torch.nn.Module, path: str | Path, sensor: SensorConfig | None = None, half: bool = False,
-    trained_sensors: Any = None,
+    trained_sensors: Any = None, distance_threshold: float | None = None,
 ) -> Path:
     """Script ``model`` and write it to ``path`` with its configs; fp32 unless ``half`` (fp16
     weights, cast back to fp32 by ``load_model``). ``sensor`` defaults to ``model.sensor``, else
     to the preset with the model's row count (32: nuScenes, 64: KITTI), as the two-argument
     call expects. ``trained_sensors``: the SensorConfigs (or ``beam_geometry`` records) of its
     training data, recorded so the file serves every sensor within their envelope; None
-    records nothing (the file serves its own geometry only)."""
+    records nothing (the file serves its own geometry only). ``distance_threshold``: the
+    descriptor distance under which a match is accepted with this file (its descriptors'
+    scale, chosen on validation drives), the back end's default in place of 0.8; None records
+    nothing."""
+    if distance_threshold is not None and not (math.isfinite(distance_threshold) and distance_threshold > 0):
+        raise ValueError(f"distance_threshold must be a positive number, got {distance_threshold}")
     net = _unwrap(model)
     cfg = net.config
     sensor = sensor if sensor is not None else getattr(model, "sensor", None)
@@ -161,6 +166,8 @@ def export_torchscript(
     }
     if trained_sensors is not None:
         meta["trained_sensors"] = _trained_records(trained_sensors)
+    if distance_threshold is not None:
+        meta["distance_threshold"] = float(distance_threshold)
     path = Path(path)
     with _quiet_jit():
         _atomic_write(path, lambda tmp: torch.jit.save(scripted, str(tmp), _extra_files={META_NAME: json.dumps(meta)}))
@@ -177,8 +184,11 @@ class LoadedModel:
     def __init__(
         self, module: torch.jit.ScriptModule, sensor: SensorConfig, config: ModelConfig, sha256: str,
         device: torch.device, path: Path, dtype: str, trained_sensors: list[dict[str, Any]] | None = None,
+        distance_threshold: float | None = None,
     ) -> None:
         self.module = module
+        #: the match threshold the file was made with (``export_torchscript``), None: the back end's
+        self.distance_threshold = distance_threshold
         #: every sensor of the training data (beam_geometry records), None for older files
         self.trained_sensors = trained_sensors
         self.sensor = sensor
@@ -367,6 +377,9 @@ def load_model(
         config = ModelConfig.from_dict(meta["model_config"])
         stored = SensorConfig.from_dict(meta["sensor"])
         trained = _meta_trained(path, meta, sha256)
+        threshold = meta.get("distance_threshold")
+        if threshold is not None and not (isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold > 0):
+            raise ValueError(f"distance_threshold {threshold!r} is not a positive number")
     except (ValueError, KeyError, TypeError) as err:
         raise ModelFileError(f"{path} has broken MPTF metadata: {err}") from err
     if sensor is not None:
@@ -379,7 +392,8 @@ def load_model(
     if freeze:
         with _quiet_jit():
             module = torch.jit.freeze(module)
-    return LoadedModel(module, stored, config, sha256, dev, path, str(meta.get("dtype", "float32")), trained)
+    return LoadedModel(module, stored, config, sha256, dev, path, str(meta.get("dtype", "float32")), trained,
+                       None if threshold is None else float(threshold))
 
 
 def save_checkpoint(
