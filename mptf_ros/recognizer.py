@@ -40,15 +40,16 @@ __all__ = ["PlaceRecognizer", "RecognizerStats", "RecognizerError", "Keyframe", 
            "predicted_lidar_pose"]
 
 NAN = math.nan
-#: In localization the descriptor's default threshold is widened by this much (mptf: 0.8 ->
-#: 1.0), chosen with the other localization defaults on validation towns 5161 and 5162
+#: In localization the descriptor's default threshold is widened by this much (the shipped
+#: nuScenes file: 1.0 -> 1.25, a file without its own threshold 0.8 -> 1.0), chosen with the other localization defaults on validation towns 5161 and 5162
 #: (docs/node.md): every match is verified, and the first that passes gives the pose.
 LOCALIZATION_THRESHOLD_SCALE = 1.25
-#: ... and by this much (mptf: 0.8 -> 1.4) when the map was made with another sensor than the
-#: clouds': descriptors of one place seen by two LiDARs lie further apart (the right map
-#: keyframe still ranks first), and verification measures the fitness both ways. Chosen on
-#: validation town 7170 (an HDL-32E map, OS1-64 and VLP-16 drives; docs/sensors.md).
-CROSS_SENSOR_THRESHOLD_SCALE = 1.75
+#: ... and by this much instead (the shipped nuScenes file: 1.0 -> 1.4) when the map was made
+#: with another sensor than the clouds': descriptors of one place seen by two LiDARs lie
+#: further apart (the right map keyframe still ranks first), and verification measures the
+#: fitness both ways. Chosen on validation town 7170 (an HDL-32E map, OS1-64 and VLP-16
+#: drives; docs/sensors.md).
+CROSS_SENSOR_THRESHOLD_SCALE = 1.4
 #: Localization tracking (``_tracked_order``): keyframes a verified pose stays the prior, and
 #: the radius around the predicted pose whose matches are checked first (from the prediction).
 TRACK_KEYFRAMES = 10
