@@ -404,8 +404,8 @@ def test_live_node_keeps_up_with_the_shipped_model(ros_env: dict[str, str], tmp_
     offline = replay(bag, cfg, progress=False).summary["evaluation"]
     live = run_live_bench(bag, cfg, rate=5.0, echo=lambda line: None)
     ev = live["evaluation"]
-    # a floor, not a figure: 25 revisits; the shipped file finds 6 of them offline (the file before
-    # its cross-sensor whitening 8), the long drives' recall is in docs/sensors.md
+    # a floor, not a figure: 25 revisits; the shipped file finds 7 of them offline (6 at 0.8 before
+    # it carried its threshold, the file before its cross-sensor whitening 8); long drives: docs/sensors.md
     assert offline["recall"] >= 0.2 and offline["precision"] == 1.0
     assert live["dropped_share"] < 0.05 and live["no_pose"] == 0, live
     assert ev["precision"] == 1.0 and ev["recall"] >= offline["recall"] - 0.1, (live, offline)
