@@ -328,7 +328,13 @@ class PlaceRecognizer:
         note = sensor_note(self.database, sensor.name, self.database_path or None)
         if note and log is not None:
             log(note)
+        before = self.distance_threshold
         self._fit_to_map_sensor(sensor.name)
+        if log is not None and self.distance_threshold != before:
+            # the start line printed the threshold before the clouds told the sensor
+            log(f"match threshold {self.distance_threshold:g} in this map of another sensor "
+                f"({CROSS_SENSOR_THRESHOLD_SCALE:g} x the model's {self.descriptor.default_distance_threshold:g}; "
+                f"verification decides)")
 
     # ------------------------------------------------------------------------------------
 

@@ -557,6 +557,19 @@ def test_a_map_of_another_sensor_is_verified_with_the_fitness_both_ways(drive, t
             assert loc.distance_threshold == pytest.approx(default * scale), sensor
         finally:
             loc.close()
+    # sensor: auto learns the sensor from the first clouds, after the start line printed the
+    # threshold: the widening is told in a line of its own
+    from mptf_ros.sensors.sensor_config import SensorConfig
+
+    loc, lines = PlaceRecognizer.from_config(cfg.replace(sensor="kitti")), []
+    try:
+        loc.use_sensor(SensorConfig.preset("kitti"), log=lines.append)
+        assert lines == [] and loc.distance_threshold == pytest.approx(default * LOCALIZATION_THRESHOLD_SCALE)
+        loc.use_sensor(SensorConfig.preset("nuscenes"), log=lines.append)
+        assert loc.distance_threshold == pytest.approx(default * CROSS_SENSOR_THRESHOLD_SCALE)
+        assert any(f"match threshold {default * CROSS_SENSOR_THRESHOLD_SCALE:g}" in line for line in lines), lines
+    finally:
+        loc.close()
     # a threshold the user set, or matches nothing verifies, stay as they are
     for other, expected in ((cfg.replace(distance_threshold=0.15), 0.15),
                             (cfg.replace(verification={"icp": False}), default * LOCALIZATION_THRESHOLD_SCALE)):
