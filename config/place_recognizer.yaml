@@ -24,7 +24,7 @@
     min_occupied_cells: 200
     # mptf (the TorchScript network) | scan_context (training free)
     descriptor: mptf
-    # TorchScript model of the mptf descriptor; empty: the shipped model that fits the sensor (models/mptf_synthetic.pt: nuScenes, HDL-32E, VLP-16/32C, Pandar64/XT32, Ouster OS0/OS1; mptf_synthetic_kitti.pt: KITTI, HDL-64E; docs/sensors.md)
+    # TorchScript model of the mptf descriptor; empty: the shipped model that fits the sensor (models/mptf_synthetic.pt: nuScenes, HDL-32E, VLP-16/32C, Pandar64/XT32, Ouster OS0/OS1/OS2; mptf_synthetic_kitti.pt: KITTI, HDL-64E; docs/sensors.md)
     model_path: ""
     # torch device of the mptf descriptor: auto (cuda when present, else cpu) | cpu | cuda
     device: auto

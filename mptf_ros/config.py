@@ -171,7 +171,7 @@ class RecognizerConfig:
     descriptor: str = _f("mptf", "mptf (the TorchScript network) | scan_context (training free)",
                          choices=DESCRIPTORS)
     model_path: str = _f("", "TorchScript model of the mptf descriptor; empty: the shipped model that fits the sensor "
-                         "(models/mptf_synthetic.pt: nuScenes, HDL-32E, VLP-16/32C, Pandar64/XT32, Ouster OS0/OS1; "
+                         "(models/mptf_synthetic.pt: nuScenes, HDL-32E, VLP-16/32C, Pandar64/XT32, Ouster OS0/OS1/OS2; "
                          "mptf_synthetic_kitti.pt: KITTI, HDL-64E; docs/sensors.md)")
     device: str = _f("auto", "torch device of the mptf descriptor: auto (cuda when present, else cpu) | cpu | cuda",
                      check="device")

@@ -217,8 +217,7 @@ def _real_frame(source: str) -> tuple[Cloud, np.ndarray | None, CloudLayout | No
 
 #: Which shipped file serves a preset today (the rest: mptf_synthetic.pt, through the presets
 #: its validated sidecar lists); None: refused, the field of view outside both files' envelopes.
-SHIPPED_FILE_FOR = {"kitti": "mptf_synthetic_kitti.pt", "hdl64e": "mptf_synthetic_kitti.pt", "nclt": None,
-                    "os2_32": None, "os2_64": None, "os2_128": None}
+SHIPPED_FILE_FOR = {"kitti": "mptf_synthetic_kitti.pt", "hdl64e": "mptf_synthetic_kitti.pt", "nclt": None}
 
 
 @pytest.mark.parametrize(("source", "preset"), REAL_FRAMES)
