@@ -12,6 +12,20 @@ import pytest
 from mptf_ros.datasets.real_scans import REAL_SCANS, SHARED_DATA  # noqa: F401  (tests import SHARED_DATA from here)
 
 REPO = Path(__file__).resolve().parents[1]
+#: Free space the suite needs under the temporary folder: a whole run peaks at about 370 MB
+#: (bags, maps and their clouds; a passed test's tmp_path is removed at once, setup.cfg).
+TMP_SPACE_NEEDED_MB = 512
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """One clear line on a nearly full disk, instead of a hundred tests failing with ENOSPC."""
+    import shutil
+    import tempfile
+
+    free_mb = shutil.disk_usage(tempfile.gettempdir()).free / 2**20
+    if free_mb < TMP_SPACE_NEEDED_MB:
+        pytest.exit(f"only {free_mb:.0f} MB free under {tempfile.gettempdir()}; the tests need about "
+                    f"{TMP_SPACE_NEEDED_MB} MB: free some space and run them again", returncode=3)
 
 
 def real_scan_path(fmt: str) -> Path:
