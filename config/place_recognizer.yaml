@@ -12,8 +12,8 @@
     initial_pose_topic: ""
     # x, y, z (m), roll, pitch, yaw (rad) of the LiDAR in the odometry's child (base) frame; LiDAR pose = odometry pose * this; candidate poses are given in the base frame
     lidar_to_base: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-    # PointCloud2 field read as intensity (Ouster: reflectivity); empty: geometry only
-    intensity_field: intensity
+    # PointCloud2 field read as intensity; auto: reflectivity where a cloud has it (ouster-ros: its intensity is the signal in photon counts), else intensity; empty: geometry only
+    intensity_field: auto
     # sensor preset (docs/sensors.md); auto: detected from the first clouds (rings, elevations, intensity range), and with mptf the shipped model that fits it
     sensor: auto
     # clouds with fewer points within the sensor's range are skipped and counted, never inserted

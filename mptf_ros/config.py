@@ -156,7 +156,9 @@ class RecognizerConfig:
         "x, y, z (m), roll, pitch, yaw (rad) of the LiDAR in the odometry's child (base) frame; "
         "LiDAR pose = odometry pose * this; candidate poses are given in the base frame", check="pose6",
     )
-    intensity_field: str = _f("intensity", "PointCloud2 field read as intensity (Ouster: reflectivity); empty: geometry only")
+    intensity_field: str = _f("auto", "PointCloud2 field read as intensity; auto: reflectivity where a cloud has it "
+                              "(ouster-ros: its intensity is the signal in photon counts), else intensity; "
+                              "empty: geometry only")
     sensor: str = _f("auto", "sensor preset (docs/sensors.md); auto: detected from the first clouds "
                      "(rings, elevations, intensity range), and with mptf the shipped model that fits it",
                      choices=SENSORS)

@@ -9,7 +9,10 @@ import numpy as np
 import pytest
 from conftest import SHARED_DATA, real_scan_path
 
-from mptf_ros.sensors.pointcloud import cloud_from_msg, load_scan
+from mptf_ros.config import load_config
+from mptf_ros.mapping.odometry import point_times
+from mptf_ros.sensors.detect import ring_values
+from mptf_ros.sensors.pointcloud import AUTO_INTENSITY, cloud_from_msg, load_scan
 
 F32, F64, U8, U16, U32, I16, I32 = 7, 8, 2, 4, 6, 3, 5
 NP = {F32: "f4", F64: "f8", U8: "u1", U16: "u2", U32: "u4", I16: "i2", I32: "i4"}
@@ -109,6 +112,16 @@ def test_driver_layouts_decode(layout, builder, rng):
         # Ouster users may read reflectivity as intensity.
         refl = cloud_from_msg(msg, intensity_field="reflectivity")
         np.testing.assert_array_equal(refl.intensity, vals["reflectivity"][finite].astype(np.float32))
+    # "auto" (the config's default) reads reflectivity where a cloud has it, else intensity;
+    # the ring and time readers keep the same points in the same order
+    auto = cloud_from_msg(msg, intensity_field=AUTO_INTENSITY)
+    expected = vals["reflectivity"] if organized else vals["intensity"]
+    np.testing.assert_array_equal(auto.intensity, expected[finite].astype(np.float32))
+    np.testing.assert_array_equal(auto.xyz, xyz[finite])
+    rings = ring_values(msg, AUTO_INTENSITY)
+    assert rings is None or len(rings) == len(auto)
+    times = point_times(msg, AUTO_INTENSITY)
+    assert times is None or len(times) == len(auto)
 
 
 @pytest.mark.parametrize("builder", sorted(BUILDERS))
@@ -213,6 +226,10 @@ def test_real_ouster_frames_decode(bag, valid, total):
     assert np.isfinite(cloud.xyz).all() and cloud.intensity.max() > 0
     ranges = np.linalg.norm(cloud.xyz, axis=1)
     assert 0.1 < np.median(ranges) < 100.0
+    # The config's default reads the calibrated 0..255 reflectivity the presets and networks
+    # expect, not ouster-ros's intensity: the signal in photon counts (thousands close by)
+    default = cloud_from_msg(msg, load_config(None).intensity_field)
+    assert len(default) == valid and cloud.intensity.max() > 1000 >= 255 >= default.intensity.max() > 0
 
 
 def test_load_scan_formats(tmp_path):

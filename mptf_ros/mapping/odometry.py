@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from mptf_ros.poses import stamp_ns
-from mptf_ros.sensors.pointcloud import POINTFIELD_DTYPES
+from mptf_ros.sensors.pointcloud import POINTFIELD_DTYPES, intensity_field_of
 from mptf_ros.sensors.sensor_config import SensorConfig
 
 __all__ = ["LidarOdometry", "OdometryCheck", "OdometryError", "point_times", "TIME_FIELDS", "UNTRUSTED_THRESHOLD_M"]
@@ -52,6 +52,7 @@ def point_times(msg: Any, intensity_field: str | None = "intensity") -> np.ndarr
     """
     by_name = {f.name: f for f in msg.fields}
     name = next((n for n in TIME_FIELDS if n in by_name), None)
+    intensity_field = intensity_field_of(by_name, intensity_field)
     if name is None:
         return None
     wanted = ["x", "y", "z"] + ([intensity_field] if intensity_field and intensity_field in by_name else []) + [name]

@@ -30,7 +30,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from mptf_ros.sensors.lidar_specs import LIDAR_SPECS
-from mptf_ros.sensors.pointcloud import POINTFIELD_DTYPES, Cloud
+from mptf_ros.sensors.pointcloud import POINTFIELD_DTYPES, Cloud, intensity_field_of
 from mptf_ros.sensors.sensor_config import SENSOR_PRESETS, SensorConfig
 
 __all__ = ["Detection", "CloudLayout", "RING_FIELDS", "ring_values", "detect_sensor", "detect_from_msgs",
@@ -96,6 +96,7 @@ def ring_values(msg: Any, intensity_field: str | None = "intensity") -> np.ndarr
     intensity field when present)."""
     by_name = {f.name: f for f in msg.fields}
     ring = next((n for n in RING_FIELDS if n in by_name), None)
+    intensity_field = intensity_field_of(by_name, intensity_field)
     if ring is None:
         return None
     names = ["x", "y", "z", ring] + ([intensity_field] if intensity_field and intensity_field in by_name else [])

@@ -18,7 +18,7 @@ import numpy as np
 
 from mptf_ros.poses import stamp_ns
 
-__all__ = ["Cloud", "cloud_from_msg", "load_scan", "POINTFIELD_DTYPES", "SCAN_FORMATS"]
+__all__ = ["Cloud", "cloud_from_msg", "load_scan", "POINTFIELD_DTYPES", "SCAN_FORMATS", "AUTO_INTENSITY", "intensity_field_of"]
 
 log = logging.getLogger(__name__)
 
@@ -54,13 +54,29 @@ class Cloud:
         return self.stamp_ns * 1e-9
 
 
+#: The ``intensity_field`` that reads ``reflectivity`` where a cloud has that field, else
+#: ``intensity`` (:func:`intensity_field_of`): ouster-ros's ``intensity`` is the signal, photon
+#: counts that fall with range (0..several thousand), its ``reflectivity`` the calibrated 0..255
+#: of every other driver, the units the presets and the networks were made for.
+AUTO_INTENSITY = "auto"
+
+
+def intensity_field_of(field_names: Any, intensity_field: str | None) -> str | None:
+    """The field a cloud with fields ``field_names`` is read with for the configured
+    ``intensity_field``: itself, or for :data:`AUTO_INTENSITY` ``reflectivity`` when the
+    cloud has it and ``intensity`` otherwise. ``None``: geometry only."""
+    if intensity_field != AUTO_INTENSITY:
+        return intensity_field
+    return "reflectivity" if "reflectivity" in field_names else "intensity"
+
+
 def cloud_from_msg(msg: Any, intensity_field: str | None = "intensity") -> Cloud:
     """Decode a ``sensor_msgs/msg/PointCloud2`` (rclpy or rosbags) into a :class:`Cloud`.
 
     ``intensity_field`` names the field read as intensity (Ouster users may pick
-    ``reflectivity``); a cloud without it gets zeros and one warning; ``None`` is the
-    geometry-only mode (zeros, no warning). Raises ``ValueError`` naming the problem for a
-    malformed message.
+    ``reflectivity``; :data:`AUTO_INTENSITY` picks it where the cloud has it); a cloud without
+    it gets zeros and one warning; ``None`` is the geometry-only mode (zeros, no warning).
+    Raises ``ValueError`` naming the problem for a malformed message.
     """
     height, width = int(msg.height), int(msg.width)
     point_step, row_step = int(msg.point_step), int(msg.row_step)
@@ -75,6 +91,7 @@ def cloud_from_msg(msg: Any, intensity_field: str | None = "intensity") -> Cloud
     if duplicates:
         raise ValueError(f"PointCloud2 defines field {duplicates[0]!r} more than once (fields: {names_seen})")
     by_name = {f.name: f for f in msg.fields}
+    intensity_field = intensity_field_of(by_name, intensity_field)
     for axis in ("x", "y", "z"):
         if axis not in by_name:
             raise ValueError(f"PointCloud2 has no '{axis}' field (fields: {sorted(by_name)})")
