@@ -186,7 +186,8 @@ def _intensity_class(intensity: np.ndarray) -> tuple[float | None, str]:
         return 1.0, f"intensity {lo:g}..{hi:g}"
     if hi <= 255.0:
         return 255.0, f"intensity {lo:g}..{hi:g}"
-    return -1.0, f"intensity {lo:g}..{hi:g} (raw counts: Ouster's signal? the presets expect reflectivity 0..255)"
+    return -1.0, (f"intensity {lo:g}..{hi:g} (raw counts: Ouster's signal? the presets expect reflectivity 0..255: "
+                  "intensity_field auto or reflectivity)")
 
 
 def _cost(c: _Candidate, beams: int | None, beams_known: bool, top: float, bottom: float,
