@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from conftest import SHARED_DATA
 
+from mptf_ros.config import load_config
 from mptf_ros.descriptors.projection import range_image
 from mptf_ros.sensors.detect import ring_values
 from mptf_ros.sensors.lidar_specs import LIDAR_SPECS
@@ -130,6 +131,8 @@ def test_driver_layouts_of_the_simulated_presets(tmp_path: Path) -> None:
         ring = ring_values(msg)
         top_first = f.ring if name != "vlp16" else LidarModel.preset(name).beams - 1 - f.ring.astype(np.int64)
         assert sorted(ring.tolist()) == sorted(top_first.tolist())
-        if name == "os1_32":  # the default intensity field is the signal; reflectivity is 0..255
+        if name == "os1_32":  # the decoder's default field is the signal; reflectivity is 0..255
             refl = cloud_from_msg(msg, "reflectivity").intensity
             assert refl.max() <= 255 and cloud.intensity.max() > refl.max()
+            # what the node, replay and slam read by default (intensity_field: auto)
+            np.testing.assert_array_equal(cloud_from_msg(msg, load_config(None).intensity_field).intensity, refl)
