@@ -52,9 +52,9 @@ def point_times(msg: Any, intensity_field: str | None = "intensity") -> np.ndarr
     """
     by_name = {f.name: f for f in msg.fields}
     name = next((n for n in TIME_FIELDS if n in by_name), None)
-    intensity_field = intensity_field_of(by_name, intensity_field)
     if name is None:
         return None
+    intensity_field = intensity_field_of(by_name, intensity_field)
     wanted = ["x", "y", "z"] + ([intensity_field] if intensity_field and intensity_field in by_name else []) + [name]
     order = ">" if bool(msg.is_bigendian) else "<"
     point_step, row_step = int(msg.point_step), int(msg.row_step)

@@ -96,9 +96,9 @@ def ring_values(msg: Any, intensity_field: str | None = "intensity") -> np.ndarr
     intensity field when present)."""
     by_name = {f.name: f for f in msg.fields}
     ring = next((n for n in RING_FIELDS if n in by_name), None)
-    intensity_field = intensity_field_of(by_name, intensity_field)
     if ring is None:
         return None
+    intensity_field = intensity_field_of(by_name, intensity_field)
     names = ["x", "y", "z", ring] + ([intensity_field] if intensity_field and intensity_field in by_name else [])
     order = ">" if bool(msg.is_bigendian) else "<"
     try:
