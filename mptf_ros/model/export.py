@@ -17,6 +17,7 @@ import hashlib
 import io
 import json
 import math
+import numbers
 import os
 import warnings
 from collections.abc import Iterator
@@ -125,6 +126,11 @@ def _trained_records(trained: Any) -> list[dict[str, Any]]:
     return out
 
 
+def _positive_number(value: Any) -> bool:
+    """A match threshold a file may carry: a finite number above 0 (a file's JSON may hold anything)."""
+    return isinstance(value, numbers.Real) and math.isfinite(value) and value > 0
+
+
 def export_torchscript(
     model: torch.nn.Module, path: str | Path, sensor: SensorConfig | None = None, half: bool = False,
     trained_sensors: Any = None, distance_threshold: float | None = None,
@@ -138,7 +144,7 @@ def export_torchscript(
     descriptor distance under which a match is accepted with this file (its descriptors'
     scale, chosen on validation drives), the back end's default in place of 0.8; None records
     nothing."""
-    if distance_threshold is not None and not (math.isfinite(distance_threshold) and distance_threshold > 0):
+    if distance_threshold is not None and not _positive_number(distance_threshold):
         raise ValueError(f"distance_threshold must be a positive number, got {distance_threshold}")
     net = _unwrap(model)
     cfg = net.config
@@ -378,7 +384,7 @@ def load_model(
         stored = SensorConfig.from_dict(meta["sensor"])
         trained = _meta_trained(path, meta, sha256)
         threshold = meta.get("distance_threshold")
-        if threshold is not None and not (isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold > 0):
+        if threshold is not None and not _positive_number(threshold):
             raise ValueError(f"distance_threshold {threshold!r} is not a positive number")
     except (ValueError, KeyError, TypeError) as err:
         raise ModelFileError(f"{path} has broken MPTF metadata: {err}") from err
