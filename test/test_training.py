@@ -224,6 +224,22 @@ def test_mptf_train_runs_end_to_end(tiny_root: Path, tmp_path: Path) -> None:
     assert load_checkpoint(out / "last.pt")["extra"]["step"] == 2
 
 
+def test_mptf_train_without_positives_says_so_in_one_line(tiny_root: Path, tmp_path: Path) -> None:
+    """Data where no frame has a positive (here: a 1 cm positive radius) is the user's data, not a
+    crash: one error line, no traceback (mptf train used to raise the ValueError; mptf whiten
+    already said so)."""
+    from typer.testing import CliRunner
+
+    from mptf_ros.cli.main import app
+
+    common = ["--dataset", "synthetic", "--root", str(tiny_root), "--cache", str(tmp_path / "cache"), "--no-progress"]
+    res = CliRunner().invoke(app, ["train", *common, "--out", str(tmp_path / "run"), "--model-config", "small",
+                                   "--pos-radius", "0.01", "--epochs", "1", "--steps-per-epoch", "1", "--threads", "2"])
+    assert res.exit_code == 1, res.output
+    assert "error: no frame has a positive within pos_radius" in res.output and "Traceback" not in res.output
+    assert res.exception is None or isinstance(res.exception, SystemExit)
+
+
 def test_mptf_train_starts_from_a_model_files_weights(tiny_root: Path, tmp_path: Path) -> None:
     """--init-weights: training starts from an exported (whitened) file's plain weights, on
     data with twice the file's rows: projected into the file's own grid by default, into the

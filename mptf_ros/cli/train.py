@@ -381,7 +381,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
 
         from mptf_ros.model import MPTFNet, ModelFileError, network_weights, save_checkpoint
         from mptf_ros.model.export import recorded_trained_sensors
-        from mptf_ros.training import InputCache, MiningConfig, build_pool
+        from mptf_ros.training import InputCache, MiningConfig, TrainingError, build_pool
         from mptf_ros.training.whitening import learn_whitening, whiten_network, whitening_pairs
 
         if step < 1 or radius <= 0:
@@ -407,7 +407,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:  # noqa: ARG001
                   for s, w in seqs]
         try:
             pool = build_pool(caches, MiningConfig(pos_radius=radius, neg_radius=max(18.0, 2 * radius), min_gap_s=min_gap_s))
-        except ValueError as err:
+        except (ValueError, TrainingError) as err:
             typer.echo(f"error: {err}", err=True)
             raise typer.Exit(2) from err
         keep = np.zeros(len(pool), bool)

@@ -98,7 +98,11 @@ def build_pool(caches: list[InputCache], mining: MiningConfig, positive_lists: l
         worlds.append(np.full(len(c), wid))
         seqs.append(np.full(len(c), k))
         stamps.append(c.stamps_s)
-    return FramePool(np.concatenate(pos), np.concatenate(worlds), np.concatenate(seqs), np.concatenate(stamps), mining, positive_lists)
+    try:
+        return FramePool(np.concatenate(pos), np.concatenate(worlds), np.concatenate(seqs), np.concatenate(stamps), mining,
+                         positive_lists)
+    except ValueError as err:  # no positives: the data, not the code (a one-line error in mptf train)
+        raise TrainingError(str(err)) from err
 
 
 @dataclass
