@@ -26,24 +26,8 @@ fail_json() {  # no Python could run the check: say why, in the same file
     echo "gpu_check: $2; wrote $json" >&2
 }
 
-probe() {  # prints "cuda" or "cpu" when $1 imports torch and numpy, nothing otherwise
-    "$1" -c 'import numpy, torch; print("cuda" if torch.cuda.is_available() else "cpu")' 2>/dev/null | tail -n 1
-}
-
-python=""
-if [ -n "${MPTF_PYTHON:-}" ]; then
-    python="$MPTF_PYTHON"
-else
-    first=""
-    for candidate in "$repo/.venv/bin/python" python3; do
-        command -v "$candidate" >/dev/null 2>&1 || continue
-        kind="$(probe "$candidate")"
-        [ -n "$kind" ] || continue
-        [ -n "$first" ] || first="$candidate"
-        if [ "$kind" = cuda ]; then python="$candidate"; break; fi
-    done
-    python="${python:-$first}"
-fi
+. "$here/pick_python.sh"
+pick_python "$repo"
 if [ -z "$python" ]; then
     if ! nvidia-smi -L >/dev/null 2>&1; then
         fail_json "no CUDA" "no CUDA: no Python with torch here and nvidia-smi finds no GPU; no GPU figure measured"

@@ -40,3 +40,15 @@ def test_the_cuda_tests_the_check_runs_are_collected_and_skip_here():
     assert {s["test"].split("::")[0].rsplit(".", 1)[-1] for s in result["skips"]} == {"test_projection_torch", "test_device_pipeline"}
     assert all("CUDA" in s["reason"] for s in result["skips"])
     assert result["ok"] is False  # nothing passed: on a GPU machine that would be a failed check
+
+
+def test_the_prepared_training_run_refuses_a_machine_without_cuda_in_one_line(tmp_path):
+    """bench/gpu_train_kitti.sh (the device run for the KITTI-preset model) is valid bash and,
+    without CUDA and without GPU_TRAIN_SMOKE, stops before simulating anything."""
+    script = REPO / "bench" / "gpu_train_kitti.sh"
+    assert subprocess.run(["bash", "-n", str(script)], capture_output=True).returncode == 0
+    env = dict(os.environ, OUT=str(tmp_path / "out"), GPU_TRAIN_WORK=str(tmp_path / "work"), MPTF_PYTHON=sys.executable)
+    env.pop("GPU_TRAIN_SMOKE", None)
+    proc = subprocess.run(["bash", str(script)], env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and "no CUDA here; GPU_TRAIN_SMOKE=1 runs the few-frame check" in proc.stderr
+    assert not any((tmp_path / "work").iterdir())
