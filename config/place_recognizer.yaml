@@ -34,7 +34,7 @@
     mode: mapping
     # candidates per keyframe at most, best first
     # top_k: 5  (by mode: mapping 5, localization 10; uncomment to fix it for every mode)
-    # accept a match under this descriptor distance; negative: the descriptor's default (mptf: the model file's, 1.0 for the shipped nuScenes file, else 0.8; scan_context 0.2), widened by 1.25 in localization (verification decides) and by 1.4 there in a map of another sensor
+    # accept a match under this descriptor distance; negative: the descriptor's default (mptf: the model file's, 1.0 for the shipped nuScenes file, 1.1 for the KITTI one, else 0.8; scan_context 0.2), widened by 1.25 in localization (verification decides) and by 1.4 there in a map of another sensor
     distance_threshold: -1.0
     # seconds; entries newer than this before the query are not matched
     exclude_recent_s: 30.0

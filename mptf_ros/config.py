@@ -184,7 +184,7 @@ class RecognizerConfig:
     top_k: int = _f(5, "candidates per keyframe at most, best first", low=1, high=100, mode_defaults={"localization": 10})
     distance_threshold: float = _f(
         -1.0, "accept a match under this descriptor distance; negative: the descriptor's default (mptf: the model file's, "
-        "1.0 for the shipped nuScenes file, else 0.8; scan_context 0.2), widened by 1.25 in localization (verification "
+        "1.0 for the shipped nuScenes file, 1.1 for the KITTI one, else 0.8; scan_context 0.2), widened by 1.25 in localization (verification "
         "decides) and by 1.4 there in a map of another sensor"
     )
     exclude_recent_s: float = _f(30.0, "seconds; entries newer than this before the query are not matched",
