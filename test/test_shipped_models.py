@@ -111,6 +111,24 @@ def test_each_shipped_file_serves_its_preset() -> None:
         assert shipped_model_for(SensorConfig.preset(preset)) == path
 
 
+def test_the_shipped_files_carry_the_match_thresholds_the_parameter_table_names() -> None:
+    """Each shipped file's own distance threshold (chosen on validation drives, models/README.md)
+    is the one the distance_threshold parameter's description promises users."""
+    import dataclasses
+
+    from mptf_ros.config import RecognizerConfig
+    from mptf_ros.model.shipped import shipped_models
+
+    files = {p.name: p for p in shipped_models()}
+    if "mptf_synthetic_kitti.pt" not in files or "mptf_synthetic.pt" not in files:
+        pytest.skip(f"the shipped models are not installed (found {sorted(files)})")
+    said = next(f.metadata["help"] for f in dataclasses.fields(RecognizerConfig) if f.name == "distance_threshold")
+    for name, threshold, words in (("mptf_synthetic.pt", 1.0, "1.0 for the shipped nuScenes file"),
+                                   ("mptf_synthetic_kitti.pt", 1.1, "1.1 for the KITTI one")):
+        assert load_model(files[name]).distance_threshold == pytest.approx(threshold), name
+        assert words in said
+
+
 def test_a_validated_sidecar_serves_its_presets_for_that_file_only(tiny_models: Path, tmp_path: Path,
                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     """A file of one geometry serves the envelope of the presets its ``.validated.json`` lists,
