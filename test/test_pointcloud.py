@@ -250,3 +250,30 @@ def test_load_scan_formats(tmp_path):
         load_scan(bad, "kitti")
     with pytest.raises(ValueError, match="unknown scan format"):
         load_scan(bad, "pcd")
+
+
+@pytest.mark.parametrize("builder", sorted(BUILDERS))
+def test_ring_and_time_readers_keep_exactly_the_decoders_points(builder, rng):
+    """One mask for the decoder and the ring / time readers, also where they used to differ:
+    float64 coordinates beyond float32's range become inf in the decoder and are dropped; the
+    ring reader tested them in float64 and kept them, so rings and points no longer lined up."""
+    fields = [("x", 0, F64), ("y", 8, F64), ("z", 16, F64), ("intensity", 24, F32), ("ring", 28, U16), ("time", 30, F32)]
+    n = 60
+    vals = {"x": rng.uniform(-50, 50, n), "y": rng.uniform(-50, 50, n), "z": rng.uniform(-5, 5, n),
+            "intensity": rng.uniform(0, 255, n).astype(np.float32), "ring": (np.arange(n) % 32).astype(np.uint16),
+            "time": np.linspace(0, 0.099, n).astype(np.float32)}
+    vals["x"][[4, 40]] = 1e39  # finite in float64, inf in float32
+    vals["y"][9] = np.nan
+    vals["intensity"][21] = np.inf
+    data, row_step = pack(vals, fields, 34, height=2, row_pad=4, big=True)
+    msg = BUILDERS[builder](data, fields, 34, row_step, 2, n // 2, big=True)
+    keep = np.ones(n, bool)
+    keep[[4, 40, 9, 21]] = False
+    cloud = cloud_from_msg(msg)
+    assert len(cloud) == keep.sum()
+    np.testing.assert_array_equal(ring_values(msg), vals["ring"][keep])
+    np.testing.assert_allclose(point_times(msg), vals["time"][keep].astype(np.float64), atol=1e-7)
+    geometry_only = np.ones(n, bool)
+    geometry_only[[4, 40, 9]] = False  # the intensity's inf does not count without an intensity field
+    np.testing.assert_array_equal(ring_values(msg, None), vals["ring"][geometry_only])
+    assert len(cloud_from_msg(msg, None)) == geometry_only.sum()

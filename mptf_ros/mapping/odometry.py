@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from mptf_ros.poses import stamp_ns
-from mptf_ros.sensors.pointcloud import POINTFIELD_DTYPES, intensity_field_of
+from mptf_ros.sensors.pointcloud import kept_field_values
 from mptf_ros.sensors.sensor_config import SensorConfig
 
 __all__ = ["LidarOdometry", "OdometryCheck", "OdometryError", "point_times", "TIME_FIELDS", "UNTRUSTED_THRESHOLD_M"]
@@ -45,8 +45,8 @@ def point_times(msg: Any, intensity_field: str | None = "intensity") -> np.ndarr
     """Per-point times of a PointCloud2 (rclpy or rosbags), in seconds since its header stamp.
 
     The first of ``TIME_FIELDS`` the message has is read; ``None`` when it has none. The
-    points are those ``cloud_from_msg(msg, intensity_field)`` keeps (the same finite mask on
-    x, y, z and the intensity field), in the same order. Units: integer fields are
+    points are those ``cloud_from_msg(msg, intensity_field)`` keeps, in the same order
+    (:func:`~mptf_ros.sensors.pointcloud.kept_field_values`). Units: integer fields are
     nanoseconds, float fields seconds unless their values exceed 1e12 (nanoseconds); values
     beyond a day are absolute times and get the stamp subtracted.
     """
@@ -54,32 +54,8 @@ def point_times(msg: Any, intensity_field: str | None = "intensity") -> np.ndarr
     name = next((n for n in TIME_FIELDS if n in by_name), None)
     if name is None:
         return None
-    intensity_field = intensity_field_of(by_name, intensity_field)
-    wanted = ["x", "y", "z"] + ([intensity_field] if intensity_field and intensity_field in by_name else []) + [name]
-    order = ">" if bool(msg.is_bigendian) else "<"
-    point_step, row_step = int(msg.point_step), int(msg.row_step)
-    height, width = int(msg.height), int(msg.width)
-    formats = []
-    for n in wanted:
-        base = POINTFIELD_DTYPES.get(int(by_name[n].datatype))
-        if base is None:
-            raise ValueError(f"PointCloud2 field '{n}' has unknown datatype {by_name[n].datatype}")
-        formats.append(order + base)
-    dtype = np.dtype({"names": wanted, "formats": formats, "offsets": [int(by_name[n].offset) for n in wanted],
-                      "itemsize": point_step})
-    data = msg.data if isinstance(msg.data, np.ndarray) else np.frombuffer(memoryview(msg.data), dtype=np.uint8)
-    data = data.reshape(-1).view(np.uint8)
-    if data.size != row_step * height or row_step < width * point_step:
-        raise ValueError(f"PointCloud2 data has {data.size} bytes, expected row_step * height = {row_step * height}")
-    if height == 0 or width == 0:
-        return np.zeros(0, dtype=np.float64)
-    points = data.reshape(height, row_step)[:, : width * point_step].copy().view(dtype).reshape(-1)
-    finite = np.ones(len(points), dtype=bool)
-    for n in wanted[:-1]:  # as cloud_from_msg: float32 coordinates and intensity
-        finite &= np.isfinite(points[n].astype(np.float32))
-    values = points[name][finite].astype(np.float64)
-    stamp_s = stamp_ns(msg.header) * 1e-9
-    return _seconds_since_stamp(values, np.dtype(formats[-1]).kind != "f", stamp_s)
+    raw, dtype = kept_field_values(msg, name, intensity_field)
+    return _seconds_since_stamp(raw.astype(np.float64), dtype.kind != "f", stamp_ns(msg.header) * 1e-9)
 
 
 def _seconds_since_stamp(values: np.ndarray, integer: bool, stamp_s: float) -> np.ndarray:

@@ -30,7 +30,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from mptf_ros.sensors.lidar_specs import LIDAR_SPECS
-from mptf_ros.sensors.pointcloud import POINTFIELD_DTYPES, Cloud, intensity_field_of
+from mptf_ros.sensors.pointcloud import Cloud, kept_field_values
 from mptf_ros.sensors.sensor_config import SENSOR_PRESETS, SensorConfig
 
 __all__ = ["Detection", "CloudLayout", "RING_FIELDS", "ring_values", "detect_sensor", "detect_from_msgs",
@@ -91,33 +91,13 @@ class CloudLayout:
 
 def ring_values(msg: Any, intensity_field: str | None = "intensity") -> np.ndarray | None:
     """The ring (channel) of every point :func:`~mptf_ros.sensors.pointcloud.cloud_from_msg` keeps, in
-    its order (int64), or None when the message has no ring field. One structured view of
-    ``data`` as the decoder builds it, and the decoder's finite mask (x, y, z and the
-    intensity field when present)."""
+    its order (int64), or None when the message has no ring field
+    (:func:`~mptf_ros.sensors.pointcloud.kept_field_values`)."""
     by_name = {f.name: f for f in msg.fields}
     ring = next((n for n in RING_FIELDS if n in by_name), None)
     if ring is None:
         return None
-    intensity_field = intensity_field_of(by_name, intensity_field)
-    names = ["x", "y", "z", ring] + ([intensity_field] if intensity_field and intensity_field in by_name else [])
-    order = ">" if bool(msg.is_bigendian) else "<"
-    try:
-        formats = [order + POINTFIELD_DTYPES[int(by_name[n].datatype)] for n in names]
-    except KeyError as err:
-        raise ValueError(f"PointCloud2 field {err} is missing or has an unknown datatype") from err
-    height, width, step, row_step = int(msg.height), int(msg.width), int(msg.point_step), int(msg.row_step)
-    dtype = np.dtype({"names": names, "formats": formats, "offsets": [int(by_name[n].offset) for n in names],
-                      "itemsize": step})
-    data = np.frombuffer(memoryview(msg.data), dtype=np.uint8) if not isinstance(msg.data, np.ndarray) else msg.data
-    data = data.reshape(-1).view(np.uint8)
-    if data.size != row_step * height or row_step < width * step:
-        raise ValueError(f"PointCloud2 data has {data.size} bytes, expected row_step * height = {row_step * height}")
-    points = data.reshape(height, row_step)[:, : width * step].copy().view(dtype).reshape(-1) if height * width else \
-        np.zeros(0, dtype)
-    finite = np.isfinite(points["x"]) & np.isfinite(points["y"]) & np.isfinite(points["z"])
-    if len(names) == 5:
-        finite &= np.isfinite(points[names[4]])
-    return points[ring][finite].astype(np.int64)
+    return kept_field_values(msg, ring, intensity_field)[0].astype(np.int64)
 
 
 # ------------------------------------------------------------------------------ evidence

@@ -18,7 +18,8 @@ import numpy as np
 
 from mptf_ros.poses import stamp_ns
 
-__all__ = ["Cloud", "cloud_from_msg", "load_scan", "POINTFIELD_DTYPES", "SCAN_FORMATS", "AUTO_INTENSITY", "intensity_field_of"]
+__all__ = ["Cloud", "cloud_from_msg", "kept_field_values", "load_scan", "POINTFIELD_DTYPES", "SCAN_FORMATS", "AUTO_INTENSITY",
+           "intensity_field_of"]
 
 log = logging.getLogger(__name__)
 
@@ -130,10 +131,12 @@ def cloud_from_msg(msg: Any, intensity_field: str | None = "intensity") -> Cloud
         points = data.reshape(height, row_step)[:, : width * point_step].copy().view(dtype).reshape(-1)
 
     xyz = np.empty((points.shape[0], 3), dtype=np.float32)
-    for k, axis in enumerate(("x", "y", "z")):
-        xyz[:, k] = points[axis]
+    with np.errstate(over="ignore"):  # a float64 value beyond float32 becomes inf and is dropped below
+        for k, axis in enumerate(("x", "y", "z")):
+            xyz[:, k] = points[axis]
     if has_intensity:
-        intensity = points[intensity_field].astype(np.float32)
+        with np.errstate(over="ignore"):
+            intensity = points[intensity_field].astype(np.float32)
     else:
         if intensity_field is not None:
             _warn_missing_intensity(intensity_field, sorted(by_name))
@@ -143,6 +146,43 @@ def cloud_from_msg(msg: Any, intensity_field: str | None = "intensity") -> Cloud
         xyz, intensity = xyz[finite], intensity[finite]
     header = msg.header
     return Cloud(xyz=np.ascontiguousarray(xyz), intensity=intensity, stamp_ns=stamp_ns(header), frame_id=str(header.frame_id))
+
+
+def kept_field_values(msg: Any, field: str, intensity_field: str | None = "intensity") -> tuple[np.ndarray, np.dtype]:
+    """``(values, dtype)`` of the PointCloud2 field ``field`` (a ring or a time, say) for exactly
+    the points :func:`cloud_from_msg` keeps with that ``intensity_field``, in its order: the
+    same finite mask on x, y, z and the intensity field (as float32). ``values`` keep the
+    field's own type. ``ValueError`` for a missing field, an unknown datatype or a data size
+    that does not match."""
+    by_name = {f.name: f for f in msg.fields}
+    intensity_field = intensity_field_of(by_name, intensity_field)
+    masked = ["x", "y", "z"] + ([intensity_field] if intensity_field and intensity_field in by_name else [])
+    wanted = masked + ([field] if field not in masked else [])
+    order = ">" if bool(msg.is_bigendian) else "<"
+    formats = []
+    for name in wanted:
+        if name not in by_name:
+            raise ValueError(f"PointCloud2 has no '{name}' field (fields: {sorted(by_name)})")
+        base = POINTFIELD_DTYPES.get(int(by_name[name].datatype))
+        if base is None:
+            raise ValueError(f"PointCloud2 field '{name}' has unknown datatype {by_name[name].datatype}")
+        formats.append(order + base)
+    height, width, step, row_step = int(msg.height), int(msg.width), int(msg.point_step), int(msg.row_step)
+    dtype = np.dtype({"names": wanted, "formats": formats, "offsets": [int(by_name[n].offset) for n in wanted],
+                      "itemsize": step})
+    data = msg.data if isinstance(msg.data, np.ndarray) else np.frombuffer(memoryview(msg.data), dtype=np.uint8)
+    data = data.reshape(-1).view(np.uint8)
+    if data.size != row_step * height or row_step < width * step:
+        raise ValueError(f"PointCloud2 data has {data.size} bytes, expected row_step * height = {row_step * height}")
+    field_dtype = np.dtype(formats[wanted.index(field)])
+    if height == 0 or width == 0:
+        return np.zeros(0, dtype=field_dtype), field_dtype
+    points = data.reshape(height, row_step)[:, : width * step].copy().view(dtype).reshape(-1)
+    finite = np.ones(len(points), dtype=bool)
+    with np.errstate(over="ignore"):
+        for name in masked:  # as cloud_from_msg: float32 coordinates and intensity
+            finite &= np.isfinite(points[name].astype(np.float32))
+    return points[field][finite], field_dtype
 
 
 def _warn_missing_intensity(field: str, available: list[str]) -> None:
