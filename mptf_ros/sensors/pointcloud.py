@@ -71,14 +71,19 @@ def intensity_field_of(field_names: Any, intensity_field: str | None) -> str | N
     return "reflectivity" if "reflectivity" in field_names else "intensity"
 
 
-def cloud_from_msg(msg: Any, intensity_field: str | None = "intensity") -> Cloud:
-    """Decode a ``sensor_msgs/msg/PointCloud2`` (rclpy or rosbags) into a :class:`Cloud`.
+def _fields_by_name(msg: Any) -> dict[str, Any]:
+    """The message's PointFields by name; ``ValueError`` for a name defined twice."""
+    names_seen = [f.name for f in msg.fields]
+    duplicates = sorted({n for n in names_seen if names_seen.count(n) > 1})
+    if duplicates:
+        raise ValueError(f"PointCloud2 defines field {duplicates[0]!r} more than once (fields: {names_seen})")
+    return {f.name: f for f in msg.fields}
 
-    ``intensity_field`` names the field read as intensity (Ouster users may pick
-    ``reflectivity``; :data:`AUTO_INTENSITY` picks it where the cloud has it); a cloud without
-    it gets zeros and one warning; ``None`` is the geometry-only mode (zeros, no warning).
-    Raises ``ValueError`` naming the problem for a malformed message.
-    """
+
+def _structured_points(msg: Any, by_name: dict[str, Any], wanted: list[str]) -> np.ndarray:
+    """One structured view of the message's points with the fields ``wanted`` (a view of
+    ``data`` where rows are not padded, else a copy without the padding); ``ValueError``
+    naming the problem for a malformed message."""
     height, width = int(msg.height), int(msg.width)
     point_step, row_step = int(msg.point_step), int(msg.row_step)
     order = ">" if bool(msg.is_bigendian) else "<"
@@ -87,20 +92,10 @@ def cloud_from_msg(msg: Any, intensity_field: str | None = "intensity") -> Cloud
             raise ValueError(f"PointCloud2 {name} must not be negative, got {value}")
     if point_step <= 0:
         raise ValueError(f"PointCloud2 point_step must be positive, got {point_step}")
-    names_seen = [f.name for f in msg.fields]
-    duplicates = sorted({n for n in names_seen if names_seen.count(n) > 1})
-    if duplicates:
-        raise ValueError(f"PointCloud2 defines field {duplicates[0]!r} more than once (fields: {names_seen})")
-    by_name = {f.name: f for f in msg.fields}
-    intensity_field = intensity_field_of(by_name, intensity_field)
-    for axis in ("x", "y", "z"):
-        if axis not in by_name:
-            raise ValueError(f"PointCloud2 has no '{axis}' field (fields: {sorted(by_name)})")
-    wanted = ["x", "y", "z"]
-    has_intensity = intensity_field is not None and intensity_field in by_name
-    if has_intensity:
-        wanted.append(intensity_field)  # type: ignore[arg-type]
-    names, formats, offsets = [], [], []
+    for name in wanted:
+        if name not in by_name:
+            raise ValueError(f"PointCloud2 has no '{name}' field (fields: {sorted(by_name)})")
+    formats, offsets = [], []
     for name in wanted:
         field = by_name[name]
         base = POINTFIELD_DTYPES.get(int(field.datatype))
@@ -111,7 +106,6 @@ def cloud_from_msg(msg: Any, intensity_field: str | None = "intensity") -> Cloud
             raise ValueError(
                 f"PointCloud2 field '{name}' (offset {field.offset}, {size} bytes) does not fit in point_step {point_step}"
             )
-        names.append(name)
         formats.append(order + base)
         offsets.append(int(field.offset))
     if row_step < width * point_step:
@@ -122,13 +116,26 @@ def cloud_from_msg(msg: Any, intensity_field: str | None = "intensity") -> Cloud
         raise ValueError(
             f"PointCloud2 data has {data.size} bytes, expected row_step * height = {row_step} * {height} = {row_step * height}"
         )
-    dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
+    dtype = np.dtype({"names": wanted, "formats": formats, "offsets": offsets, "itemsize": point_step})
     if height == 0 or width == 0:
-        points = np.zeros(0, dtype=dtype)
-    elif row_step == width * point_step:
-        points = data.view(dtype)
-    else:  # padding at the end of every row
-        points = data.reshape(height, row_step)[:, : width * point_step].copy().view(dtype).reshape(-1)
+        return np.zeros(0, dtype=dtype)
+    if row_step == width * point_step:
+        return data.view(dtype)
+    return data.reshape(height, row_step)[:, : width * point_step].copy().view(dtype).reshape(-1)  # padded rows
+
+
+def cloud_from_msg(msg: Any, intensity_field: str | None = "intensity") -> Cloud:
+    """Decode a ``sensor_msgs/msg/PointCloud2`` (rclpy or rosbags) into a :class:`Cloud`.
+
+    ``intensity_field`` names the field read as intensity (Ouster users may pick
+    ``reflectivity``; :data:`AUTO_INTENSITY` picks it where the cloud has it); a cloud without
+    it gets zeros and one warning; ``None`` is the geometry-only mode (zeros, no warning).
+    Raises ``ValueError`` naming the problem for a malformed message.
+    """
+    by_name = _fields_by_name(msg)
+    intensity_field = intensity_field_of(by_name, intensity_field)
+    has_intensity = intensity_field is not None and intensity_field in by_name
+    points = _structured_points(msg, by_name, ["x", "y", "z"] + ([intensity_field] if has_intensity else []))  # type: ignore[list-item]
 
     xyz = np.empty((points.shape[0], 3), dtype=np.float32)
     with np.errstate(over="ignore"):  # a float64 value beyond float32 becomes inf and is dropped below
@@ -152,37 +159,16 @@ def kept_field_values(msg: Any, field: str, intensity_field: str | None = "inten
     """``(values, dtype)`` of the PointCloud2 field ``field`` (a ring or a time, say) for exactly
     the points :func:`cloud_from_msg` keeps with that ``intensity_field``, in its order: the
     same finite mask on x, y, z and the intensity field (as float32). ``values`` keep the
-    field's own type. ``ValueError`` for a missing field, an unknown datatype or a data size
-    that does not match."""
-    by_name = {f.name: f for f in msg.fields}
+    field's own type. ``ValueError`` naming the problem for a malformed message, as the decoder."""
+    by_name = _fields_by_name(msg)
     intensity_field = intensity_field_of(by_name, intensity_field)
     masked = ["x", "y", "z"] + ([intensity_field] if intensity_field and intensity_field in by_name else [])
-    wanted = masked + ([field] if field not in masked else [])
-    order = ">" if bool(msg.is_bigendian) else "<"
-    formats = []
-    for name in wanted:
-        if name not in by_name:
-            raise ValueError(f"PointCloud2 has no '{name}' field (fields: {sorted(by_name)})")
-        base = POINTFIELD_DTYPES.get(int(by_name[name].datatype))
-        if base is None:
-            raise ValueError(f"PointCloud2 field '{name}' has unknown datatype {by_name[name].datatype}")
-        formats.append(order + base)
-    height, width, step, row_step = int(msg.height), int(msg.width), int(msg.point_step), int(msg.row_step)
-    dtype = np.dtype({"names": wanted, "formats": formats, "offsets": [int(by_name[n].offset) for n in wanted],
-                      "itemsize": step})
-    data = msg.data if isinstance(msg.data, np.ndarray) else np.frombuffer(memoryview(msg.data), dtype=np.uint8)
-    data = data.reshape(-1).view(np.uint8)
-    if data.size != row_step * height or row_step < width * step:
-        raise ValueError(f"PointCloud2 data has {data.size} bytes, expected row_step * height = {row_step * height}")
-    field_dtype = np.dtype(formats[wanted.index(field)])
-    if height == 0 or width == 0:
-        return np.zeros(0, dtype=field_dtype), field_dtype
-    points = data.reshape(height, row_step)[:, : width * step].copy().view(dtype).reshape(-1)
+    points = _structured_points(msg, by_name, masked + ([field] if field not in masked else []))
     finite = np.ones(len(points), dtype=bool)
     with np.errstate(over="ignore"):
         for name in masked:  # as cloud_from_msg: float32 coordinates and intensity
             finite &= np.isfinite(points[name].astype(np.float32))
-    return points[field][finite], field_dtype
+    return points[field][finite], points.dtype[field]
 
 
 def _warn_missing_intensity(field: str, available: list[str]) -> None:
